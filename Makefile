@@ -1,0 +1,33 @@
+# csisynth: the two set-up commands are `make demo` and `make test` (see README.md).
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+MODEL  ?=
+OUT    ?= out
+
+.PHONY: venv generate demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+generate: $(STAMP)
+	$(BIN)/csi generate $(MODEL)
+
+demo: generate
+	$(BIN)/csi simulate default --out $(OUT)/default.h5 --overwrite --plots $(OUT)/default
+
+test: generate
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
+
+bench: generate
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m sim.bench
+
+clean:
+	rm -rf $(OUT) build
+	find generated -mindepth 1 -maxdepth 1 ! -name README.md -exec rm -rf {} +

@@ -1,0 +1,1 @@
+"""Model generation: spacecraft description -> CasADi equations -> compiled C."""

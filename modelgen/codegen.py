@@ -1,0 +1,187 @@
+"""C code generation: the System's named casadi.Functions -> C -> shared library + manifest.
+
+Layout of ``generated/<system>/``: ``<system>_<hash12>.c``, the compiled
+``<system>_<hash12>.so`` and ``manifest.json`` (written last). The hash covers the model
+(spec values and modal data), the modelgen sources and the CasADi version, so an
+unchanged model costs nothing and a changed one is regenerated; a stale library is
+never loaded because the Plant checks the manifest's hash against the file name.
+
+Generated functions (fixed names):
+  ode(t, x, z[0], p=[p; zd; u], u[0]) -> (ode, alg[0], quad[0], zero[0])  CVODES signature
+  fwd1_ode                             its forward derivative; casadi.external finds it and
+                                       builds Jacobians from it (a dense symbolic Jacobian
+                                       in all parameters would be several times the code)
+  outputs(t, x, zd, u, p) -> y
+  update(t, tick, x, zd, u, p) -> zd+  (all blocks, each gated by its sampling instants)
+  mass_matrix(t, x, zd, u, p) -> M     (free speeds; for checks and linear analysis)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .errors import CompilerNotFound, ToolchainError
+from .spec import Spacecraft
+from .synthesis import System, synthesise
+
+MANIFEST_VERSION = 1
+# -O1: as fast at run time as -O2 for this straight-line code (measured 9.2 vs 9.7 us per
+# right-hand side) and about 2.7x faster to compile
+CFLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def fingerprint(craft: Spacecraft) -> str:
+    """SHA-256 of the model values, the modelgen sources and the CasADi version."""
+    h = hashlib.sha256()
+
+    def feed(obj):
+        if dataclasses.is_dataclass(obj):
+            h.update(type(obj).__name__.encode())
+            for f in dataclasses.fields(obj):
+                if f.name != "source":
+                    h.update(f.name.encode())
+                    feed(getattr(obj, f.name))
+        elif isinstance(obj, np.ndarray):
+            h.update(str(obj.shape).encode())
+            h.update(np.ascontiguousarray(obj, dtype=float).tobytes())
+        elif isinstance(obj, dict):
+            for k in sorted(obj):
+                h.update(repr(k).encode())
+                feed(obj[k])
+        elif isinstance(obj, (list, tuple)):
+            h.update(b"[")
+            for item in obj:
+                feed(item)
+            h.update(b"]")
+        else:
+            h.update(repr(obj).encode())
+
+    feed(craft)
+    for src in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(src.read_bytes())
+    h.update(ca.__version__.encode())
+    h.update(" ".join(CFLAGS).encode())
+    return h.hexdigest()
+
+
+def functions(system: System) -> list[ca.Function]:
+    """The named Functions of a System, in generation order."""
+    t, x, z, u, p = system.args()
+    p_int = ca.vertcat(p, z, u)
+    cse = {"cse": True}
+    ode = ca.Function("ode", [t, x, ca.SX(0, 1), p_int, ca.SX(0, 1)],
+                      [system.xdot, ca.SX(0, 1), ca.SX(0, 1), ca.SX(0, 1)], ca.dyn_in(), ca.dyn_out(), cse)
+    names = ["t", "x", "zd", "u", "p"]
+    outputs = ca.Function("outputs", [t, x, z, u, p], [system.y], names, ["y"], cse)
+    update = ca.Function("update", [t, system.tick, x, z, u, p], [system.z_next],
+                         ["t", "tick", "x", "zd", "u", "p"], ["zd_next"], cse)
+    mass = ca.Function("mass_matrix", [t, x, z, u, p], [system.mass_matrix], names, ["M"], cse)
+    return [ode, ode.forward(1), outputs, update, mass]
+
+
+def find_compiler() -> str:
+    cc = os.environ.get("CC", "cc")
+    path = shutil.which(cc) or shutil.which("gcc")
+    if not path:
+        raise CompilerNotFound(f"no C compiler found (looked for {cc!r} and 'gcc'): install gcc or set CC")
+    return path
+
+
+def manifest_path(out_root: Path, name: str) -> Path:
+    return Path(out_root) / name / "manifest.json"
+
+
+def up_to_date(craft: Spacecraft, out_root: Path) -> Path | None:
+    """The system directory if it already holds this model's compiled code."""
+    mf = manifest_path(out_root, craft.name)
+    if not mf.is_file():
+        return None
+    try:
+        manifest = json.loads(mf.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if manifest.get("model_hash") != fingerprint(craft) or not (mf.parent / manifest.get("library", "")).is_file():
+        return None
+    return mf.parent
+
+
+def generate(craft: Spacecraft, out_root: Path | str = "generated", force: bool = False, log=print) -> Path:
+    """Generate and compile ``craft`` into ``out_root/<name>/``; no work when up to date."""
+    out_root = Path(out_root).resolve()
+    if not force and (existing := up_to_date(craft, out_root)):
+        log(f"{craft.name}: up to date ({existing})")
+        return existing
+    cc = find_compiler()
+    digest = fingerprint(craft)
+    stem = f"{craft.name}_{digest[:12]}"
+    target = out_root / craft.name
+    target.mkdir(parents=True, exist_ok=True)
+    for old in target.iterdir():
+        if old.suffix in (".c", ".so") or old.name == "manifest.json":
+            old.unlink()
+    t0 = time.perf_counter()
+    system = synthesise(craft)
+    t_synth = time.perf_counter() - t0
+    cg = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    for f in functions(system):
+        cg.add(f)
+    cg.generate(str(target) + os.sep)
+    t_gen = time.perf_counter() - t0 - t_synth
+    src, lib = target / f"{stem}.c", target / f"{stem}.so"
+    proc = subprocess.run([cc, *CFLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        first = (proc.stderr.strip().splitlines() or ["(no output)"])[0]
+        raise ToolchainError(f"{cc} failed on {src} (exit {proc.returncode}): {first}")
+    t_cc = time.perf_counter() - t0 - t_synth - t_gen
+    manifest = _manifest(craft, system, digest, lib.name, src.stat().st_size,
+                         {"synthesis_s": t_synth, "codegen_s": t_gen, "compile_s": t_cc})
+    tmp = target / "manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    tmp.replace(target / "manifest.json")
+    log(f"{craft.name}: generated {src.stat().st_size / 1e3:.0f} kB of C, "
+        f"synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, compile {t_cc:.1f} s -> {lib}")
+    return target
+
+
+def _manifest(craft: Spacecraft, system: System, digest: str, lib: str, c_bytes: int, timing: dict) -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        pkg_version = version("csisynth")
+    except PackageNotFoundError:
+        pkg_version = "0+unknown"
+    return {
+        "manifest_version": MANIFEST_VERSION,
+        "system": system.name,
+        "model_hash": digest,
+        "library": lib,
+        "casadi_version": ca.__version__,
+        "csisynth_version": pkg_version,
+        "source": craft.source,
+        "second_order_terms": craft.second_order_terms,
+        "base_tick": system.base_tick,
+        "states": system.x.describe(),
+        "discrete_states": system.z.describe(),
+        "inputs": system.u.describe(),
+        "parameters": system.p.describe(),
+        "outputs": system.output_table(),
+        "flexible_bodies": [
+            {"name": fb.name, "modes": fb.modal.n_modes, "frequencies_hz": fb.modal.frequency.tolist(),
+             "damping": fb.modal.damping.tolist()}
+            for fb in craft.flexible_bodies
+        ],
+        "blocks": system.blocks,
+        "drivers": system.drivers,
+        "c_bytes": c_bytes,
+        "timing": timing,
+    }

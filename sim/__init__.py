@@ -1,0 +1,1 @@
+"""Simulation runtime: integration driver and result storage."""

@@ -1,0 +1,174 @@
+"""The ``csi`` command.
+
+Exit codes: 0 success, 1 run failure (solver, compiler), 2 user error. A user error is
+one line on stderr; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .plant import PlantError
+from .results import ResultFileError, UnknownSignalError
+from .run import SimulationError
+from .scenario import ScenarioError
+
+EPILOG = """examples:
+  csi generate                              compile the embedded UARS model into generated/
+  csi generate my_craft.toml --out build/   compile your own spacecraft
+  csi modes                                 modal table of every flexible body
+  csi scenarios                             list the named scenarios
+  csi simulate mls-scan --duration 100 --out out/mls.h5 --set acs.enabled=0
+"""
+
+USER_ERRORS = (PlantError, ScenarioError, ResultFileError, UnknownSignalError, FileExistsError)
+
+
+def _default_model() -> Path:
+    from modelgen.embedded import default_model
+
+    return default_model()
+
+
+def _model_arg(value: str | None) -> Path:
+    return Path(value) if value else _default_model()
+
+
+def _load_craft(path: Path):
+    from modelgen import spec
+
+    return spec.load(path)
+
+
+def cmd_generate(args) -> int:
+    from modelgen import codegen
+
+    craft = _load_craft(_model_arg(args.model))
+    codegen.generate(craft, args.out, force=args.force, log=_say(args))
+    return 0
+
+
+def cmd_modes(args) -> int:
+    from modelgen.modal_table import format_modes
+
+    craft = _load_craft(_model_arg(args.model))
+    print(format_modes(craft))
+    return 0
+
+
+def _plant_for(args):
+    """Generate the model if its code is missing or stale, then load it."""
+    from modelgen import codegen
+
+    from .plant import Plant
+
+    model = _model_arg(args.model)
+    craft = _load_craft(model)
+    return Plant(codegen.generate(craft, args.generated, log=_say(args))), model
+
+
+def cmd_scenarios(args) -> int:
+    from .scenario import load_scenarios
+
+    for sc in load_scenarios(_scenarios_file(_model_arg(args.model))).values():
+        print(f"{sc.name:16s} {sc.duration:8.1f} s  {sc.description}")
+    return 0
+
+
+def _scenarios_file(model: Path) -> Path:
+    path = model.with_name(model.stem + ".scenarios.toml")
+    if not path.is_file():
+        raise ScenarioError(f"{model}: no scenarios file beside it (expected {path.name})")
+    return path
+
+
+def cmd_simulate(args) -> int:
+    from .scenario import load_scenarios
+    from .session import run_scenario
+
+    plant, model = _plant_for(args)
+    scenarios = load_scenarios(_scenarios_file(model))
+    if args.name not in scenarios:
+        raise ScenarioError(f"unknown scenario {args.name!r} (known: {', '.join(scenarios)})")
+    sc = scenarios[args.name].with_overrides(args.set or [])
+    if args.duration is not None:
+        sc = sc.with_overrides([f"duration={args.duration}"])
+    out = Path(args.out or f"out/{sc.name}.h5")
+    run_scenario(plant, sc, out, overwrite=args.overwrite, progress=not args.quiet, log=_say(args))
+    if args.plots:
+        from .plots import plot_result
+        from .results import read_result
+
+        files = plot_result(read_result(out), Path(args.plots))
+        _say(args)(f"{len(files)} plots -> {args.plots}")
+    return 0
+
+
+def _say(args):
+    return (lambda *_: None) if getattr(args, "quiet", False) else (lambda msg: print(msg, file=sys.stderr))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="csi", description="csisynth: flexible multi-payload spacecraft "
+                                     "model compiler and jitter analysis", epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def add(name, func, help, example):
+        p = sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.set_defaults(func=func)
+        p.add_argument("--quiet", action="store_true", help="no progress output")
+        return p
+
+    p = add("generate", cmd_generate, "generate and compile C code for a spacecraft description",
+            "csi generate my_craft.toml --out generated")
+    p.add_argument("model", nargs="?", help="TOML description (default: the embedded UARS)")
+    p.add_argument("--out", default="generated", help="output folder (default: generated)")
+    p.add_argument("--force", action="store_true", help="regenerate even when up to date")
+
+    p = add("modes", cmd_modes, "print the modes of every flexible body", "csi modes my_craft.toml")
+    p.add_argument("model", nargs="?", help="TOML description (default: the embedded UARS)")
+
+    p = add("scenarios", cmd_scenarios, "list the named scenarios of a model", "csi scenarios")
+    p.add_argument("--model", help="TOML description (default: the embedded UARS)")
+
+    p = add("simulate", cmd_simulate, "run a named scenario and stream its outputs to HDF5",
+            "csi simulate mls-scan --duration 100 --out out/mls.h5 --set bus.mass=3000")
+    p.add_argument("name", help="scenario name (see 'csi scenarios')")
+    p.add_argument("--model", help="TOML description (default: the embedded UARS)")
+    p.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
+    p.add_argument("--duration", type=float, help="simulated time, s")
+    p.add_argument("--out", help="result file (default: out/<scenario>.h5)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter or setting")
+    p.add_argument("--plots", metavar="DIR", help="also write the standard plots (PNG) into DIR")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from modelgen.errors import CompilerNotFound, ModelError, ToolchainError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ModelError, CompilerNotFound, *USER_ERRORS) as exc:
+        if args.debug:
+            raise
+        print(f"csi: error: {exc}", file=sys.stderr)
+        return 2
+    except (SimulationError, ToolchainError) as exc:
+        if args.debug:
+            raise
+        print(f"csi: failed: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("csi: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""Multirate simulation: CVODES between sampling instants, discrete updates at each instant.
+
+Time is kept as integer ticks of the base period; tick k starts at t_k = k * base_tick.
+At each tick the discrete blocks due at k update (in dependency order, inside the
+generated ``update``), their outputs are held, and CVODES integrates to t_{k+1}. The
+whole tick loop of a chunk runs inside CasADi (``Function.mapaccum``), so Python runs
+only between chunks (for streaming results and progress), never per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .plant import Plant
+
+
+class SimulationError(RuntimeError):
+    """The integrator failed; the message names the simulated time and the worst states."""
+
+
+@dataclass(frozen=True)
+class IntegratorSettings:
+    """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
+    error control at ``reltol`` / ``abstol``, or "rk4": fixed-step Runge-Kutta without
+    error control, ``rk_steps_per_tick`` steps per base tick (0: eight per period of the
+    highest kept mode, and per stepper pulse). ``max_step`` in s for CVODES (0: a quarter
+    of the shortest stepper pulse). ``log_substeps``: output samples per base tick."""
+
+    method: str = "adams"
+    reltol: float = 1e-8
+    abstol: float = 1e-10
+    max_step: float = 0.0
+    rk_steps_per_tick: int = 0
+    log_substeps: int = 1
+    chunk_ticks: int = 2000
+    extra: dict = field(default_factory=dict)
+
+    def rk_steps(self, plant: Plant) -> int:
+        """RK4 steps per output substep."""
+        if self.rk_steps_per_tick:
+            total = self.rk_steps_per_tick
+        else:
+            f_max = max((max(b["frequencies_hz"], default=0.0) for b in plant.manifest["flexible_bodies"]), default=0.0)
+            pulses = [d["step_time"] for d in plant.drivers if d["kind"] == "steps"]
+            h = min([plant.base_tick / 4, *([1 / (8 * f_max)] if f_max else []), *(t / 8 for t in pulses)])
+            total = math.ceil(plant.base_tick / h - 1e-9)
+        return max(1, math.ceil(total / self.log_substeps))
+
+    def cvodes_options(self, plant: Plant) -> dict:
+        # Adams with functional iteration needs no Jacobian (measured 7x faster than Newton
+        # on a 30-state observatory); BDF keeps Newton with Jacobians from fwd1_ode.
+        iteration = {"nonlinear_solver_iteration": "functional"} if self.method == "adams" else {}
+        opts = {"linear_multistep_method": self.method, "reltol": self.reltol, "abstol": self.abstol,
+                "max_num_steps": 100000, **iteration, **self.extra}
+        max_step = self.max_step or min((d["step_time"] / 4 for d in plant.drivers if d["kind"] == "steps"),
+                                        default=0.0)
+        if max_step:
+            opts["max_step_size"] = max_step
+        return opts
+
+
+@dataclass
+class Trajectory:
+    """Outputs sampled ``log_substeps`` times per tick, final state, final discrete state."""
+
+    time: np.ndarray
+    y: np.ndarray  # (n_samples, n_outputs)
+    x_final: np.ndarray
+    zd_final: np.ndarray
+    plant: Plant
+
+    def signal(self, label: str) -> np.ndarray:
+        """(n,) for a scalar output or an indexed component, (n, size) for a vector."""
+        y = self.y[:, self.plant.outputs.index(label)]
+        return y[:, 0] if y.ndim == 2 and y.shape[1] == 1 else y
+
+
+class Stepper:
+    """The compiled tick loop of one plant and one set of integrator settings."""
+
+    def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings()):
+        self.plant, self.settings = plant, settings
+        dt, m = plant.base_tick, settings.log_substeps
+        nx, nz, nu, npar = (plant.states.size, plant.discrete.size, plant.inputs.size, plant.parameters.size)
+        tau = ca.MX.sym("tau")
+        x = ca.MX.sym("x", nx)
+        pa = ca.MX.sym("p_aug", 1 + npar + nz + nu)  # [t_k, p, zd, u]
+        ode = plant.ode(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
+        dae = ca.Function("tick_ode", [tau, x, ca.MX(0, 1), pa, ca.MX(0, 1)],
+                          [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)], ca.dyn_in(), ca.dyn_out())
+        grid = [dt * (i + 1) / m for i in range(m)]
+        if settings.method == "rk4":
+            self.integrator = ca.integrator("tick", "rk", dae, 0.0, grid,
+                                            {"number_of_finite_elements": settings.rk_steps(plant)})
+        else:
+            self.integrator = ca.integrator("tick", "cvodes", dae, 0.0, grid, settings.cvodes_options(plant))
+
+        xk, zk = ca.MX.sym("x", nx), ca.MX.sym("zd", nz)
+        k, u, p = ca.MX.sym("k"), ca.MX.sym("u", nu), ca.MX.sym("p", npar)
+        tk = k * dt
+        z_new = plant.update_fn(tk, k, xk, zk, u, p)
+        xf = self.integrator(x0=xk, p=ca.vertcat(tk, p, z_new, u))["xf"]
+        x_log = ca.horzcat(xk, xf[:, :-1])
+        t_log = tk + ca.DM([dt * i / m for i in range(m)]).T
+        y_log = plant.output_fn.map(m)(t_log, x_log, z_new, u, p)
+        self.step = ca.Function("step", [xk, zk, k, u, p], [xf[:, -1], z_new, y_log],
+                                ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y"])
+        self._loops: dict[int, ca.Function] = {}
+
+    def loop(self, n: int) -> ca.Function:
+        if n not in self._loops:
+            self._loops[n] = self.step.mapaccum("loop", n, [0, 1], [0, 1])
+        return self._loops[n]
+
+    def run(self, duration: float, x0=None, zd0=None, u=None, p=None, sink=None, progress=None) -> Trajectory:
+        """Simulate ``duration`` s from t = 0. ``sink(t, y)`` receives each chunk as it is done."""
+        plant, s = self.plant, self.settings
+        n_ticks = int(round(duration / plant.base_tick))
+        if n_ticks < 1 or not math.isclose(n_ticks * plant.base_tick, duration, rel_tol=0, abs_tol=1e-9 * max(1, duration)):
+            n_ticks = max(1, math.ceil(duration / plant.base_tick - 1e-9))
+        x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
+        zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, dtype=float)
+        u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
+        p = plant.parameters.nominal() if p is None else np.asarray(p, dtype=float)
+        times, ys = [], []
+        k0 = 0
+        while k0 < n_ticks:
+            n = min(s.chunk_ticks, n_ticks - k0)
+            ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
+            try:
+                X, Z, Y = self.loop(n)(x, zd, ticks, u, p)
+            except RuntimeError as exc:
+                self._locate_failure(x, zd, k0, n, u, p, sink, exc)
+            t = (np.repeat(ticks.ravel(), s.log_substeps) + np.tile(np.arange(s.log_substeps) / s.log_substeps, n)) * plant.base_tick
+            y = np.array(Y).T
+            x, zd = np.array(X[:, -1]).ravel(), np.array(Z[:, -1]).ravel()
+            times.append(t)
+            ys.append(y)
+            if sink is not None:
+                sink(t, y)
+            if progress is not None:
+                progress(n)
+            k0 += n
+        return Trajectory(np.concatenate(times), np.vstack(ys), x, zd, plant)
+
+    def _locate_failure(self, x, zd, k0, n, u, p, sink, exc):
+        """Re-run a failed chunk tick by tick, keep the good ticks, and say where it failed."""
+        plant = self.plant
+        for k in range(k0, k0 + n):
+            try:
+                x_next, z_next, Y = self.step(x, zd, k, u, p)
+            except RuntimeError:
+                t = k * plant.base_tick
+                dx = plant.xdot(t, x, zd, u, p)
+                worst = np.argsort(-np.abs(dx))[:3]
+                names = ", ".join(f"{plant.states.scalar_labels()[i]} (rate {dx[i]:.3g})" for i in worst)
+                raise SimulationError(
+                    f"integration failed between t = {t:.6g} s and {t + plant.base_tick:.6g} s "
+                    f"(last good step ends at t = {t:.6g} s); fastest states: {names}") from None
+            if sink is not None:
+                m = self.settings.log_substeps
+                sink((k + np.arange(m) / m) * plant.base_tick, np.array(Y).T)
+            x, zd = np.array(x_next).ravel(), np.array(z_next).ravel()
+        raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({exc})")

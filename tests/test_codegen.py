@@ -1,0 +1,91 @@
+"""The compiled C equals the symbolic graph; generation is keyed by the model hash."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from modelgen import codegen, synthesis
+from modelgen.errors import ToolchainError
+from models import observatory
+from sim.plant import Plant, PlantError
+
+
+@pytest.fixture(scope="module")
+def craft():
+    return observatory()
+
+
+def test_compiled_equals_symbolic(craft, compile_plant):
+    plant = compile_plant(craft)
+    system = synthesis.synthesise(craft)
+    args = system.args()
+    sym_ode = ca.Function("s_ode", args, [system.xdot])
+    sym_y = ca.Function("s_y", args, [system.y])
+    sym_M = ca.Function("s_M", args, [system.mass_matrix])
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        t = rng.uniform(0, 100)
+        x = rng.normal(scale=0.3, size=plant.states.size)
+        x[3:7] /= np.linalg.norm(x[3:7])
+        zd = rng.normal(size=plant.discrete.size)
+        u = rng.normal(size=plant.inputs.size)
+        # parameters perturbed around nominal, so that masses stay physical
+        p = plant.parameters.nominal() * (1 + 0.05 * rng.normal(size=plant.parameters.size))
+        for compiled, symbolic in ((plant.xdot(t, x, zd, u, p), sym_ode(t, x, zd, u, p)),
+                                   (plant.y(t, x, zd, u, p), sym_y(t, x, zd, u, p)),
+                                   (plant.mass_matrix(t, x, zd, u, p), sym_M(t, x, zd, u, p))):
+            symbolic = np.array(symbolic).reshape(np.shape(compiled))
+            # the C code and CasADi's virtual machine run the same operations in the same
+            # order; 1e-12 relative leaves room only for libm differences in sin/cos
+            assert np.allclose(compiled, symbolic, rtol=1e-12, atol=1e-12 * np.max(np.abs(symbolic)))
+
+
+def test_manifest_describes_the_system(craft, compile_plant):
+    plant = compile_plant(craft)
+    m = plant.manifest
+    assert m["casadi_version"] == ca.__version__
+    assert [b["name"] for b in m["flexible_bodies"]] == ["boom", "array"]
+    assert m["flexible_bodies"][0]["modes"] == 3
+    np.testing.assert_allclose(m["flexible_bodies"][0]["frequencies_hz"], craft.flexible_bodies[0].modal.frequency)
+    assert plant.states.entry("bus.rate").unit == "rad/s"
+    assert plant.outputs.entry("system.angular_momentum").size == 3
+    assert plant.parameters.entry("boom.damping[0]").unit == "1"
+    assert plant.inputs.entry("gimbal.axis1.torque").unit == "N m"
+
+
+def test_unchanged_model_is_not_regenerated_changed_one_is(tmp_path):
+    small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
+    messages = []
+    first = codegen.generate(small, tmp_path, log=messages.append)
+    lib = json.loads((first / "manifest.json").read_text())["library"]
+    mtime = (first / lib).stat().st_mtime_ns
+    codegen.generate(small, tmp_path, log=messages.append)
+    assert "up to date" in messages[-1]
+    assert (first / lib).stat().st_mtime_ns == mtime
+    heavier = replace(small, bus=replace(small.bus, mass=1300.0))
+    codegen.generate(heavier, tmp_path, log=messages.append)
+    lib2 = json.loads((first / "manifest.json").read_text())["library"]
+    assert lib2 != lib and not (first / lib).exists()
+
+
+def test_stale_library_is_refused(tmp_path):
+    small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
+    d = codegen.generate(small, tmp_path, log=lambda *_: None)
+    manifest = json.loads((d / "manifest.json").read_text())
+    manifest["model_hash"] = "0" * 64
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(PlantError, match="not of this manifest"):
+        Plant(d)
+
+
+def test_missing_compiler_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("CC", "no-such-cc")
+    monkeypatch.setenv("PATH", str(tmp_path))
+    small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
+    with pytest.raises(ToolchainError, match="no C compiler found"):
+        codegen.generate(small, tmp_path / "gen", log=lambda *_: None)

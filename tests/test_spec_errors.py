@@ -1,0 +1,130 @@
+"""Bad spacecraft descriptions: each gives one line naming the file, the key and the problem."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from modelgen import spec
+from modelgen.errors import ModelError
+from modelgen.modal import save_npz
+from models import lumped_appendage
+
+GOOD = textwrap.dedent("""
+    [spacecraft]
+    name = "probe"
+    base_tick = 0.128
+
+    [bus]
+    mass = 800.0
+    center_of_mass = [0.0, 0.0, 0.0]
+    inertia = [[500.0, 0.0, 0.0], [0.0, 600.0, 0.0], [0.0, 0.0, 700.0]]
+    nodes = { boom_root = [0.0, 1.0, 0.0] }
+
+    [[flexible_body]]
+    name = "boom"
+    modal_data = "boom.npz"
+    damping = 0.005
+
+    [[rigid_body]]
+    name = "camera"
+    mass = 20.0
+    inertia = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+
+    [[joint]]
+    name = "boom_mount"
+    parent = "bus.boom_root"
+    child = "boom"
+
+    [[joint]]
+    name = "pan"
+    parent = "boom.n2"
+    child = "camera"
+    kind = "revolute"
+    axes = [[0.0, 0.0, 1.0]]
+    [[joint.drive]]
+    kind = "kinematic"
+    driver = { kind = "sine", amplitude = 0.1, frequency = 0.2 }
+
+    [[wheel]]
+    name = "rw1"
+    axis = [1.0, 0.0, 0.0]
+    spin_inertia = 0.05
+
+    [[block]]
+    name = "damper"
+    kind = "gain"
+    period = 0.256
+    inputs = ["bus.rate[0]"]
+    drives = ["rw1.torque"]
+    gain = 2.0
+""")
+
+
+@pytest.fixture
+def model_dir(tmp_path):
+    save_npz(tmp_path / "boom.npz", lumped_appendage("boom", 3, 2, seed=3).modal)
+    return tmp_path
+
+
+def write(model_dir, text):
+    path = model_dir / "probe.toml"
+    path.write_text(text)
+    return path
+
+
+def test_good_description_loads(model_dir):
+    craft = spec.load(write(model_dir, GOOD))
+    assert craft.flexible_bodies[0].modal.n_modes == 2
+    np.testing.assert_allclose(craft.flexible_bodies[0].modal.damping, 0.005)
+    assert craft.joints[1].drives[0].driver.frequency == 0.2
+
+
+BAD = [
+    ("missing key", ("mass = 800.0\n", ""), "bus.mass: missing required key"),
+    ("wrong type", ("mass = 800.0", 'mass = "heavy"'), "bus.mass: expected a finite number"),
+    ("negative mass", ("mass = 800.0", "mass = -800.0"), "bus.mass: expected a positive number"),
+    ("inertia not positive definite", ("[0.0, 0.0, 700.0]]\nnodes", "[0.0, 0.0, -700.0]]\nnodes"),
+     "bus.inertia: inertia is not positive definite"),
+    ("non-physical inertia", ("[[500.0, 0.0, 0.0], [0.0, 600.0, 0.0], [0.0, 0.0, 700.0]]",
+                              "[[100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 700.0]]"), "triangle inequality"),
+    ("unknown node", ('parent = "boom.n2"', 'parent = "boom.tip"'), "body 'boom' has no node 'tip'"),
+    ("bad identifier", ('name = "camera"', 'name = "cam;era"'), "rigid_body[0].name: expected a name"),
+    ("C keyword", ('name = "camera"', 'name = "double"'), "'double' is a reserved word"),
+    ("path separator", ('name = "camera"', 'name = "../camera"'), "rigid_body[0].name: expected a name"),
+    ("duplicate name", ('name = "pan"', 'name = "boom_mount"'), "duplicate name 'boom_mount'"),
+    ("unknown key", ("spin_inertia = 0.05", "spin_inertia = 0.05\nspin_rate = 3.0"), "wheel[0].spin_rate: unknown key"),
+    ("missing modal file", ('modal_data = "boom.npz"', 'modal_data = "nothere.npz"'), "file not found"),
+    ("unknown driver", ('kind = "sine"', 'kind = "square"'), "expected one of sine, steps"),
+    ("unattached body", ('child = "camera"', 'child = "boom"'), "already attached"),
+    ("period not a multiple of the tick", ("period = 0.256", "period = 0.3"), "not a multiple of the base tick"),
+    ("unknown block kind", ('kind = "gain"', 'kind = "fuzzy"'), "block[0].kind: expected one of"),
+    ("zero axis", ("axes = [[0.0, 0.0, 1.0]]", "axes = [[0.0, 0.0, 0.0]]"), "expected a non-zero direction"),
+    ("bad orientation", ('child = "boom"\n', 'child = "boom"\norientation = [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0]]\n'),
+     "proper rotation matrix"),
+    ("damping list of the wrong length", ("damping = 0.005", "damping = [0.01]"), "expected 2 ratios"),
+    ("not TOML", ("[spacecraft]", "[spacecraft"), "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("case,edit,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_description(model_dir, case, edit, message):
+    old, new = edit
+    assert old in GOOD, case
+    path = write(model_dir, GOOD.replace(old, new, 1))
+    with pytest.raises(ModelError) as info:
+        spec.load(path)
+    text = str(info.value)
+    assert "\n" not in text
+    assert text.startswith(str(path))
+    assert message in text
+
+
+def test_unknown_signal_in_block_wiring(model_dir):
+    from modelgen import synthesis
+
+    craft = spec.load(write(model_dir, GOOD.replace('inputs = ["bus.rate[0]"]', 'inputs = ["bus.rates[0]"]')))
+    with pytest.raises(ModelError, match=r"block\[0\].inputs: unknown signal 'bus.rates\[0\]'"):
+        synthesis.synthesise(craft)
