@@ -320,7 +320,10 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
         out.append((f"{wh.name}.speed", b.wheel_speed[wh.name], "rad/s"))
     frames_true = b.frames(deformed=True)
     for ins in craft.instruments:
-        out.append((f"{ins.name}.los", C_ib @ frames_true[ins.body].C @ ca.DM(ins.boresight), "1"))
+        C = frames_true[ins.body].C
+        if ins.node:
+            C = C @ (ca.SX.eye(3) + skew(b._node_motion(ins.body, ins.node, deformed=True)[1]))
+        out.append((f"{ins.name}.los", C_ib @ C @ ca.DM(ins.boresight), "1"))
     return Mechanics(xdot=xdot, outputs=out, plant_inputs=plant_inputs, mass_matrix=Mff, breakpoints=b.breakpoints)
 
 

@@ -106,6 +106,13 @@ class ModalData:
     def truncated(self, max_frequency_hz: float) -> "ModalData":
         """The same body keeping only the modes at or below ``max_frequency_hz``."""
         keep = np.flatnonzero(self.frequency <= max_frequency_hz)
+        drop = np.flatnonzero(self.frequency > max_frequency_hz)
+        residual = self.node_residual_flexibility
+        if residual is not None and drop.size:
+            # the dropped modes' static compliance joins the residual flexibility
+            shapes = np.concatenate([self.node_translation[:, :, drop], self.node_rotation[:, :, drop]], axis=1)
+            omega2 = (2 * np.pi * self.frequency[drop]) ** 2
+            residual = residual + np.einsum("kim,kjm,m->kij", shapes, shapes, 1 / omega2)
         so = self.second_order
         if so is not None:
             so = SecondOrderInvariants(
@@ -123,7 +130,7 @@ class ModalData:
             node_positions=self.node_positions,
             node_translation=self.node_translation[:, :, keep],
             node_rotation=self.node_rotation[:, :, keep],
-            node_residual_flexibility=self.node_residual_flexibility,
+            node_residual_flexibility=residual,
             second_order=so,
             units_note=self.units_note,
         )

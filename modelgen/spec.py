@@ -141,11 +141,13 @@ class Thruster:
 
 @dataclass(frozen=True)
 class Instrument:
-    """An instrument fixed to a body; its line of sight is ``boresight`` (body frame)."""
+    """An instrument fixed to a body (at ``node`` of a flexible body, whose rotation by the
+    modes then turns the line of sight); ``boresight`` is a direction in the body frame."""
 
     name: str
     body: str
     boresight: tuple[float, float, float]
+    node: str = ""
 
 
 @dataclass(frozen=True)
@@ -486,7 +488,10 @@ def _thruster(t: _Table) -> Thruster:
 
 
 def _instrument(t: _Table) -> Instrument:
-    i = Instrument(t.get("name", kind="name"), t.get("body", kind="name"), t.get("boresight", kind="unit3"))
+    node = t.get("node", "", kind="str")
+    if node:
+        check_identifier(t.source, t.key("node"), node)
+    i = Instrument(t.get("name", kind="name"), t.get("body", kind="name"), t.get("boresight", kind="unit3"), node)
     t.finish()
     return i
 
@@ -592,9 +597,14 @@ def validate(craft: Spacecraft) -> None:
     for i, th in enumerate(craft.thrusters):
         if th.body not in bodies or th.node not in craft.body_nodes(th.body):
             raise ModelError(src, f"thruster[{i}].node", f"unknown node {th.body}.{th.node}")
+    flexible = {fb.name for fb in craft.flexible_bodies}
     for i, ins in enumerate(craft.instruments):
         if ins.body not in bodies:
             raise ModelError(src, f"instrument[{i}].body", f"unknown body {ins.body!r}")
+        if ins.node and ins.node not in craft.body_nodes(ins.body):
+            raise ModelError(src, f"instrument[{i}].node", f"body {ins.body!r} has no node {ins.node!r}")
+        if ins.body in flexible and not ins.node:
+            raise ModelError(src, f"instrument[{i}].node", f"an instrument on flexible body {ins.body!r} needs its node")
     for i, b in enumerate(craft.blocks):
         ticks = b.period / craft.base_tick
         if b.period > 0 and abs(ticks - round(ticks)) > 1e-9 * max(1.0, ticks):
