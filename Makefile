@@ -20,7 +20,7 @@ generate: $(STAMP)
 	$(BIN)/csi generate $(MODEL)
 
 demo: generate
-	$(BIN)/csi simulate default --out $(OUT)/default.h5 --overwrite --plots $(OUT)/default
+	$(BIN)/csi simulate mls-scan --out $(OUT)/mls-scan.h5 --overwrite --plots $(OUT)/mls-scan
 
 test: generate
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q

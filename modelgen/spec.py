@@ -378,6 +378,7 @@ def _replace(obj, **changes):
 
 
 _DRIVER_KINDS = ("sine", "steps")
+AUTO = -1.0  # residual compliance not given: taken from the parent's truncated modes
 _DRIVE_KINDS = ("free", "kinematic", "dynamic")
 
 
@@ -421,7 +422,8 @@ def _drive(t: _Table) -> Drive:
             gear_ratio=t.get("gear_ratio", kind="positive"),
             stiffness=t.get("stiffness", kind="positive"),
             damping=t.get("damping", 0.0, kind="nonnegative"),
-            residual_compliance=t.get("residual_compliance", 0.0, kind="nonnegative"),
+            residual_compliance=t.get("residual_compliance", AUTO, kind="nonnegative")
+            if "residual_compliance" in t.data else AUTO,
         )
     else:
         d = Drive(kind)
@@ -536,7 +538,30 @@ def parse(data: dict, source: str = "<dict>", base: Path | None = None) -> Space
     )
     root.finish()
     validate(craft)
-    return craft
+    return with_residual_compliance(craft)
+
+
+def with_residual_compliance(craft: Spacecraft) -> Spacecraft:
+    """Fill every dynamic drive whose residual compliance is not given (AUTO) with the
+    static compliance of the parent's truncated modes about the joint axis (the axis at
+    zero angles, in the parent frame); 0 on a rigid parent or without residual data."""
+    from dataclasses import replace
+
+    joints = []
+    for j in craft.joints:
+        parent = craft.body(j.parent)
+        residual = parent.modal.node_residual_flexibility if isinstance(parent, FlexibleBody) else None
+        drives = []
+        for axis, d in zip(j.axes, j.drives):
+            if d.kind == "dynamic" and d.residual_compliance == AUTO:
+                value = 0.0
+                if residual is not None:
+                    a = np.array(j.orientation) @ np.array(axis)
+                    value = float(a @ residual[parent.modal.node_index(j.parent_node)][3:, 3:] @ a)
+                d = replace(d, residual_compliance=value)
+            drives.append(d)
+        joints.append(replace(j, drives=tuple(drives)))
+    return replace(craft, joints=tuple(joints))
 
 
 def load(path: str | Path) -> Spacecraft:

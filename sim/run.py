@@ -117,11 +117,10 @@ class Stepper:
         return self._loops[n]
 
     def run(self, duration: float, x0=None, zd0=None, u=None, p=None, sink=None, progress=None) -> Trajectory:
-        """Simulate ``duration`` s from t = 0. ``sink(t, y)`` receives each chunk as it is done."""
+        """Simulate whole ticks from t = 0 to the first tick boundary at or after ``duration`` s.
+        ``sink(t, y)`` receives each chunk as it is done; the last row is the final state."""
         plant, s = self.plant, self.settings
-        n_ticks = int(round(duration / plant.base_tick))
-        if n_ticks < 1 or not math.isclose(n_ticks * plant.base_tick, duration, rel_tol=0, abs_tol=1e-9 * max(1, duration)):
-            n_ticks = max(1, math.ceil(duration / plant.base_tick - 1e-9))
+        n_ticks = max(1, math.ceil(duration / plant.base_tick - 1e-9))
         x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
         zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, dtype=float)
         u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
@@ -145,6 +144,12 @@ class Stepper:
             if progress is not None:
                 progress(n)
             k0 += n
+        t_end = n_ticks * plant.base_tick
+        y_end = plant.y(t_end, x, zd, u, p)[None, :]
+        if sink is not None:
+            sink(np.array([t_end]), y_end)
+        times.append([t_end])
+        ys.append(y_end)
         return Trajectory(np.concatenate(times), np.vstack(ys), x, zd, plant)
 
     def _locate_failure(self, x, zd, k0, n, u, p, sink, exc):

@@ -57,7 +57,7 @@ class Scenario:
             try:
                 value = json.loads(raw)
             except json.JSONDecodeError:
-                raise ScenarioError(f"--set {key}: value {raw!r} is not a number or a [list] of numbers") from None
+                value = raw.strip()  # a word, such as integrator.method=bdf
             head, _, rest = key.partition(".")
             if key == "duration":
                 s = replace(s, duration=_duration(value, f"--set {key}"))

@@ -53,9 +53,9 @@ def test_multirate_blocks_fire_exactly_on_their_instants_without_drift(compile_p
     # the bus is at rest, so one RK4 step per tick is exact and the run stays cheap
     stepper = Stepper(plant, IntegratorSettings(method="rk4", rk_steps_per_tick=1, chunk_ticks=250_000))
     traj = stepper.run(n * plant.base_tick, zd0=zd0)
-    assert len(traj.time) == n
-    assert traj.time[-1] == (n - 1) * plant.base_tick  # time from integer ticks, no accumulation
-    fast_out, slow_out = traj.signal("fast.output"), traj.signal("slow.output")
+    assert len(traj.time) == n + 1  # every tick, then the final state
+    assert traj.time[-2] == (n - 1) * plant.base_tick  # time from integer ticks, no accumulation
+    fast_out, slow_out = traj.signal("fast.output")[:-1], traj.signal("slow.output")[:-1]
     k = np.arange(n)
     np.testing.assert_array_equal(fast_out, k + 1)
     np.testing.assert_array_equal(slow_out, k // 3 + 1)
@@ -71,7 +71,7 @@ def test_digital_delay_is_an_exact_shift(compile_plant):
     delay = Block("late", "digital_delay", 0.256, ("swing.angle",), (), {"samples": 3})
     plant = compile_plant(_rigid_bus([delay], joints=[swing], bodies=[arm]))
     traj = Stepper(plant, IntegratorSettings()).run(30.0)
-    angle, late = traj.signal("swing.angle"), traj.signal("late.output")
+    angle, late = traj.signal("swing.angle")[:-1], traj.signal("late.output")[:-1]  # ticks only
     ticks = 2
     samples = angle[::ticks]  # the values the block read at its instants
     held = late[::ticks]

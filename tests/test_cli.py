@@ -1,0 +1,131 @@
+"""The csi command end to end (subprocess), and what users see when they get it wrong."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim.results import read_result
+
+ROOT = Path(__file__).resolve().parents[1]
+UARS = ROOT / "modelgen" / "data" / "uars" / "uars.toml"
+
+
+def csi(*args, env=None, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "sim.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env={**os.environ, **(env or {})}, timeout=600)
+
+
+def test_help_shows_an_example_for_each_command():
+    for command in ("generate", "modes", "scenarios", "simulate"):
+        out = csi(command, "--help")
+        assert out.returncode == 0
+        assert "example:" in out.stdout and f"csi {command}" in out.stdout
+
+
+def test_generate_is_a_no_op_when_up_to_date():
+    first = csi("generate")
+    assert first.returncode == 0, first.stderr
+    second = csi("generate")
+    assert second.returncode == 0 and "up to date" in second.stderr
+
+
+def test_modes_lists_the_uars_bodies():
+    out = csi("modes")
+    assert out.returncode == 0, out.stderr
+    assert "im: 13 modes" in out.stdout and "array: 20 modes" in out.stdout
+    assert "0.8000" in out.stdout and "0.2500" in out.stdout
+
+
+def test_scenarios_lists_mls_scan():
+    out = csi("scenarios")
+    assert out.returncode == 0 and "mls-scan" in out.stdout
+
+
+def test_simulate_writes_results_and_plots(tmp_path):
+    out = csi("simulate", "mls-scan", "--duration", "8", "--out", tmp_path / "mls.h5", "--plots", tmp_path / "plots",
+              "--set", "integrator.log_substeps=2", "--quiet")
+    assert out.returncode == 0, out.stderr
+    result = read_result(tmp_path / "mls.h5")
+    assert result.metadata["status"] == "completed"
+    assert result.time[-1] == pytest.approx(63 * 0.128)  # whole ticks, up to the first one past 8 s
+    assert result.units["bus.rate"] == "rad/s" and result.units["mls_scan.angle"] == "rad"
+    assert abs(result.signals["mls_scan.angle"]).max() > 1e-3  # the scan moved
+    assert sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+
+
+def test_existing_result_is_not_overwritten(tmp_path):
+    target = tmp_path / "kept.h5"
+    target.write_bytes(b"precious")
+    out = csi("simulate", "mls-scan", "--duration", "1", "--out", target, "--quiet")
+    assert out.returncode == 2 and target.read_bytes() == b"precious"
+    assert "overwrite" in out.stderr
+
+
+BAD = [
+    (("simulate", "no-such-scenario"), "unknown scenario 'no-such-scenario'"),
+    (("simulate", "mls-scan", "--set", "bus.mas=3000"), "unknown parameter 'bus.mas'; did you mean bus.mass"),
+    (("simulate", "mls-scan", "--set", "bus.mass=heavy"), "--set bus.mass: expected a number or a list of numbers, got 'heavy'"),
+    (("simulate", "mls-scan", "--set", "bus.mass"), "expected key=value"),
+    (("simulate", "mls-scan", "--duration", "-5"), "duration -5.0 s is out of range"),
+    (("simulate", "mls-scan", "--duration", "1e12"), "out of range"),
+    (("simulate", "mls-scan", "--set", "initial.bus.rat=1"), "unknown state 'bus.rat'"),
+    (("simulate", "mls-scan", "--set", "inputs.bus.torque[7]=1"), "index out of range"),
+    (("simulate", "mls-scan", "--set", "integrator.method=euler"), "method must be"),
+    (("simulate", "mls-scan", "--set", "integrator.step=3"), "unknown integrator setting 'step'"),
+    (("simulate", "mls-scan", "--set", "bus.mass=-2000", "--duration", "1"), "mass matrix not positive definite"),
+    (("generate", "nothere.toml"), "nothere.toml: cannot read the file"),
+    (("modes", "nothere.toml"), "nothere.toml: cannot read the file"),
+    (("scenarios", "--model", "nothere.toml"), "no scenarios file"),
+]
+
+
+@pytest.mark.parametrize("args,message", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_user_mistakes_give_one_line_and_exit_2(args, message, tmp_path):
+    out = csi(*args, "--quiet") if args[0] == "simulate" else csi(*args)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("csi: error:"), out.stderr
+    assert message in lines[0]
+    assert "Traceback" not in out.stderr
+
+
+def _bad_model(tmp_path, edit):
+    text = UARS.read_text().replace(*edit)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    for f in UARS.parent.glob("*.op*"):
+        (tmp_path / f.name).symlink_to(f)
+    return path
+
+
+BAD_MODELS = [
+    (('name = "mls_antenna"', 'name = "mls\\"; rm -rf /"'), "rigid_body[0].name: expected a name"),
+    (('name = "mls_antenna"', 'name = "mls/antenna"'), "rigid_body[0].name: expected a name"),
+    (('name = "mls_antenna"', 'name = "static"'), "'static' is a reserved word"),
+    (('name = "hga_dish"', 'name = "mls_antenna"'), "duplicate name 'mls_antenna'"),
+    (('parent = "im.mls_base"', 'parent = "im.mls_bass"'), "body 'im' has no node 'mls_bass'"),
+    (("mass = 2005.0", "mass = 0.0"), "bus.mass: expected a positive number"),
+    (('inputs = ["bus.attitude", "bus.rate"]', 'inputs = ["bus.attitude", "bus.rates"]'), "unknown signal 'bus.rates'"),
+]
+
+
+@pytest.mark.parametrize("edit,message", BAD_MODELS, ids=[m for _, m in BAD_MODELS])
+def test_bad_model_files_give_one_line_and_exit_2(tmp_path, edit, message):
+    out = csi("generate", _bad_model(tmp_path, edit), "--out", tmp_path / "gen")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.count("\n") == 1 and message in out.stderr and "bad.toml" in out.stderr
+
+
+def test_missing_compiler_is_a_user_error(tmp_path):
+    out = csi("generate", "--out", tmp_path / "gen", env={"CC": "no-such-cc", "PATH": str(tmp_path)})
+    assert out.returncode == 2 and "no C compiler found" in out.stderr
+
+
+def test_debug_shows_the_traceback():
+    out = csi("--debug", "generate", "nothere.toml")
+    assert out.returncode != 0 and "Traceback" in out.stderr
