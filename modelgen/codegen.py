@@ -14,6 +14,10 @@ Generated functions (fixed names):
   outputs(t, x, zd, u, p) -> y
   update(t, tick, x, zd, u, p) -> zd+  (all blocks, each gated by its sampling instants)
   mass_matrix(t, x, zd, u, p) -> M     (free speeds; for checks and linear analysis)
+
+The same Functions are also saved as serialised CasADi graphs (``<name>.casadi``) so that
+``sim`` can differentiate them to any order (linearisation, sensitivities) without the
+model sources.
 """
 
 from __future__ import annotations
@@ -127,7 +131,7 @@ def generate(craft: Spacecraft, out_root: Path | str = "generated", force: bool 
     target = out_root / craft.name
     target.mkdir(parents=True, exist_ok=True)
     for old in target.iterdir():
-        if old.suffix in (".c", ".so") or old.name == "manifest.json":
+        if old.suffix in (".c", ".so", ".casadi") or old.name == "manifest.json":
             old.unlink()
     t0 = time.perf_counter()
     system = synthesise(craft)
@@ -135,6 +139,8 @@ def generate(craft: Spacecraft, out_root: Path | str = "generated", force: bool 
     cg = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
     for f in functions(system):
         cg.add(f)
+        if not f.name().startswith("fwd"):
+            f.save(str(target / f"{f.name()}.casadi"))
     cg.generate(str(target) + os.sep)
     t_gen = time.perf_counter() - t0 - t_synth
     src, lib = target / f"{stem}.c", target / f"{stem}.so"

@@ -124,7 +124,15 @@ class Plant:
         self.drivers = m["drivers"]
 
     def function(self, name: str) -> ca.Function:
+        """A compiled Function of the system (C, through casadi.external)."""
         return ca.external(name, str(self.library))
+
+    def graph(self, name: str) -> ca.Function:
+        """The same Function as a CasADi graph, differentiable to any order (slower to evaluate)."""
+        path = self.directory / f"{name}.casadi"
+        if not path.is_file():
+            raise PlantError(f"{path}: missing; regenerate the system")
+        return ca.Function.load(str(path))
 
     @cached_property
     def ode(self) -> ca.Function:

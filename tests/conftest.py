@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
-from modelgen import codegen
+from modelgen import codegen, spec
+from modelgen.embedded import default_model
 from sim.plant import Plant
+
+GENERATED = Path(__file__).resolve().parents[1] / "generated"
 
 
 @pytest.fixture(scope="session")
@@ -17,3 +22,9 @@ def compile_plant(tmp_path_factory):
         return Plant(codegen.generate(craft, root, log=lambda *_: None))
 
     return build
+
+
+@pytest.fixture(scope="session")
+def uars_plant():
+    """The embedded UARS model from generated/ (what `make generate` built; rebuilt if stale)."""
+    return Plant(codegen.generate(spec.load(default_model()), GENERATED, log=lambda *_: None))

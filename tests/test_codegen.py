@@ -27,6 +27,7 @@ def test_compiled_equals_symbolic(craft, compile_plant):
     sym_ode = ca.Function("s_ode", args, [system.xdot])
     sym_y = ca.Function("s_y", args, [system.y])
     sym_M = ca.Function("s_M", args, [system.mass_matrix])
+    saved_y = plant.graph("outputs")  # the serialised graph that sim differentiates
     rng = np.random.default_rng(7)
     for _ in range(20):
         t = rng.uniform(0, 100)
@@ -38,7 +39,8 @@ def test_compiled_equals_symbolic(craft, compile_plant):
         p = plant.parameters.nominal() * (1 + 0.05 * rng.normal(size=plant.parameters.size))
         for compiled, symbolic in ((plant.xdot(t, x, zd, u, p), sym_ode(t, x, zd, u, p)),
                                    (plant.y(t, x, zd, u, p), sym_y(t, x, zd, u, p)),
-                                   (plant.mass_matrix(t, x, zd, u, p), sym_M(t, x, zd, u, p))):
+                                   (plant.mass_matrix(t, x, zd, u, p), sym_M(t, x, zd, u, p)),
+                                   (plant.y(t, x, zd, u, p), saved_y(t, x, zd, u, p))):
             symbolic = np.array(symbolic).reshape(np.shape(compiled))
             # the C code and CasADi's virtual machine run the same operations in the same
             # order; 1e-12 relative leaves room only for libm differences in sin/cos
