@@ -46,7 +46,7 @@ class Table:
         self.size = sum(e.size for e in self.entries)
 
     def __contains__(self, label: str) -> bool:
-        return label.split("[")[0] in self.by_label
+        return label in self.by_label or label.split("[")[0] in self.by_label
 
     def entry(self, label: str) -> Entry:
         try:
@@ -55,12 +55,16 @@ class Table:
             raise PlantError(self.unknown(label)) from None
 
     def unknown(self, label: str) -> str:
-        close = difflib.get_close_matches(label, list(self.by_label) + self.scalar_labels(), n=3, cutoff=0.6)
+        names = list(dict.fromkeys(list(self.by_label) + self.scalar_labels()))
+        close = difflib.get_close_matches(label, names, n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         return f"unknown {self.kind} {label!r}{hint}"
 
     def index(self, label: str) -> int | slice:
-        """Index of ``name`` (a slice) or ``name[i]`` (an int) in the vector."""
+        """Index of ``name`` (a slice) or ``name[i]`` (an int) in the vector; labels that
+        carry their own index (``im.damping[3]``, one parameter each) match as they are."""
+        if label in self.by_label:
+            return self.by_label[label].slice
         base, _, rest = label.partition("[")
         e = self.entry(base)
         if not rest:

@@ -57,6 +57,9 @@ def test_manifest_describes_the_system(craft, compile_plant):
     assert plant.states.entry("bus.rate").unit == "rad/s"
     assert plant.outputs.entry("system.angular_momentum").size == 3
     assert plant.parameters.entry("boom.damping[0]").unit == "1"
+    p = plant.parameters.vector({"boom.damping[0]": 0.25, "bus.center_of_mass[2]": 0.5})
+    assert p[plant.parameters.index("boom.damping[0]")] == 0.25  # a label that carries its index
+    assert p[plant.parameters.index("bus.center_of_mass[2]")] == 0.5
     assert plant.inputs.entry("gimbal.axis1.torque").unit == "N m"
 
 
