@@ -3,21 +3,32 @@
 Formulation: Lagrange's equations in quasi-coordinates (Boltzmann-Hamel) for the bus,
 whose speeds are the bus-frame velocity v of its origin and the body rate w, and ordinary
 Lagrange equations for the shape coordinates q (modal coordinates, joint angles), with
-the kinetic energy T(q, u) built from the velocity of every body:
+the kinetic energy T(q, u) the sum over the mass elements (bus, rigid bodies, flexible
+bodies, wheels):
 
     d/dt dT/dv + w x dT/dv                 = F
     d/dt dT/dw + w x dT/dw + v x dT/dv     = tau
     d/dt dT/dq' - dT/dq + dV/dq             = Q
 
-The mass matrix is the Hessian of T in the speeds. Flexible bodies use hybrid
-coordinates with the modal invariants; without ``second_order_terms`` the mass
-properties are those of the undeformed structure (the configuration seen by T has
-eta = 0), which drops the change of mass properties with deformation and the Coriolis
-and centripetal coupling of the modes. Line-of-sight outputs always use the true eta.
+Each element has quasi-velocities w_e = G_e(q) u (the bus-frame velocity and rate of its
+frame, then its own modal or spin rates) and an energy T_e(w_e, q) written on local
+symbols, so its share of the terms comes from small sparse pieces: with H_e the Hessian
+of T_e in w_e and p_e = H_e w_e,
+
+    M    = sum G_e^T H_e G_e
+    bias = sum G_e^T (H_e G_e' u + H_e' w_e) + G_e'^T p_e - dT_e/dq,  plus the bus terms,
+
+which are Lagrange's equations of T exactly (no frame needs to be orthogonal). Flexible
+bodies use hybrid coordinates with the modal invariants; without ``second_order_terms``
+the mass properties are those of the undeformed structure (the configuration seen by T
+has eta = 0), which drops the change of mass properties with deformation and the
+Coriolis and centripetal coupling of the modes. Line-of-sight outputs always use the
+true eta.
 
 The linear system is solved by block elimination: the modal block of a flexible body
-with nothing attached to it is exactly the identity, so only the Schur complement of
-the remaining (rigid, joint, wheel and loaded-modal) speeds is factorised (Cholesky).
+with nothing attached to it is exactly the identity and couples only through its frame,
+so the Schur complement of the remaining (rigid, joint, wheel and loaded-modal) speeds is
+assembled element by element and factorised (Cholesky, in a fill-reducing order).
 """
 
 from __future__ import annotations
@@ -58,6 +69,20 @@ class Coordinate:
     @property
     def prescribed(self) -> bool:
         return self.profile is not None
+
+
+@dataclass
+class MassElement:
+    """A body as seen by the kinetic energy: its quasi-velocities ``w`` (bus-frame velocity
+    and rate of its frame, then its own modal or spin rates; linear in the speeds), the
+    local symbols ``w_local`` standing for them, and its kinetic energy in ``w_local``
+    (and in q). ``leaf`` marks a flexible body with nothing attached: its modal block of
+    the mass matrix is the identity and no other body moves with its modes."""
+
+    w: ca.SX
+    w_local: ca.SX
+    energy: ca.SX
+    leaf: bool = False
 
 
 @dataclass
@@ -171,30 +196,41 @@ class _Builder:
         rho, _, rho_dot, _ = self._node_motion(body_name, node, self.craft.second_order_terms)
         return f.v + ca.cross(f.w, f.C @ rho) + f.C @ rho_dot
 
-    # ---- energy ----------------------------------------------------------------
-    def kinetic_energy(self, frames) -> ca.SX:
-        T = 0
-        for body in (self.craft.bus, *self.craft.rigid_bodies):
-            f = frames[body.name]
-            m, c, J = self._mass_props(body)
-            v_cm = f.v + ca.cross(f.w, f.C @ c)
-            J_bus = f.C @ J @ f.C.T
-            T += 0.5 * m * ca.dot(v_cm, v_cm) + 0.5 * ca.dot(f.w, J_bus @ f.w)
-        for fb in self.craft.flexible_bodies:
-            T += self._flexible_energy(fb, frames[fb.name])
-        for wh in self.craft.wheels:
-            a = ca.DM(wh.axis)
-            js = self.p.scalar(f"{wh.name}.spin_inertia", "kg m^2", wh.spin_inertia)
-            jt = self.p.scalar(f"{wh.name}.transverse_inertia", "kg m^2", wh.transverse_inertia)
-            w_axial = ca.dot(a, self.w)
-            T += 0.5 * js * (w_axial + self.wheel_speed[wh.name]) ** 2 + 0.5 * jt * (ca.dot(self.w, self.w) - w_axial**2)
-        return T
+    # ---- mass elements -----------------------------------------------------------
+    def mass_elements(self, frames) -> list[MassElement]:
+        """Bus, rigid bodies, flexible bodies and wheels as mass elements."""
+        rigid = [self._rigid_element(body, frames[body.name]) for body in (self.craft.bus, *self.craft.rigid_bodies)]
+        flexible = [self._flexible_element(fb, frames[fb.name]) for fb in self.craft.flexible_bodies]
+        wheels = [self._wheel_element(wh) for wh in self.craft.wheels]
+        return rigid + flexible + wheels
 
-    def _flexible_energy(self, fb: FlexibleBody, f: Frame) -> ca.SX:
+    def _rigid_element(self, body: RigidBody, f: Frame) -> MassElement:
+        m, c, J = self._mass_props(body)
+        v, w = ca.SX.sym("v", 3), ca.SX.sym("w", 3)
+        v_cm = v + ca.cross(w, f.C @ c)
+        energy = 0.5 * m * ca.dot(v_cm, v_cm) + 0.5 * ca.dot(w, f.C @ J @ f.C.T @ w)
+        return MassElement(ca.vertcat(f.v, f.w), ca.vertcat(v, w), energy)
+
+    def _flexible_element(self, fb: FlexibleBody, f: Frame) -> MassElement:
+        v, w = ca.SX.sym("v", 3), ca.SX.sym("w", 3)
+        eta_dot = ca.SX.sym("eta_dot", fb.modal.n_modes)
+        energy = self._flexible_energy(fb, f.C.T @ v, f.C.T @ w, eta_dot)
+        leaf = fb.name not in {j.parent for j in self.craft.joints}
+        return MassElement(ca.vertcat(f.v, f.w, self.eta_dot[fb.name]), ca.vertcat(v, w, eta_dot), energy, leaf)
+
+    def _wheel_element(self, wh) -> MassElement:
+        """Axisymmetric rotor in the bus frame; quasi-velocities (bus rate, spin speed)."""
+        a = ca.DM(wh.axis)
+        js = self.p.scalar(f"{wh.name}.spin_inertia", "kg m^2", wh.spin_inertia)
+        jt = self.p.scalar(f"{wh.name}.transverse_inertia", "kg m^2", wh.transverse_inertia)
+        w, spin = ca.SX.sym("w", 3), ca.SX.sym("spin")
+        w_axial = ca.dot(a, w)
+        energy = 0.5 * js * (w_axial + spin) ** 2 + 0.5 * jt * (ca.dot(w, w) - w_axial**2)
+        return MassElement(ca.vertcat(self.w, self.wheel_speed[wh.name]), ca.vertcat(w, spin), energy)
+
+    def _flexible_energy(self, fb: FlexibleBody, v, w, eta_dot) -> ca.SX:
+        """Hybrid-coordinate kinetic energy in body-frame velocities v, w and modal rates."""
         md = fb.modal
-        eta_dot = self.eta_dot[fb.name]
-        v = f.C.T @ f.v
-        w = f.C.T @ f.w
         S = ca.DM(md.first_moment)
         J = ca.DM(md.inertia)
         H = ca.SX(ca.DM(md.rotation_participation))
@@ -222,43 +258,127 @@ class _Builder:
         )
 
 
+@dataclass
+class Speeds:
+    """The speeds u (free first, prescribed last), the shape coordinates q and their rates,
+    and the row of u holding the rate of each coordinate."""
+
+    u: ca.SX
+    q: ca.SX
+    q_dot: ca.SX
+    rows: list[int]
+    n_free: int
+
+    def at_rows(self, per_coordinate: ca.SX) -> ca.SX:
+        """A vector over the coordinates placed into the rows of u."""
+        out = ca.SX.zeros(self.u.shape[0])
+        if self.rows:
+            out[self.rows] = per_coordinate
+        return out
+
+
+@dataclass
+class LeafModes:
+    """The modal speeds ``cols`` of a leaf flexible body, whose rows of M are
+    [coupling^T frame, I]: ``frame`` maps u to its frame velocity and rate."""
+
+    cols: list[int]
+    frame: ca.SX
+    coupling: ca.SX
+
+
+@dataclass
+class Dynamics:
+    """Kinetic energy T(q, u), momentum dT/du, mass matrix and bias: the Lagrange equations
+    read M u' + bias = Q. ``schur`` is M with the modes of the ``leaves`` eliminated (their
+    rows and columns zero)."""
+
+    energy: ca.SX
+    momentum: ca.SX
+    mass_matrix: ca.SX
+    bias: ca.SX
+    schur: ca.SX
+    leaves: list[LeafModes] = field(default_factory=list)
+
+
+def _speeds(b: _Builder) -> Speeds:
+    """Speeds in state order: bus, free coordinates, wheels, then the prescribed ones."""
+    free = [c for c in b.coords if not c.prescribed]
+    pres = [c for c in b.coords if c.prescribed]
+    wheels = [b.wheel_speed[wh.name] for wh in b.craft.wheels]
+    u_free = ca.vertcat(b.v, b.w, *[c.u for c in free], *wheels)
+    u_all = ca.vertcat(u_free, *[c.u for c in pres])
+    q_all = ca.vertcat(*[c.q for c in b.coords]) if b.coords else ca.SX(0, 1)
+    qd_all = ca.vertcat(*[c.u for c in b.coords]) if b.coords else ca.SX(0, 1)
+    rows, i_free, i_pres = [], 6, u_free.shape[0]
+    for c in b.coords:
+        rows.append(i_pres if c.prescribed else i_free)
+        i_pres, i_free = i_pres + c.prescribed, i_free + (not c.prescribed)
+    return Speeds(u_all, q_all, qd_all, rows, u_free.shape[0])
+
+
+def _element_dynamics(e: MassElement, s: Speeds) -> Dynamics:
+    """One element's share of T, dT/du, M = G^T H G and the bias d/dt(G^T p) - dT/dq at
+    zero acceleration, with w = G u and p = H w."""
+    G = ca.jacobian(e.w, s.u)
+    H = ca.hessian(e.energy, e.w_local)[0]
+    p_local = H @ e.w_local
+    H_dot_w, dT_dq_explicit, energy, p = ca.substitute(
+        [ca.jtimes(p_local, s.q, s.q_dot), ca.gradient(e.energy, s.q), e.energy, p_local], [e.w_local], [e.w])
+    frozen = ca.SX.sym("p", e.w.shape[0])
+    G_dot_p = ca.substitute(ca.jtimes(G.T @ frozen, s.q, s.q_dot), frozen, ca.densify(p))
+    w_dot = ca.jtimes(e.w, s.q, s.q_dot)  # dG/dt u
+    dT_dq = ca.jacobian(e.w, s.q).T @ p + dT_dq_explicit
+    bias = G.T @ (H @ w_dot + H_dot_w) + G_dot_p - s.at_rows(dT_dq)
+    M = G.T @ H @ G
+    return Dynamics(energy, G.T @ p, M, bias, *_leaf_schur(e, G, H, M))
+
+
+def _leaf_schur(e: MassElement, G: ca.SX, H: ca.SX, M: ca.SX):
+    """The element's share of the Schur complement and, for a leaf, its modal coupling:
+    with H = [[H_rr, B], [B^T, I]] (hybrid coordinates: unit modal mass) and nothing else
+    moving with its modes, the share is G_r^T (H_rr - B B^T) G_r over its frame rows G_r."""
+    if not e.leaf:
+        return M, []
+    G_r, B = G[0:6, :], H[0:6, 6:]
+    cols = list(G[6:, :].sparsity().get_col())
+    return G_r.T @ (H[0:6, 0:6] - B @ B.T) @ G_r, [LeafModes(cols, G_r, B)]
+
+
+def _assemble(elements: list[MassElement], s: Speeds, v: ca.SX, w: ca.SX) -> Dynamics:
+    """Sum of the element dynamics plus the bus quasi-coordinate terms
+    (w x p_v, w x p_w + v x p_v)."""
+    parts = [_element_dynamics(e, s) for e in elements]
+    mom = sum(d.momentum for d in parts)
+    p_v, p_w = mom[0:3], mom[3:6]
+    gyro = ca.vertcat(ca.cross(w, p_v), ca.cross(w, p_w) + ca.cross(v, p_v), ca.SX.zeros(s.u.shape[0] - 6))
+    return Dynamics(sum(d.energy for d in parts), mom, _symmetric(sum(d.mass_matrix for d in parts)),
+                    sum(d.bias for d in parts) + gyro, _symmetric(sum(d.schur for d in parts)),
+                    [leaf for d in parts for leaf in d.leaves])
+
+
+def _symmetric(M: ca.SX) -> ca.SX:
+    """M from its upper triangle: one expression per symmetric pair."""
+    return ca.triu(M) + ca.tril(M.T, False)
+
+
 def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: SymbolTable) -> Mechanics:
     """Equations of motion, outputs and plant inputs of ``craft`` (symbols added to x, u, p)."""
     b = _Builder(craft, t, x, u, p)
     b.declare_states()
     frames = b.frames(deformed=craft.second_order_terms)
-    T = b.kinetic_energy(frames)
-
-    free = [c for c in b.coords if not c.prescribed]
+    s = _speeds(b)
+    dyn = _assemble(b.mass_elements(frames), s, b.v, b.w)
+    M, bias, mom, T = dyn.mass_matrix, dyn.bias, dyn.momentum, dyn.energy
     pres = [c for c in b.coords if c.prescribed]
-    wheels = [b.wheel_speed[wh.name] for wh in craft.wheels]
-    u_free = ca.vertcat(b.v, b.w, *[c.u for c in free], *wheels)
-    u_all = ca.vertcat(u_free, *[c.u for c in pres])
-    q_all = ca.vertcat(*[c.q for c in b.coords]) if b.coords else ca.SX(0, 1)
-    qd_all = ca.vertcat(*[c.u for c in b.coords]) if b.coords else ca.SX(0, 1)
-    nf, n = u_free.shape[0], u_all.shape[0]
+    nf = s.n_free
 
-    mom = ca.gradient(T, u_all)
-    M = ca.jacobian(mom, u_all)
-    bias = ca.jtimes(mom, q_all, qd_all) if b.coords else ca.SX.zeros(n)
-    p_v, p_w = mom[0:3], mom[3:6]
-    bias = bias + ca.vertcat(ca.cross(b.w, p_v), ca.cross(b.w, p_w) + ca.cross(b.v, p_v), ca.SX.zeros(n - 6))
-    # the speed of coordinate k sits in row rows[k] of u_all
-    rows, i_free, i_pres = [], 6, nf
-    for c in b.coords:
-        rows.append(i_pres if c.prescribed else i_free)
-        i_pres, i_free = i_pres + c.prescribed, i_free + (not c.prescribed)
-    if b.coords:
-        dT_dq = ca.gradient(T, q_all)
-        for k, r in enumerate(rows):
-            bias[r] -= dT_dq[k]
-
-    Q, V, plant_inputs, joint_torque_out = _generalized_forces(b, frames, u_all, rows, len(free))
+    Q, V, plant_inputs, joint_torque_out = _generalized_forces(b, frames, s.u, s.rows, len(b.coords) - len(pres))
 
     udot_pres = ca.vertcat(*[c.profile[2] for c in pres]) if pres else ca.SX(0, 1)
     Mff, Mfp = M[:nf, :nf], M[:nf, nf:]
-    udot_free = _solve_structured(craft, Mff, (Q - bias)[:nf] - Mfp @ udot_pres)
-    enforcing = (M @ ca.vertcat(udot_free, udot_pres) + bias - Q)[nf:]
+    udot_free = _solve_structured(dyn, nf, (Q - bias)[:nf] - Mfp @ udot_pres)
+    enforcing = (M[nf:, :] @ ca.vertcat(udot_free, udot_pres) + bias[nf:] - Q[nf:])
     if pres:
         sym = ca.vertcat(*[c.q for c in pres], *[c.u for c in pres])
         val = ca.vertcat(*[c.profile[0] for c in pres], *[c.profile[1] for c in pres])
@@ -397,28 +517,32 @@ def _generalized_forces(b: _Builder, frames, u_all, rows, n_free_coords):
     return Q, V, plant_inputs, joint_torque
 
 
-def _solve_structured(craft: Spacecraft, M, rhs) -> ca.SX:
-    """Solve M a = rhs by eliminating the identity modal blocks of unloaded flexible bodies."""
-    n = M.shape[0]
-    parents = {j.parent for j in craft.joints}
-    leaf = []
-    k = 6
-    for fb in craft.flexible_bodies:
-        m = fb.modal.n_modes
-        if fb.name not in parents:
-            leaf.extend(range(k, k + m))
-        k += m
-    core = [i for i in range(n) if i not in set(leaf)]
-    if not leaf:
-        R = ca.chol(M)
-        return ca.solve(R, ca.solve(R.T, rhs))
-    M_cc, M_cl, M_lc = M[core, core], M[core, leaf], M[leaf, core]
-    S = M_cc - M_cl @ M_lc  # Schur complement, M_ll = I
-    b_c, b_l = rhs[core], rhs[leaf]
-    R = ca.chol(S)
-    a_c = ca.solve(R, ca.solve(R.T, b_c - M_cl @ b_l))
-    a_l = b_l - M_lc @ a_c
+def _solve_structured(dyn: Dynamics, n: int, rhs) -> ca.SX:
+    """Solve M a = rhs over the first n speeds (all free) by eliminating the identity
+    modal blocks of the leaf flexible bodies, then Cholesky of the Schur complement."""
+    leaf = {c for lf in dyn.leaves for c in lf.cols}
+    core = _fill_reducing_order(dyn.schur, [i for i in range(n) if i not in leaf])
+    b_c = rhs[core]
+    for lf in dyn.leaves:
+        b_c -= lf.frame[:, core].T @ (lf.coupling @ rhs[lf.cols])
+    R = ca.chol(dyn.schur[core, core])
+    a_c = ca.solve(R, ca.solve(R.T, b_c))
     a = ca.SX.zeros(n)
     a[core] = a_c
-    a[leaf] = a_l
+    for lf in dyn.leaves:
+        a[lf.cols] = rhs[lf.cols] - lf.coupling.T @ (lf.frame[:, core] @ a_c)
     return a
+
+
+def _fill_reducing_order(S: ca.SX, rows: list[int]) -> list[int]:
+    """``rows`` reordered by minimum degree in the sparsity of S[rows, rows], so that the
+    Cholesky factor keeps the structural zeros of the sparsely coupled speeds (wheels, joints)."""
+    pattern = ca.DM(S[rows, rows].sparsity(), 1).full() != 0
+    remaining, order = set(range(len(rows))), []
+    while remaining:
+        k = min(remaining, key=lambda i: (np.count_nonzero(pattern[i, list(remaining)]), i))
+        nbrs = [j for j in remaining if pattern[k, j] and j != k]
+        pattern[np.ix_(nbrs, nbrs)] = True  # fill-in of eliminating k
+        remaining.remove(k)
+        order.append(k)
+    return [rows[k] for k in order]

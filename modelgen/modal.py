@@ -221,13 +221,14 @@ def from_lumped_masses(
     node_rotation: np.ndarray | None = None,
 ) -> ModalData:
     """Modal data of point masses (p,) at ``positions`` (p, 3) m with translation shapes
-    (p, 3, n), mass-normalised here; the nodes are the mass points, in order. Rotations
+    (p, 3, n), mass-orthonormalised here; the nodes are the mass points, in order. Rotations
     at the nodes (p, 3, n) default to zero (a point mass has none of its own)."""
     masses = np.asarray(masses, dtype=float)
     positions = np.asarray(positions, dtype=float)
     phi = np.array(shapes, dtype=float)
-    gen_mass = np.einsum("p,pik,pik->k", masses, phi, phi)
-    phi = phi / np.sqrt(gen_mass)
+    # mass-orthonormalise (Phi^T M Phi = I, as the equations assume): phi <- phi L^-T
+    gram = np.einsum("p,pik,pil->kl", masses, phi, phi)
+    phi = np.einsum("pil,lk->pik", phi, np.linalg.inv(np.linalg.cholesky(gram)).T)
     n = phi.shape[2]
     first = masses @ positions
     inertia = sum(m * (r @ r * np.eye(3) - np.outer(r, r)) for m, r in zip(masses, positions))
