@@ -1,7 +1,8 @@
 """C code generation: the System's named casadi.Functions -> C -> shared library + manifest.
 
-Layout of ``generated/<system>/``: ``<system>_<hash12>.c``, the compiled
-``<system>_<hash12>.so`` and ``manifest.json`` (written last). The hash covers the model
+Layout of ``generated/<system>/``: one ``<system>_<hash12>_<function>.c`` per Function
+(compiled in parallel), the linked ``<system>_<hash12>.so``, the serialised graphs and
+``manifest.json`` (written last). The hash covers the model
 (spec values and modal data), the modelgen sources and the CasADi version, so an
 unchanged model costs nothing and a changed one is regenerated; a stale library is
 never loaded because the Plant checks the manifest's hash against the file name.
@@ -41,7 +42,7 @@ from .synthesis import System, synthesise
 MANIFEST_VERSION = 1
 # -O1: as fast at run time as -O2 for this straight-line code (measured 9.2 vs 9.7 us per
 # right-hand side) and about 2.7x faster to compile
-CFLAGS = ("-O1", "-fPIC", "-shared")
+CFLAGS = ("-O1", "-fPIC")
 
 
 def fingerprint(craft: Spacecraft) -> str:
@@ -131,32 +132,59 @@ def generate(craft: Spacecraft, out_root: Path | str = "generated", force: bool 
     target = out_root / craft.name
     target.mkdir(parents=True, exist_ok=True)
     for old in target.iterdir():
-        if old.suffix in (".c", ".so", ".casadi") or old.name == "manifest.json":
+        if old.suffix in (".c", ".o", ".so", ".casadi") or old.name == "manifest.json":
             old.unlink()
     t0 = time.perf_counter()
     system = synthesise(craft)
     t_synth = time.perf_counter() - t0
-    cg = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    sources = []
     for f in functions(system):
+        # one translation unit per Function, compiled in parallel, linked into one library
+        cg = ca.CodeGenerator(f"{stem}_{f.name()}.c", {"with_header": False})
         cg.add(f)
+        cg.generate(str(target) + os.sep)
+        sources.append(target / f"{stem}_{f.name()}.c")
         if not f.name().startswith("fwd"):
             f.save(str(target / f"{f.name()}.casadi"))
-    cg.generate(str(target) + os.sep)
     t_gen = time.perf_counter() - t0 - t_synth
-    src, lib = target / f"{stem}.c", target / f"{stem}.so"
-    proc = subprocess.run([cc, *CFLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
-    if proc.returncode != 0:
-        first = (proc.stderr.strip().splitlines() or ["(no output)"])[0]
-        raise ToolchainError(f"{cc} failed on {src} (exit {proc.returncode}): {first}")
+    lib = target / f"{stem}.so"
+    _compile(cc, sources, lib)
     t_cc = time.perf_counter() - t0 - t_synth - t_gen
-    manifest = _manifest(craft, system, digest, lib.name, src.stat().st_size,
+    c_bytes = sum(src.stat().st_size for src in sources)
+    manifest = _manifest(craft, system, digest, lib.name, c_bytes,
                          {"synthesis_s": t_synth, "codegen_s": t_gen, "compile_s": t_cc})
     tmp = target / "manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1))
     tmp.replace(target / "manifest.json")
-    log(f"{craft.name}: generated {src.stat().st_size / 1e3:.0f} kB of C, "
+    log(f"{craft.name}: generated {c_bytes / 1e3:.0f} kB of C, "
         f"synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, compile {t_cc:.1f} s -> {lib}")
     return target
+
+
+def _compile(cc: str, sources: list[Path], lib: Path) -> None:
+    """Compile the sources to objects in parallel (one job per core), then link ``lib``."""
+    objects = [src.with_suffix(".o") for src in sources]
+    jobs = max(1, os.cpu_count() or 1)
+    pending = list(zip(sources, objects))
+    running: list[tuple[Path, subprocess.Popen]] = []
+    while pending or running:
+        while pending and len(running) < jobs:
+            src, obj = pending.pop(0)
+            cmd = [cc, *CFLAGS, "-c", str(src), "-o", str(obj)]
+            running.append((src, subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)))
+        src, proc = running.pop(0)
+        _, stderr = proc.communicate()
+        _check(cc, src, proc.returncode, stderr)
+    proc = subprocess.run([cc, "-shared", *map(str, objects), "-o", str(lib), "-lm"], capture_output=True, text=True)
+    _check(cc, lib, proc.returncode, proc.stderr)
+    for obj in objects:
+        obj.unlink()
+
+
+def _check(cc: str, what: Path, returncode: int, stderr: str) -> None:
+    if returncode != 0:
+        first = (stderr.strip().splitlines() or ["(no output)"])[0]
+        raise ToolchainError(f"{cc} failed on {what} (exit {returncode}): {first}")
 
 
 def _manifest(craft: Spacecraft, system: System, digest: str, lib: str, c_bytes: int, timing: dict) -> dict:
