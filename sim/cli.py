@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .commands_results import register as register_result_commands
+from .compare import ComparisonError
 from .plant import PlantError
 from .results import ResultFileError, UnknownSignalError
 from .run import SimulationError
@@ -20,10 +22,13 @@ EPILOG = """examples:
   csi generate my_craft.toml --out build/   compile your own spacecraft
   csi modes                                 modal table of every flexible body
   csi scenarios                             list the named scenarios
-  csi simulate mls-scan --duration 100 --out out/mls.h5 --set acs.enabled=0
+  csi simulate mls-scan --duration 100 --out out/mls.h5 --set bus.mass=2100
+  csi report out/mls.h5                     an HTML page of a run
+  csi compare out/mls.h5 flight.csv --map bus.rate[0]=roll_rate
+  csi export out/mls.h5 --signals bus.rate --out rates.csv
 """
 
-USER_ERRORS = (PlantError, ScenarioError, ResultFileError, UnknownSignalError, FileExistsError)
+USER_ERRORS = (PlantError, ScenarioError, ResultFileError, UnknownSignalError, ComparisonError, FileExistsError)
 
 
 def _default_model() -> Path:
@@ -146,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter or setting")
     p.add_argument("--plots", metavar="DIR", help="also write the standard plots (PNG) into DIR")
+    register_result_commands(sub)
     return parser
 
 

@@ -21,7 +21,7 @@ def csi(*args, env=None, cwd=ROOT):
 
 
 def test_help_shows_an_example_for_each_command():
-    for command in ("generate", "modes", "scenarios", "simulate"):
+    for command in ("generate", "modes", "scenarios", "simulate", "report", "compare", "export"):
         out = csi(command, "--help")
         assert out.returncode == 0
         assert "example:" in out.stdout and f"csi {command}" in out.stdout

@@ -1,0 +1,184 @@
+"""csi report: the page's content on a synthetic run with known jitter and spectra, and the page
+rendered by a real browser (headless Chromium)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from sim.commands_results import register
+from sim.jitter import ARCSEC_PER_RAD
+from sim.report import jitter_curve, los_angles, welch_psd
+from sim.results import ResultFileError, ResultWriter, RunMetadata
+
+CHROMIUM = Path("/usr/bin/chromium")
+STEP = 0.1  # s
+DURATION = 200.0  # s
+ROLL_AMPLITUDE = 10 / ARCSEC_PER_RAD  # rad
+ROLL_HZ = 0.5
+LOS_TILT = 3 / ARCSEC_PER_RAD  # rad
+LOS_HZ = 2.0
+MODEL_HASH = "0123456789abcdef" * 4
+VALIDATION = [{"quantity": "roll jitter 2 s [arcsec]", "flight": 20.0, "simulated": 25.0},
+              {"quantity": "1st array mode [Hz]", "flight": 0.25, "simulated": 0.24}]
+
+
+def write_synthetic(path: Path, validation: list | str | None = None) -> Path:
+    """A run with roll = A sin(2π·0.5 t) (rates its derivative), an instrument line of sight tilting
+    by 3 arcsec at 2 Hz about x, and a scanning gimbal."""
+    t = np.arange(0.0, DURATION + STEP / 2, STEP)
+    w = 2 * np.pi * ROLL_HZ
+    roll = ROLL_AMPLITUDE * np.sin(w * t)
+    attitude = np.column_stack([roll, 0.2 * roll, np.full_like(t, 0.01)])
+    rate = np.column_stack([ROLL_AMPLITUDE * w * np.cos(w * t), 0.2 * ROLL_AMPLITUDE * w * np.cos(w * t),
+                            np.zeros_like(t)])
+    tilt = LOS_TILT * np.sin(2 * np.pi * LOS_HZ * t)
+    los = np.column_stack([np.zeros_like(t), -np.sin(tilt), np.cos(tilt)])
+    signals = {"bus.attitude": (3, "rad"), "bus.rate": (3, "rad/s"), "mls.los": (3, "1"),
+               "mls_scan.angle": (1, "rad")}
+    meta = RunMetadata(model_hash=MODEL_HASH, scenario="synthetic", settings={"duration": DURATION})
+    with ResultWriter(path, signals, meta, chunk_rows=256) as w_:
+        w_.append(t, {"bus.attitude": attitude, "bus.rate": rate, "mls.los": los,
+                      "mls_scan.angle": 0.3 * np.sin(2 * np.pi * 0.05 * t)})
+    if validation is not None:
+        with h5py.File(path, "a") as f:
+            f.attrs["validation"] = validation if isinstance(validation, str) else json.dumps(validation)
+    return path
+
+
+def write_manifest(generated: Path) -> None:
+    folder = generated / "synthetic"
+    folder.mkdir(parents=True)
+    (folder / "manifest.json").write_text(json.dumps({
+        "system": "synthetic", "model_hash": MODEL_HASH, "source": "synthetic.toml", "base_tick": 0.128,
+        "second_order_terms": False, "states": [{"label": "bus.rate", "size": 3}],
+        "outputs": [{"label": "bus.rate", "size": 3}, {"label": "mls.los", "size": 3}],
+        "flexible_bodies": [{"name": "solar_array", "modes": 2, "frequencies_hz": [0.25, 1.1],
+                             "damping": [0.005, 0.005]}],
+        "blocks": [{"name": "acs", "kind": "pid", "period": 0.512, "ticks": 4}],
+        "drivers": [{"label": "mls_scan.angle[0]", "kind": "sine"}]}))
+
+
+def run(*argv) -> int:
+    """Parse and run a results subcommand as `csi` would."""
+    parser = argparse.ArgumentParser(prog="csi")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args([str(a) for a in argv])
+    return args.func(args)
+
+
+@pytest.fixture(scope="module")
+def report_file(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("report")
+    write_manifest(folder / "generated")
+    result = write_synthetic(folder / "run.h5", VALIDATION)
+    assert run("report", result, "--out", folder / "rep", "--generated", folder / "generated", "--quiet") == 0
+    return folder / "rep" / "report.html"
+
+
+@pytest.fixture(scope="module")
+def page(report_file) -> str:
+    return report_file.read_text()
+
+
+def test_jitter_curve_is_the_peak_to_peak_of_a_sine():
+    t = np.arange(0.0, 60.0 + STEP / 2, STEP)
+    windows, pp = jitter_curve(t, ROLL_AMPLITUDE * np.sin(2 * np.pi * ROLL_HZ * t))
+    assert windows[0] == pytest.approx(STEP) and windows[-1] <= 60.0
+    short = windows <= 1 / (2 * ROLL_HZ)  # a window centred on a zero crossing sees 2A sin(π f w) ...
+    centred = short & (np.round(windows / STEP) % 2 == 0)  # ... when its ends are samples
+    bound = 2 * ROLL_AMPLITUDE * np.sin(np.pi * ROLL_HZ * windows)
+    np.testing.assert_allclose(pp[centred], bound[centred], rtol=1e-9)
+    assert np.all(pp[short] <= bound[short] * (1 + 1e-9)) and centred.sum() >= 3
+    np.testing.assert_allclose(pp[~short], 2 * ROLL_AMPLITUDE, rtol=1e-9)
+
+
+def test_welch_peak_and_power_of_a_tone():
+    t = np.arange(0.0, 400.0, STEP)
+    f, p = welch_psd(t, 2e-5 * np.cos(2 * np.pi * 1.25 * t))
+    assert f[np.argmax(p)] == pytest.approx(1.25, abs=f[0])
+    assert np.sum(p) * f[0] == pytest.approx(2e-5**2 / 2, rel=0.02)  # Parseval: the tone's mean square
+
+
+def test_los_angles_recover_a_tilt_about_the_mean_boresight():
+    tilt = LOS_TILT * np.sin(np.linspace(0, 20, 500))
+    angles = los_angles(np.column_stack([np.zeros_like(tilt), -np.sin(tilt), np.cos(tilt)]))
+    dominant = angles[:, np.argmax(np.ptp(angles, axis=0))]
+    np.testing.assert_allclose(np.abs(dominant - dominant.mean()), np.abs(tilt - tilt.mean()), atol=1e-6 * LOS_TILT)
+    assert np.ptp(angles, axis=0).min() < 1e-9 * LOS_TILT
+
+
+def test_report_has_every_section_and_the_model_summary(page):
+    for heading in ("Model summary", "Validation against flight", "Attitude", "Body rates", "Lines of sight",
+                    "Gimbal angles", "Jitter against window length", "Spectra of the body rates"):
+        assert f"<h2>{heading}" in page
+    assert len(re.findall(r'<img [^>]*src="data:image/png;base64,', page)) == 6
+    assert "solar_array" in page and "0.25, 1.1" in page  # flexible body, frequencies
+    assert "acs" in page and "pid" in page and "0.128, 0.512" in page  # block and sample periods
+    assert ">1.25<" in page and ">0.96<" in page  # simulated / flight
+
+
+def test_report_without_validation_or_manifest_says_so_and_shows_no_table(tmp_path):
+    result = write_synthetic(tmp_path / "run.h5")
+    assert run("report", result, "--generated", tmp_path / "nowhere", "--quiet") == 0
+    page = (tmp_path / "run-report" / "report.html").read_text()
+    assert "Validation" not in page
+    assert "No generated manifest with this model hash" in page
+
+
+def test_malformed_validation_is_a_one_line_error(tmp_path):
+    result = write_synthetic(tmp_path / "run.h5", validation='[{"quantity": "x", "flight": 1.0}]')
+    with pytest.raises(ResultFileError, match="metadata 'validation' is not a list of") as exc:
+        run("report", result, "--quiet")
+    assert "\n" not in str(exc.value)
+
+
+def test_missing_result_is_a_one_line_error(tmp_path):
+    with pytest.raises(ResultFileError, match="no-such.h5: no such result file"):
+        run("report", tmp_path / "no-such.h5")
+
+
+_RECORD_WIDTHS = """<script>
+window.addEventListener("load", () => {
+  document.body.dataset.widths = Array.from(document.images, img => img.naturalWidth).join(",");
+});
+</script></body>"""
+
+
+def _chromium(tmp_path: Path, *args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
+         "--window-size=1200,3000", *args],
+        capture_output=True, text=True, timeout=60)
+
+
+def test_the_page_renders_in_a_browser(report_file, page, tmp_path):
+    if not CHROMIUM.exists():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{CHROMIUM} is missing on CI: .ci/run installs it (apt-get install -y chromium)")
+        pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium); CI installs it and runs this test")
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.replace("</body>", _RECORD_WIDTHS))
+    dom = _chromium(tmp_path, "--dump-dom", probe.as_uri())
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    widths = re.search(r'data-widths="([0-9,]*)"', dom.stdout)
+    assert widths, "the probe script did not run"
+    assert [int(w) > 0 for w in widths.group(1).split(",")] == [True] * 6
+
+    shot = tmp_path / "page.png"
+    out = _chromium(tmp_path, f"--screenshot={shot}", report_file.as_uri())
+    assert out.returncode == 0 and shot.is_file(), out.stderr[-2000:]
+    pixels = imread(shot)[..., :3]
+    assert pixels.shape[:2] == (3000, 1200)
+    ink = np.any(pixels < 0.9, axis=-1).mean()  # text, lines and axes: not a blank (white) page
+    assert 0.01 < ink < 0.9
