@@ -58,3 +58,30 @@ def test_damping_dissipates_energy(compile_plant):
     e = traj.signal("system.energy")
     assert np.all(np.diff(e) <= 1e-12 * abs(e[0]))  # never gains energy
     assert e[-1] < e[0] * (1 - 1e-6)
+
+
+def test_thruster_force_and_moment_change_the_momenta(compile_plant):
+    """dP/dt = F and dH/dt = r x F (inertial frame, about the inertial origin) for a thruster
+    at a node of the bus; compared over 10 s of tumbling motion by Simpson quadrature of the
+    logged force and moment (8 ms samples: quadrature error far below the tolerance)."""
+    from dataclasses import replace
+
+    from modelgen.spec import Thruster
+    from scipy.integrate import simpson
+
+    craft = observatory(kinematic=True, damping=0.01)
+    craft = replace(craft, thrusters=(Thruster("jet", "bus", "tip_of_bus", (0.0, 0.6, 0.8), max_force=20.0),))
+    plant = compile_plant(craft)
+    u = plant.inputs.vector({"jet.thrust": 5.0})
+    traj = Stepper(plant, replace(TIGHT, log_substeps=16)).run(10.0, x0=initial_state(plant), u=u)
+    t = traj.time
+    q = traj.signal("bus.quaternion")
+    w, x, y, z = q.T
+    C = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]).transpose(2, 0, 1)
+    force = C @ (5.0 * np.array([0.0, 0.6, 0.8]))
+    arm = traj.signal("bus.position") + C @ np.array([1.0, 0.0, 0.0])
+    P, H = traj.signal("system.linear_momentum"), traj.signal("system.angular_momentum")
+    np.testing.assert_allclose(P[-1] - P[0], simpson(force, x=t, axis=0), rtol=1e-7, atol=1e-8 * 50)
+    np.testing.assert_allclose(H[-1] - H[0], simpson(np.cross(arm, force), x=t, axis=0), rtol=1e-7, atol=1e-8 * 50)
