@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .commands_linear import register as register_linear_commands
 from .commands_results import register as register_result_commands
 from .compare import ComparisonError
 from .plant import PlantError
@@ -151,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter or setting")
     p.add_argument("--plots", metavar="DIR", help="also write the standard plots (PNG) into DIR")
+    register_linear_commands(sub)
     register_result_commands(sub)
     return parser
 

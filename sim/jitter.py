@@ -31,7 +31,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy import integrate, signal
+from scipy import integrate, linalg, signal
 from scipy.interpolate import CubicSpline
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
@@ -48,6 +48,7 @@ __all__ = [
     "report",
     "rms_from_frequency_response",
     "rms_from_psd",
+    "rms_from_state_space",
     "rms_from_welch",
     "rms_of_sinusoids",
     "rpe",
@@ -449,3 +450,58 @@ def format_table(reports: JitterReport | Mapping[str, JitterReport]) -> str:
     lines += [f"{label:{width}}" + "".join(cell(getattr(r, name), scale) for r in reports.values())
               for name, label, scale in rows]
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- linear models
+
+
+def _lag_integral(a: np.ndarray, v: np.ndarray, lags: list[float], f) -> np.ndarray:
+    """∫_0^∞ f(τ) e^{aτ} v dτ for f continuous, piecewise linear between the sorted ``lags`` (from 0)
+    and zero from the last one on: f = Σ c_k (τ_k − τ)₊ (c_k the slope changes), and
+    ∫_0^τk (τ_k − τ) e^{aτ} v dτ is a block of expm([[a, v, 0], [0, 0, 1], [0, 0, 0]] τ_k)."""
+    n = a.shape[0]
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n], M[:n, n], M[n, n + 1] = a, v, 1.0
+    values = np.array([f(tau) for tau in lags])
+    slopes = np.append(np.diff(values) / np.diff(lags), 0.0)
+    out = np.zeros(n)
+    for k in range(1, len(lags)):
+        out += (slopes[k] - slopes[k - 1]) * linalg.expm(M * lags[k])[:n, n + 1]
+    return out
+
+
+def rms_from_state_space(a, b, c, weight: Weight, q=1.0) -> float:
+    """Exact RMS of an error index of y = c x, dx/dt = a x + b w, w white noise of two-sided intensity q
+    (scalar or matrix, E[w(t)w(s)ᵀ] = q δ(t−s)); a Hurwitz, y scalar.
+
+    The stationary covariance P solves a P + P aᵀ + b q bᵀ = 0 (Lyapunov) and R(τ) = c e^{a|τ|} P cᵀ.
+    APE: R(0); stability: 2(R(0) − R(Ts)); MPE: (1/Δt²)∫_{−Δt}^{Δt} (Δt − |τ|) R(τ) dτ; RPE: APE − MPE;
+    PDE: 2(MPE − C(Ts)), C(Ts) = (1/Δt²)∫_{−Δt}^{Δt} (Δt − |τ|) R(Ts + τ) dτ: the same weights as the
+    `Weight`s, exactly (matrix exponentials, no rational approximation)."""
+    a, b = np.atleast_2d(np.asarray(a, float)), np.asarray(b, float).reshape(np.shape(a)[0], -1)
+    c = np.asarray(c, float).reshape(1, -1)
+    if np.max(np.linalg.eigvals(a).real) >= 0:
+        raise ValueError("rms_from_state_space needs a stable system (all eigenvalues in the left half plane)")
+    P = linalg.solve_continuous_lyapunov(a, -b @ np.atleast_2d(q) @ b.T)
+    v = P @ c.ravel()
+    r0 = float(c.ravel() @ v)
+    dt, ts = weight.window, weight.ts
+
+    def mean_var() -> float:
+        return float(c.ravel() @ _lag_integral(a, v, [0.0, dt], lambda tau: 2 * (dt - tau) / dt**2))
+
+    if weight.metric == "ape":
+        var = r0
+    elif weight.metric == "stability":
+        var = 2 * (r0 - float(c.ravel() @ linalg.expm(a * ts) @ v))
+    elif weight.metric == "mpe":
+        var = mean_var()
+    elif weight.metric == "rpe":
+        var = r0 - mean_var()
+    else:
+        def tri(tau):  # (Δt − |τ − Ts|)₊ / Δt², folded onto τ >= 0 (R is even)
+            return (max(0.0, dt - abs(tau - ts)) + max(0.0, dt - abs(tau + ts))) / dt**2
+
+        lags = sorted({0.0, *(x for x in (ts - dt, ts, ts + dt, dt - ts) if x > 0)})
+        var = 2 * (mean_var() - float(c.ravel() @ _lag_integral(a, v, lags, tri)))
+    return math.sqrt(max(var, 0.0))

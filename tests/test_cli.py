@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sim.results import read_result
@@ -21,7 +22,8 @@ def csi(*args, env=None, cwd=ROOT):
 
 
 def test_help_shows_an_example_for_each_command():
-    for command in ("generate", "modes", "scenarios", "simulate", "report", "compare", "export"):
+    for command in ("generate", "modes", "scenarios", "simulate", "report", "compare", "export", "linearize", "bode",
+                    "jitter", "sensitivity"):
         out = csi(command, "--help")
         assert out.returncode == 0
         assert "example:" in out.stdout and f"csi {command}" in out.stdout
@@ -56,6 +58,23 @@ def test_simulate_writes_results_and_plots(tmp_path):
     assert result.units["bus.rate"] == "rad/s" and result.units["mls_scan.angle"] == "rad"
     assert abs(result.signals["mls_scan.angle"]).max() > 1e-3  # the scan moved
     assert sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+
+
+def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
+    run = csi("simulate", "mls-scan", "--duration", "4", "--out", tmp_path / "r.h5", "--quiet")
+    assert run.returncode == 0, run.stderr
+    out = csi("jitter", tmp_path / "r.h5", "--signal", "bus.attitude", "--window", "2")
+    assert out.returncode == 0, out.stderr
+    assert "arcsec" in out.stdout
+    bode = csi("bode", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--n", "50", "--fmin", "0.01",
+               "--fmax", "0.02", "--csv", tmp_path / "bode.csv", "--quiet")
+    assert bode.returncode == 0, bode.stderr
+    omega, mag = np.loadtxt(tmp_path / "bode.csv", delimiter=",", skiprows=1, usecols=(0, 1)).T
+    # far below the first flexible mode (0.34 Hz coupled) the observatory is a free rigid body:
+    # |roll/torque_x| = (J^-1)_xx / w^2 with the data sheet's inertia about the centre of mass;
+    # the flexible correction is of order (f / 0.34 Hz)^2 < 3.5e-3 on this band
+    J = np.array([[39372, -3225, 8151], [-3225, 74622, -359], [8151, -359, 93149]])
+    np.testing.assert_allclose(mag, np.linalg.inv(J)[0, 0] / omega**2, rtol=5e-3)
 
 
 def test_existing_result_is_not_overwritten(tmp_path):

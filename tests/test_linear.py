@@ -1,0 +1,220 @@
+"""Linear analysis: AD linearisation, ZOH and the multirate sampled loop, Bode, jitter, sensitivities."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+import models
+from modelgen.modal import ModalData
+from modelgen.spec import Block, FlexibleBody, Joint, RigidBody, Spacecraft
+from sim import jitter, linear, sensitivity
+from sim.run import IntegratorSettings, Stepper
+
+# two sampled blocks with periods 2 and 3 ticks: a hyper-period of 6 ticks
+BLOCKS = (
+    Block("acs", "gain", 0.256, ("bus.attitude", "bus.rate"), ("rw_x.torque", "rw_y.torque"),
+          {"gain": [[2.0, 0.0, 0.0, 40.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 40.0, 0.0]]}),
+    Block("damper", "gain", 0.384, ("gimbal.rate[0]",), ("gimbal.axis0.torque",), {"gain": -5.0}),
+)
+
+
+@pytest.fixture(scope="module")
+def plant(compile_plant):
+    return compile_plant(models.observatory(kinematic=False, damping=0.01, blocks=BLOCKS))
+
+
+@pytest.fixture(scope="module")
+def op(plant):
+    """Away from the nominal: rotated, spinning, deformed, with held block outputs."""
+    q = np.array([0.9, 0.1, -0.2, 0.3])
+    return linear.OperatingPoint.nominal(
+        plant, states={"bus.quaternion": q / np.linalg.norm(q), "bus.rate": [0.01, -0.02, 0.015],
+                       "boom.eta": [0.01, -0.02, 0.005], "array.eta_dot": [0.003, 0.001],
+                       "gimbal.axis0.angle": 0.3, "gimbal.axis1.angle": -0.2, "rw_x.speed": 50.0},
+        discrete={"acs.output": [0.01, -0.02]}, inputs={"bus.torque": [0.1, 0.0, -0.2]}, t=0.0)
+
+
+def _central(f, v0, scale):
+    """Central-difference Jacobian of f at v0, steps 1e-6 max(1, |v|) (truncation ~1e-12, round-off ~1e-10)."""
+    cols = []
+    for i in range(v0.size):
+        h = 1e-6 * max(1.0, abs(v0[i])) * scale
+        vp, vm = v0.copy(), v0.copy()
+        vp[i] += h
+        vm[i] -= h
+        cols.append((f(vp) - f(vm)) / (2 * h))
+    return np.column_stack(cols)
+
+
+def _close(ad, fd):
+    # relative to each matrix's largest entry: entries near zero have no meaningful relative error
+    np.testing.assert_allclose(ad, fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(fd)))
+
+
+def test_linearisation_equals_finite_differences(plant, op):
+    sys = linear.linearize(plant, op)
+    nu = plant.inputs.size
+
+    def xdot(x=op.x, zd=op.zd, u=op.u):
+        return plant.xdot(op.t, x, zd, u, op.p)
+
+    def y(x=op.x, zd=op.zd, u=op.u):
+        return plant.y(op.t, x, zd, u, op.p)
+
+    _close(sys.A, _central(lambda v: xdot(x=v), op.x, 1.0))
+    _close(sys.B[:, :nu], _central(lambda v: xdot(u=v), op.u, 1.0))
+    _close(sys.B[:, nu:], _central(lambda v: xdot(zd=v), op.zd, 1.0))
+    _close(sys.C, _central(lambda v: y(x=v), op.x, 1.0))
+    assert sys.input_labels[nu:] == ["acs/output[0]", "acs/output[1]", "damper/output"]
+    assert sys.state_labels[10] == "bus/rate[0]"
+    # the AD matrices are not trivially zero where FD says otherwise
+    assert np.count_nonzero(sys.B[:, nu:]) > 0
+
+
+def test_zoh_equals_cont2discrete(plant, op):
+    sys = linear.linearize(plant, op, ["bus.torque", "gimbal.axis1.torque"], ["antenna_los.los_angle"])
+    d = linear.discretize(sys, plant.base_tick)
+    Ad, Bd, Cd, Dd, _ = signal.cont2discrete((sys.A, sys.B, sys.C, sys.D), plant.base_tick, method="zoh")
+    # both are expm of the same augmented matrix: agreement to round-off
+    np.testing.assert_allclose(d.A, Ad, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(d.B, Bd, rtol=0, atol=1e-12 * np.max(np.abs(Bd)))
+    assert d.dt == plant.base_tick and d.output_labels == sys.output_labels
+
+
+def test_lifted_sampled_loop_matches_simulation(plant):
+    """Over one hyper-period (6 ticks), a small perturbation of the equilibrium evolves as the
+    monodromy matrix says. Error budget: nonlinearity O(δ) = 1e-6 relative, CVODES 1e-11."""
+    assert linear.hyper_period(plant) == 6
+    op = linear.OperatingPoint.nominal(plant)
+    sys = linear.sampled_closed_loop(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"])
+    assert sys.dt == pytest.approx(6 * plant.base_tick) and sys.ninputs == 6 and sys.noutputs == 12
+    rng = np.random.default_rng(3)
+    d = 1e-6 * rng.normal(size=plant.states.size + plant.discrete.size)
+    d[3:7] = 0.0  # keep the quaternion on the unit sphere (to first order)
+    d[4:7] = 1e-6 * rng.normal(size=3)
+    nx = plant.states.size
+    stepper = Stepper(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14))
+    base = stepper.run(6 * plant.base_tick)
+    pert = stepper.run(6 * plant.base_tick, x0=op.x + d[:nx], zd0=op.zd + d[nx:])
+    got = np.concatenate([pert.x_final - base.x_final, pert.zd_final - base.zd_final])
+    want = sys.A @ d
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.max(np.abs(want)))
+    # the loop does act: the monodromy is not that of the plant with frozen block outputs
+    frozen = linear.discretize(linear.linearize(plant, op), 6 * plant.base_tick).A
+    assert np.max(np.abs(sys.A[:nx, :nx] - frozen)) > 1e3 * 1e-5 * np.max(np.abs(frozen))
+
+
+SINGLE = dict(J_hub=300.0, J_app=50.0, l=6.0, f=0.5, zeta=0.02)
+
+
+def _single_mode_craft():
+    c = SINGLE
+    modal = ModalData(
+        frequency=np.array([c["f"]]), damping=np.array([c["zeta"]]), mass=20.0, first_moment=np.zeros(3),
+        inertia=np.diag([10.0, 10.0, c["J_app"]]), translation_participation=np.zeros((3, 1)),
+        rotation_participation=np.array([[0.0], [0.0], [c["l"]]]), node_names=("root",),
+        node_positions=np.zeros((1, 3)), node_translation=np.zeros((1, 3, 1)), node_rotation=np.zeros((1, 3, 1)),
+    )
+    hub = RigidBody("bus", 500.0, (0.0, 0.0, 0.0), ((400.0, 0, 0), (0, 450.0, 0), (0, 0, c["J_hub"])),
+                    {"root": (0, 0, 0)})
+    return Spacecraft("single", hub, flexible_bodies=(FlexibleBody("panel", modal),),
+                      joints=(Joint("mount", "bus", "root", "panel"),))
+
+
+def test_single_mode_bode_matches_closed_form(compile_plant):
+    """[J s², l s²; l s², s² + 2ζωs + ω²] [θ; η] = [τ; 0] with J = J_hub + J_app gives
+    rate/τ = (s² + 2ζωs + ω²) / (s ((J − l²) s² + 2Jζω s + J ω²))."""
+    plant = compile_plant(_single_mode_craft())
+    sys = linear.linearize(plant, linear.OperatingPoint.nominal(plant), ["bus.torque[2]"], ["bus.rate[2]"])
+    c = SINGLE
+    J, l, w, z = c["J_hub"] + c["J_app"], c["l"], 2 * math.pi * c["f"], c["zeta"]
+    omega = np.logspace(-2, 2, 400)
+    s = 1j * omega
+    expected = (s**2 + 2 * z * w * s + w**2) / (s * ((J - l**2) * s**2 + 2 * J * z * w * s + J * w**2))
+    got = linear.bode(sys, "bus.torque[2]", "bus.rate[2]", omega)
+    # exact Jacobians and a direct solve: round-off only (condition ~1e4 at the resonance)
+    np.testing.assert_allclose(got, expected, rtol=1e-9)
+    delayed = linear.bode(sys, "bus.torque[2]", "bus.rate[2]", omega, delay=0.1)
+    np.testing.assert_allclose(delayed, expected * np.exp(-0.1j * omega), rtol=1e-9)
+    # a discrete model is evaluated on the unit circle, as python-control does
+    d = linear.discretize(sys, 0.01)
+    zz = np.exp(0.3j * 0.01)
+    assert linear.bode(d, "bus/torque[2]", "bus/rate[2]", [0.3])[0] == pytest.approx(complex(d(zz)), rel=1e-9)
+    (mode,) = [m for m in linear.modes(sys) if m.frequency_hz > 0]
+    wc = w / math.sqrt(1 - l**2 / J)
+    assert mode.frequency_hz == pytest.approx(wc / (2 * math.pi), rel=1e-9)
+    assert mode.states[0][0] in ("panel/eta_dot", "panel/eta")
+
+
+METRICS = [jitter.Weight("ape"), jitter.Weight("mpe", window=2.0), jitter.Weight("rpe", window=2.0),
+           jitter.Weight("stability", ts=5.0), jitter.Weight("pde", window=2.0, ts=5.0),
+           jitter.Weight("pde", window=2.0, ts=0.5)]
+
+
+@pytest.mark.parametrize("weight", METRICS, ids=lambda w: f"{w.metric}-{w.ts}")
+def test_lyapunov_and_frequency_integration_agree(plant, op, weight):
+    sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
+    exact = linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", weight)
+    quad = linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", weight, method="frequency")
+    # rms_from_frequency_response with 16 log nodes per half-power bandwidth: ~1e-5 (its docstring);
+    # the grid stops 3 decades above the highest mode (tail of a 1/ω⁴ integrand: < 1e-9)
+    assert quad == pytest.approx(exact, rel=2e-5)
+    assert exact > 0
+
+
+def test_shaped_disturbance_equals_the_series_system(plant, op):
+    import control
+
+    sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
+    lowpass = control.ss([[-3.0]], [[3.0]], [[1.0]], [[0.0]])
+    w = jitter.Weight("rpe", window=2.0)
+    shaped = linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[1]", w, shaping=lowpass)
+    omega = linear.frequency_grid(sys)
+    h = linear.bode(sys, "gimbal.axis1.torque", "antenna_los.los_angle[1]", omega) * 3 / (1j * omega + 3)
+    assert shaped == pytest.approx(jitter.rms_from_frequency_response(omega, h, 1.0, w), rel=2e-5)
+    assert shaped < linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[1]", w)
+
+
+def test_interaction_table(plant, op, tmp_path):
+    table = linear.interaction_table(plant, op)
+    # sources: the free gimbal axis, the array drive and the held block outputs (wheels, gimbal damper)
+    assert table.sources == ["gimbal/axis1/torque", "sad/axis0/motor_rate", "acs/output[0]", "acs/output[1]",
+                             "damper/output"]
+    assert table.outputs == ["antenna_los/los_angle[0]", "antenna_los/los_angle[1]"]
+    assert np.all(table.ape_rms > 0) and np.all(table.rpe_rms <= table.ape_rms)
+    single = linear.jitter_rms(
+        linear.flexible_part(linear.linearize(plant, op, ["sad.axis0.motor_rate"], ["antenna_los.los_angle"])),
+        "sad.axis0.motor_rate", "antenna_los.los_angle[1]", jitter.Weight("ape"))
+    assert table.ape_rms[1, 1] == pytest.approx(single, rel=1e-12)
+    linear.plot_interaction(table, tmp_path / "table.png")
+    assert (tmp_path / "table.png").stat().st_size > 1000
+
+
+PARAMS = ["boom.damping[0]", "boom.frequency[1]", "array.frequency[0]", "bus.inertia_zz", "antenna.mass",
+          "sad.axis0.stiffness"]
+
+
+def test_sensitivities_equal_finite_differences(plant):
+    # at rest: spinning, the gyroscopic modes come close to the flexible ones and no circle separates them
+    op = linear.OperatingPoint.nominal(plant, states={"gimbal.axis0.angle": 0.3, "gimbal.axis1.angle": -0.2})
+    w = jitter.Weight("rpe", window=2.0)
+    args = (plant, op, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w)
+    s = sensitivity.sensitivities(*args, parameters=PARAMS)
+    chain = s.chain
+    for label, d in zip(s.labels, s.derivative):
+        i = plant.parameters.index(label).start
+        h = 1e-4 * abs(op.p[i])  # central FD: truncation ~h², round-off ~1e-16/1e-4: both << 1e-6
+        pp, pm = op.p.copy(), op.p.copy()
+        pp[i] += h
+        pm[i] -= h
+        fd = (float(chain.function(pp)) - float(chain.function(pm))) / (2 * h)
+        assert d == pytest.approx(fd, rel=1e-6), label
+    # the discretised chain is the exact RMS to the linear interpolation of |H|² (16 nodes per bandwidth)
+    sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
+    assert s.rms == pytest.approx(linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w),
+                                  rel=1e-4)
+    assert [r[0] for r in s.ranked()][0] in PARAMS and abs(s.ranked()[0][1]) >= abs(s.ranked()[-1][1])
