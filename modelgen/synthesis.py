@@ -2,8 +2,10 @@
 
 The System has continuous states x, discrete states z (block states and held block
 outputs), external inputs u, parameters p and outputs y, each labelled
-``subassembly.signal``. Plant inputs driven by a block are replaced by the block's held
-output; the remaining plant inputs stay external inputs.
+``subassembly.signal``. Plant inputs driven by a block are replaced by the block's
+output (held, or an expression of t, x and inputs for the analog delay, the stepper and
+continuous blocks); the remaining plant inputs stay external inputs. Continuous blocks add
+their states to x after the mechanical states.
 """
 
 from __future__ import annotations
@@ -75,26 +77,33 @@ def synthesise(craft: Spacecraft) -> System:
     t = ca.SX.sym("t")
     x, z, u, p = (SymbolTable(k) for k in ("state", "discrete state", "input", "parameter"))
     mech = eom.build(craft, t, x, u, p)
-    src = craft.source
+    src, h = craft.source, craft.base_tick
 
-    # blocks, declared in dependency order so that each knows the width of its inputs
-    plant_out = {label: expr for label, expr, _ in mech.outputs}
+    # blocks in dependency order, so that each knows its inputs; expressions here are in
+    # the plant-input symbols, replaced below by what drives them
+    signals = {label: expr for label, expr, _ in mech.outputs}
     index = {blk.name: i for i, blk in enumerate(craft.blocks)}
     models: dict[str, controllers.BlockModel] = {}
+    inputs: dict[str, ca.SX] = {}
+    block_outputs: list[tuple[str, ca.SX, str]] = []
     for name in _dependency_order(craft, src):
         i, blk = index[name], craft.blocks[index[name]]
-        signals = {**plant_out, **{f"{k}.output": m.output for k, m in models.items()}}
-        n_in = sum(int(_resolve(src, f"block[{i}].inputs", r, signals).shape[0]) for r in blk.inputs)
-        models[name] = controllers.make_block(blk, n_in, z, p)
+        parts = [_resolve(src, f"block[{i}].inputs", r, signals) for r in blk.inputs]
+        inp = ca.vertcat(*parts) if parts else ca.SX(0, 1)
+        bm = controllers.make_block(src, f"block[{i}]", blk, int(inp.shape[0]), x, z, p, h)
+        models[name], inputs[name] = bm, inp
+        outs = [(f"{name}.output", bm.output(inp, t), ""), *bm.extra_outputs(t)]
+        block_outputs += outs
+        signals.update({label: e for label, e, _ in outs})
 
-    # plant inputs driven by blocks are replaced by the blocks' held outputs
-    replace_sym, replace_val = [], []
+    # plant inputs driven by blocks are replaced by the blocks' outputs
+    driven_sym, driven_val = [], []
     driven: set[str] = set()
     plant_in = {label: sym for label, (sym, _) in mech.plant_inputs.items()}
     for i, blk in enumerate(craft.blocks):
         targets = [(r, _resolve(src, f"block[{i}].drives", r, plant_in)) for r in blk.drives]
         width = sum(int(s.shape[0]) for _, s in targets)
-        out = models[blk.name].output
+        out = signals[f"{blk.name}.output"]
         if targets and width != out.shape[0]:
             raise ModelError(src, f"block[{i}].drives", f"{width} plant inputs driven by {out.shape[0]} block outputs")
         k = 0
@@ -103,10 +112,11 @@ def synthesise(craft: Spacecraft) -> System:
                 raise ModelError(src, f"block[{i}].drives", f"plant input {ref!r} is driven twice")
             driven.add(ref)
             for j in range(sym.shape[0]):
-                replace_sym.append(sym[j])
-                replace_val.append(out[k])
+                driven_sym.append(sym[j])
+                driven_val.append(out[k])
                 k += 1
     u_ext = SymbolTable("input")
+    ext_sym, ext_val = [], []
     for sig, sym in zip(u.signals, u.symbols):
         scalars = [sig.label] if sig.size == 1 else [f"{sig.label}[{j}]" for j in range(sig.size)]
         if sig.label in driven or all(s in driven for s in scalars):
@@ -115,47 +125,60 @@ def synthesise(craft: Spacecraft) -> System:
         new = u_ext.add(sig.label, sig.size, sig.unit)
         for j in range(sig.size):
             if scalars[j] not in driven:
-                replace_sym.append(sym[j])
-                replace_val.append(new[j])
+                ext_sym.append(sym[j])
+                ext_val.append(new[j])
+    old = ca.vertcat(*driven_sym, *ext_sym)
+    if old.shape[0]:
+        new_val = _resolve_feedthrough(src, craft, driven_sym, driven_val, ext_sym, ext_val)
 
     def wire(expr):
-        return ca.substitute([expr], [ca.vertcat(*replace_sym)], [ca.vertcat(*replace_val)])[0] if replace_sym else expr
+        return ca.substitute([expr], [old], [new_val])[0] if old.shape[0] else expr
 
-    xdot = wire(mech.xdot)
-    outputs = [(label, wire(e), unit) for label, e, unit in mech.outputs]
-    for blk_name, bm in models.items():
-        outputs.append((f"{blk_name}.output", bm.output, ""))
+    continuous = [bm.derivative(inputs[name]) for name, bm in models.items() if bm.xc.shape[0]]
+    xdot = wire(ca.vertcat(mech.xdot, *continuous))
+    outputs = [(label, wire(e), unit) for label, e, unit in mech.outputs + block_outputs]
     mass_matrix = wire(mech.mass_matrix)
 
     # discrete update in dependency order, each block gated by its sampling instants
     tick = ca.SX.sym("tick")
-    y_fn = ca.Function("y", [t, x.vector, z.vector, u_ext.vector, p.vector],
-                       [ca.vertcat(*[e for _, e, _ in outputs])])
-    offsets, off = {}, 0
-    for label, e, _ in outputs:
-        offsets[label] = (off, int(e.shape[0]))
-        off += int(e.shape[0])
+    args = [t, x.vector, z.vector, u_ext.vector, p.vector]
     z_cur = z.vector
     z_labels = z.describe()
+    clock = controllers.Clock(t, tick, h)
     for name, bm in models.items():
-        y_now = y_fn(t, x.vector, z_cur, u_ext.vector, p.vector)
-        signals = {label: y_now[o:o + n] for label, (o, n) in offsets.items()}
-        inp = ca.vertcat(*[_resolve(src, f"block[{index[name]}].inputs", r, signals) for r in bm.block.inputs])
-        s_next, y_next = bm.step(inp)
-        fire = ca.fmod(tick, round(bm.block.period / craft.base_tick)) == 0
-        gated = ca.if_else(fire, ca.vertcat(s_next, y_next), ca.vertcat(bm.state, bm.output))
-        z_cur = _assign(z_cur, z_labels, name, gated)
-    blocks = [{"name": b.name, "kind": b.kind, "period": b.period, "ticks": round(b.period / craft.base_tick)}
+        if not bm.sampled:
+            continue
+        inp = ca.Function("inp", args, [wire(inputs[name])])(t, x.vector, z_cur, u_ext.vector, p.vector)
+        z_next = bm.update(inp, clock)
+        if bm.ticks(h) > 1:
+            z_next = ca.if_else(ca.fmod(tick, bm.ticks(h)) == 0, z_next, bm.z)
+        z_cur = _assign(z_cur, z_labels, name, z_next)
+    blocks = [{"name": b.name, "kind": b.kind, "period": b.period, "ticks": round(b.period / h)}
               for b in craft.blocks]
     drivers = [{"label": lab, "kind": d.kind, "times": list(d.times), "step_time": d.step_time,
                 "period": d.period, "t0": d.t0} for lab, d in mech.breakpoints]
-    return System(craft.name, t, x, z, u_ext, p, xdot, outputs, z_cur, tick, mass_matrix, blocks, drivers,
-                  craft.base_tick)
+    return System(craft.name, t, x, z, u_ext, p, xdot, outputs, z_cur, tick, mass_matrix, blocks, drivers, h)
+
+
+def _resolve_feedthrough(src, craft, driven_sym, driven_val, ext_sym, ext_val) -> ca.SX:
+    """Values of the driven and external plant inputs in (t, x, zd, u, p): a block output
+    may read a plant output that itself depends on a driven plant input (a continuous
+    block with direct feedthrough); substitute until no driven input is left."""
+    syms, vals = ca.vertcat(*driven_sym), ca.vertcat(*driven_val)
+    if ext_sym:
+        vals = ca.substitute([vals], [ca.vertcat(*ext_sym)], [ca.vertcat(*ext_val)])[0]
+    for _ in range(len(craft.blocks) + 1):
+        if not syms.shape[0] or not ca.depends_on(vals, syms):
+            return ca.vertcat(vals, *ext_val)
+        vals = ca.substitute([vals], [syms], [vals])[0]
+    loop = sorted({str(s) for k, s in enumerate(driven_sym) if ca.depends_on(vals[k], syms)})
+    raise ModelError(src, "block", f"algebraic loop: plant inputs {', '.join(loop)} depend on themselves "
+                                   "through continuous blocks with direct feedthrough")
 
 
 def _assign(z_vec: ca.SX, z_labels: list[dict], block: str, value: ca.SX) -> ca.SX:
-    """z_vec with the state and output entries of ``block`` replaced by ``value``."""
-    parts = [e for e in z_labels if e["label"] in (f"{block}.state", f"{block}.output")]
+    """z_vec with the discrete states of ``block`` (contiguous) replaced by ``value``."""
+    parts = [e for e in z_labels if e["label"].startswith(f"{block}.")]
     lo = min(e["offset"] for e in parts)
     hi = max(e["offset"] + e["size"] for e in parts)
     before, after = list(range(lo)), list(range(hi, z_vec.shape[0]))
@@ -168,8 +191,8 @@ def _dependency_order(craft: Spacecraft, src: str) -> list[str]:
     names = {b.name for b in craft.blocks}
     deps = {}
     for b in craft.blocks:
-        refs = {r.split("[")[0] for r in b.inputs}
-        deps[b.name] = {r.removesuffix(".output") for r in refs if r.endswith(".output") and r.removesuffix(".output") in names}
+        refs = {r.split("[")[0].rpartition(".")[0] for r in b.inputs}
+        deps[b.name] = refs & names
     order: list[str] = []
     while len(order) < len(deps):
         ready = [k for k in deps if k not in order and deps[k] <= set(order)]
