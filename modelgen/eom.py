@@ -40,7 +40,8 @@ import casadi as ca
 import numpy as np
 
 from . import drivers
-from .rotations import axis_angle, dcm_to_euler321, quat_rate, quat_to_dcm, skew
+from . import orbit as environment
+from .rotations import axis_angle, dcm_to_euler321, dcm_to_quat, quat_rate, quat_to_dcm, skew
 from .spec import FlexibleBody, RigidBody, Spacecraft
 from .symbols import SymbolTable
 
@@ -119,9 +120,12 @@ class _Builder:
     def declare_states(self):
         x = self.x
         self.r = x.add("bus.position", 3, "m")
-        self.quat = x.add("bus.quaternion", 4, "1", [1, 0, 0, 0])
+        orbit = self.craft.orbit
+        # nominal start: aligned with the inertial frame, or Earth-pointing on an orbit
+        quat0 = dcm_to_quat(np.array(orbit.lvlh_to_inertial(0.0))) if orbit else [1, 0, 0, 0]
+        self.quat = x.add("bus.quaternion", 4, "1", quat0)
         self.v = x.add("bus.velocity", 3, "m/s")
-        self.w = x.add("bus.rate", 3, "rad/s")
+        self.w = x.add("bus.rate", 3, "rad/s", [0.0, -orbit.mean_motion, 0.0] if orbit else 0.0)
         for fb in self.craft.flexible_bodies:
             n = fb.modal.n_modes
             self.eta[fb.name] = x.add(f"{fb.name}.eta", n, "m kg^0.5")
@@ -374,6 +378,9 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
     nf = s.n_free
 
     Q, V, plant_inputs, joint_torque_out = _generalized_forces(b, frames, s.u, s.rows, len(b.coords) - len(pres))
+    C_ib = quat_to_dcm(b.quat)
+    if craft.orbit:
+        Q[3:6] += _gravity_gradient(craft.orbit, t, C_ib, M, p)
 
     udot_pres = ca.vertcat(*[c.profile[2] for c in pres]) if pres else ca.SX(0, 1)
     Mff, Mfp = M[:nf, :nf], M[:nf, nf:]
@@ -386,7 +393,6 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
         for c in pres:
             c.q, c.u = c.profile[0], c.profile[1]
 
-    C_ib = quat_to_dcm(b.quat)
     # state derivative in declaration order: r, q, v, w, (eta, eta_dot)*, joints, wheels
     deriv = {"bus.position": C_ib @ b.v, "bus.quaternion": quat_rate(b.quat, b.w),
              "bus.velocity": udot_free[0:3], "bus.rate": udot_free[3:6]}
@@ -411,8 +417,7 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
 
     # ---- outputs ---------------------------------------------------------------
     out = b.outputs
-    out.append(("bus.attitude", dcm_to_euler321(C_ib), "rad"))
-    out.append(("bus.rate", b.w, "rad/s"))
+    out += _attitude_outputs(craft.orbit, t, C_ib, b.w, b.r)
     out.append(("bus.position", b.r, "m"))
     out.append(("bus.velocity_inertial", C_ib @ b.v, "m/s"))
     out.append(("bus.quaternion", b.quat / ca.norm_2(b.quat), "1"))
@@ -445,6 +450,39 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
             C = C @ (ca.SX.eye(3) + skew(b._node_motion(ins.body, ins.node, deformed=True)[1]))
         out.append((f"{ins.name}.los", C_ib @ C @ ca.DM(ins.boresight), "1"))
     return Mechanics(xdot=xdot, outputs=out, plant_inputs=plant_inputs, mass_matrix=Mff, breakpoints=b.breakpoints)
+
+
+def _gravity_gradient(orbit: environment.Orbit, t, C_ib, M, p: SymbolTable):
+    """Gravity-gradient torque on the whole observatory, with its inertia about the centre
+    of mass taken from the rigid block of the mass matrix (so it follows the gimbals);
+    ``orbit.gravity_gradient`` (1 or 0) switches it."""
+    switch = p.scalar("orbit.gravity_gradient", "1", 1.0 if orbit.gravity_gradient else 0.0)
+    mass, S = M[0, 0], M[3:6, 0:3]  # S = m skew(c)
+    c = ca.vertcat(S[2, 1], S[0, 2], S[1, 0]) / mass
+    J_com = M[3:6, 3:6] - mass * (ca.dot(c, c) * ca.SX.eye(3) - c @ c.T)
+    r_eci, _ = orbit.position_velocity(t)
+    return switch * environment.gravity_gradient_torque(C_ib.T @ r_eci, J_com)
+
+
+def _attitude_outputs(orbit, t, C_ib, w, r):
+    """Attitude and rate outputs; on an orbit the attitude is relative to Earth-pointing."""
+    rate = [("bus.rate", w, "rad/s")]
+    if orbit is None:
+        return [("bus.attitude", dcm_to_euler321(C_ib), "rad"), *rate]
+    C_il = orbit.lvlh_to_inertial(t)
+    R = C_il.T @ C_ib  # body -> Earth-pointing reference
+    r_eci, _ = orbit.position_velocity(t)
+    r_eci = r_eci + r
+    sun = environment.sun_direction(orbit.epoch_jd + t / 86400.0)
+    return [
+        ("bus.attitude", dcm_to_euler321(R), "rad"),
+        *rate,
+        ("bus.rate_error", w - R.T @ ca.DM([0.0, -orbit.mean_motion, 0.0]), "rad/s"),
+        ("bus.attitude_inertial", dcm_to_euler321(C_ib), "rad"),
+        ("orbit.position", r_eci, "m"),
+        ("orbit.sun", C_ib.T @ sun, "1"),
+        ("orbit.shadow", environment.shadow_depth(r_eci, sun), "m"),
+    ]
 
 
 def _generalized_forces(b: _Builder, frames, u_all, rows, n_free_coords):

@@ -49,3 +49,23 @@ def dcm_to_euler321(c) -> ca.SX:
     pitch = -ca.asin(ca.fmin(ca.fmax(c[2, 0], -1), 1))
     yaw = ca.atan2(c[1, 0], c[0, 0])
     return ca.vertcat(roll, pitch, yaw)
+
+
+def dcm_to_quat(c) -> list[float]:
+    """Scalar-first unit quaternion of a numeric body -> inertial DCM (Shepperd's method)."""
+    import numpy as np
+
+    c = np.asarray(c, dtype=float)
+    tr = np.trace(c)
+    k = int(np.argmax([tr, c[0, 0], c[1, 1], c[2, 2]]))
+    if k == 0:
+        w = 0.5 * np.sqrt(1 + tr)
+        q = [w, (c[2, 1] - c[1, 2]) / (4 * w), (c[0, 2] - c[2, 0]) / (4 * w), (c[1, 0] - c[0, 1]) / (4 * w)]
+    else:
+        i, j, m = {1: (0, 1, 2), 2: (1, 2, 0), 3: (2, 0, 1)}[k]
+        s = 2 * np.sqrt(1 + c[i, i] - c[j, j] - c[m, m])
+        v = [0.0, 0.0, 0.0]
+        v[i], v[j], v[m] = 0.25 * s, (c[j, i] + c[i, j]) / s, (c[m, i] + c[i, m]) / s
+        q = [(c[m, j] - c[j, m]) / s, *v]
+    q = np.array(q)
+    return (q / np.linalg.norm(q)).tolist()

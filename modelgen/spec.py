@@ -20,6 +20,7 @@ import numpy as np
 
 from .errors import ModelError
 from .modal import ModalData
+from .orbit import Orbit
 
 _IDENT = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,47}\Z")
 _C_KEYWORDS = frozenset(
@@ -175,6 +176,7 @@ class Spacecraft:
     blocks: tuple[Block, ...] = ()
     second_order_terms: bool = False
     base_tick: float = 0.128
+    orbit: Orbit | None = None
     source: str = "<python>"
 
     def body(self, name: str) -> RigidBody | FlexibleBody:
@@ -513,6 +515,24 @@ def _block(t: _Table) -> Block:
     return block
 
 
+def _orbit(t: _Table) -> Orbit:
+    """[orbit]: circular orbit; altitude m, angles rad, epoch as a Julian date."""
+    d = Orbit()
+    inclination = t.get("inclination", d.inclination, kind="float")
+    if not 0 <= inclination <= np.pi:
+        raise ModelError(t.source, t.key("inclination"), f"expected 0..pi rad, got {inclination}")
+    orbit = Orbit(
+        altitude=t.get("altitude", d.altitude, kind="positive"),
+        inclination=inclination,
+        raan=t.get("raan", d.raan, kind="float"),
+        latitude_argument=t.get("latitude_argument", d.latitude_argument, kind="float"),
+        epoch_jd=t.get("epoch_jd", d.epoch_jd, kind="positive"),
+        gravity_gradient=t.get("gravity_gradient", d.gravity_gradient, kind="bool"),
+    )
+    t.finish()
+    return orbit
+
+
 def parse(data: dict, source: str = "<dict>", base: Path | None = None) -> Spacecraft:
     """Build and cross-check a :class:`Spacecraft` from a parsed TOML document."""
     base = base or Path.cwd()
@@ -522,8 +542,10 @@ def parse(data: dict, source: str = "<dict>", base: Path | None = None) -> Space
     second = sc.get("second_order_terms", False, kind="bool")
     tick = sc.get("base_tick", 0.128, kind="positive")
     sc.finish()
+    orbit = _orbit(root.table("orbit")) if "orbit" in data else None
     craft = Spacecraft(
         name=name,
+        orbit=orbit,
         bus=_rigid(root.table("bus")),
         rigid_bodies=tuple(_rigid(t) for t in root.tables("rigid_body")),
         flexible_bodies=tuple(_flexible(t, base) for t in root.tables("flexible_body")),

@@ -129,7 +129,7 @@ BAD_MODELS = [
     (('name = "hga_dish"', 'name = "mls_antenna"'), "duplicate name 'mls_antenna'"),
     (('parent = "im.mls_base"', 'parent = "im.mls_bass"'), "body 'im' has no node 'mls_bass'"),
     (("mass = 2005.0", "mass = 0.0"), "bus.mass: expected a positive number"),
-    (('inputs = ["bus.attitude", "bus.rate"]', 'inputs = ["bus.attitude", "bus.rates"]'), "unknown signal 'bus.rates'"),
+    (('inputs = ["bus.attitude", "bus.rate_error"]', 'inputs = ["bus.attitude", "bus.rates"]'), "unknown signal 'bus.rates'"),
 ]
 
 

@@ -61,3 +61,45 @@ def test_gravity_gradient_torque_closed_form():
     tau = np.array(gravity_gradient_torque(r * np.array([math.cos(theta), 0.0, math.sin(theta)]), J)).ravel()
     expected = 3 * MU_EARTH / r**3 * (J[0, 0] - J[2, 2]) * math.sin(theta) * math.cos(theta)
     np.testing.assert_allclose(tau, [0.0, expected, 0.0], rtol=1e-12, atol=1e-15)
+
+
+def _rigid_orbiter(inertia, gravity_gradient=True):
+    from modelgen.spec import RigidBody, Spacecraft
+
+    bus = RigidBody("bus", 1000.0, (0.0, 0.0, 0.0), inertia)
+    return Spacecraft("orbiter", bus, orbit=Orbit(gravity_gradient=gravity_gradient, raan=0.4, latitude_argument=1.0))
+
+
+def test_earth_pointing_is_kept_with_principal_axes_on_the_orbit_axes(compile_plant):
+    from sim.run import IntegratorSettings, Stepper
+
+    plant = compile_plant(_rigid_orbiter(((900.0, 0, 0), (0, 1000.0, 0), (0, 0, 500.0))))
+    traj = Stepper(plant, IntegratorSettings(reltol=1e-11, abstol=1e-13)).run(1000.0)
+    # the nominal state is Earth-pointing with the orbit rate; gravity gradient then has no
+    # moment, so the attitude stays at zero to the integration accuracy
+    assert np.max(np.abs(traj.signal("bus.attitude"))) < 1e-8
+    assert np.max(np.abs(traj.signal("bus.rate_error"))) < 1e-11
+
+
+@pytest.mark.parametrize("gravity_gradient", [True, False])
+def test_gravity_gradient_pitch_libration(compile_plant, gravity_gradient):
+    """Small pitch libration of a rigid body on a circular orbit: w = n sqrt(3 (Jx - Jz) / Jy)."""
+    from sim.run import IntegratorSettings, Stepper
+
+    J = (900.0, 1000.0, 500.0)
+    plant = compile_plant(_rigid_orbiter(((J[0], 0, 0), (0, J[1], 0), (0, 0, J[2])), gravity_gradient))
+    n = Orbit().mean_motion
+    x0 = plant.states.nominal()
+    x0[plant.states.index("bus.rate[1]")] += 1e-5  # a pitch-rate kick of 1e-5 rad/s
+    traj = Stepper(plant, IntegratorSettings(reltol=1e-10, abstol=1e-12, chunk_ticks=20000)).run(8000.0, x0=x0)
+    pitch = traj.signal("bus.attitude[1]")
+    if not gravity_gradient:
+        # no restoring moment: the pitch error grows linearly with the kick
+        assert pitch[-1] == pytest.approx(1e-5 * traj.time[-1], rel=1e-3)
+        return
+    up = np.flatnonzero((pitch[:-1] < 0) & (pitch[1:] >= 0))
+    crossings = [np.interp(0, pitch[i:i + 2], traj.time[i:i + 2]) for i in up]
+    period = np.diff(crossings).mean()
+    expected = 2 * math.pi / (n * math.sqrt(3 * (J[0] - J[2]) / J[1]))
+    # amplitude ~1e-5/w ~ 1e-2 rad: the nonlinear period shift (theta^2/16) is ~1e-5
+    assert period == pytest.approx(expected, rel=1e-3)
