@@ -24,6 +24,7 @@ model sources.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -127,10 +128,20 @@ def generate(craft: Spacecraft, out_root: Path | str = "generated", force: bool 
         log(f"{craft.name}: up to date ({existing})")
         return existing
     cc = find_compiler()
-    digest = fingerprint(craft)
-    stem = f"{craft.name}_{digest[:12]}"
     target = out_root / craft.name
     target.mkdir(parents=True, exist_ok=True)
+    with open(target / ".lock", "w") as lock:
+        # one generator at a time per system folder; a waiting one then finds it up to date
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not force and (existing := up_to_date(craft, out_root)):
+            log(f"{craft.name}: up to date ({existing})")
+            return existing
+        return _generate(craft, cc, target, log)
+
+
+def _generate(craft: Spacecraft, cc: str, target: Path, log) -> Path:
+    digest = fingerprint(craft)
+    stem = f"{craft.name}_{digest[:12]}"
     for old in target.iterdir():
         if old.suffix in (".c", ".o", ".so", ".casadi") or old.name == "manifest.json":
             old.unlink()
