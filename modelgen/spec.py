@@ -177,6 +177,7 @@ class Spacecraft:
     second_order_terms: bool = False
     base_tick: float = 0.128
     orbit: Orbit | None = None
+    aliases: tuple[tuple[str, str], ...] = ()  # (output label, signal it names)
     source: str = "<python>"
 
     def body(self, name: str) -> RigidBody | FlexibleBody:
@@ -515,6 +516,16 @@ def _block(t: _Table) -> Block:
     return block
 
 
+def _alias(t: _Table) -> tuple[str, str]:
+    """[[output]] name = "haloe.elevation", signal = "haloe_gimbal.angle[1]": a stable name."""
+    name = t.get("name", kind="str")
+    for part in name.split("."):
+        check_identifier(t.source, t.key("name"), part)
+    alias = (name, t.get("signal", kind="str"))
+    t.finish()
+    return alias
+
+
 def _orbit(t: _Table) -> Orbit:
     """[orbit]: circular orbit; altitude m, angles rad, epoch as a Julian date."""
     d = Orbit()
@@ -556,6 +567,7 @@ def parse(data: dict, source: str = "<dict>", base: Path | None = None) -> Space
         blocks=tuple(_block(t) for t in root.tables("block")),
         second_order_terms=second,
         base_tick=tick,
+        aliases=tuple(_alias(t) for t in root.tables("output")),
         source=source,
     )
     root.finish()

@@ -106,6 +106,8 @@ def synthesise(craft: Spacecraft) -> System:
         out = signals[f"{blk.name}.output"]
         if targets and width != out.shape[0]:
             raise ModelError(src, f"block[{i}].drives", f"{width} plant inputs driven by {out.shape[0]} block outputs")
+        # <block>.enabled (1 or 0) switches the block's commands to the plant
+        enabled = p.scalar(f"{blk.name}.enabled", "1", 1.0) if targets else None
         k = 0
         for ref, sym in targets:
             if ref in driven:
@@ -113,7 +115,7 @@ def synthesise(craft: Spacecraft) -> System:
             driven.add(ref)
             for j in range(sym.shape[0]):
                 driven_sym.append(sym[j])
-                driven_val.append(out[k])
+                driven_val.append(enabled * out[k])
                 k += 1
     u_ext = SymbolTable("input")
     ext_sym, ext_val = [], []
@@ -137,6 +139,7 @@ def synthesise(craft: Spacecraft) -> System:
     continuous = [bm.derivative(inputs[name]) for name, bm in models.items() if bm.xc.shape[0]]
     xdot = wire(ca.vertcat(mech.xdot, *continuous))
     outputs = [(label, wire(e), unit) for label, e, unit in mech.outputs + block_outputs]
+    outputs += _aliases(craft, outputs)
     mass_matrix = wire(mech.mass_matrix)
 
     # discrete update in dependency order, each block gated by its sampling instants
@@ -174,6 +177,19 @@ def _resolve_feedthrough(src, craft, driven_sym, driven_val, ext_sym, ext_val) -
     loop = sorted({str(s) for k, s in enumerate(driven_sym) if ca.depends_on(vals[k], syms)})
     raise ModelError(src, "block", f"algebraic loop: plant inputs {', '.join(loop)} depend on themselves "
                                    "through continuous blocks with direct feedthrough")
+
+
+def _aliases(craft: Spacecraft, outputs) -> list[tuple[str, ca.SX, str]]:
+    """Stable names for outputs ([[output]] in the description)."""
+    by_label = {label: (e, unit) for label, e, unit in outputs}
+    signals = {label: e for label, (e, _) in by_label.items()}
+    out = []
+    for i, (name, ref) in enumerate(craft.aliases):
+        if name in by_label or any(a == name for a, _, _ in out):
+            raise ModelError(craft.source, f"output[{i}].name", f"{name!r} names an existing output")
+        expr = _resolve(craft.source, f"output[{i}].signal", ref, signals)
+        out.append((name, expr, by_label[ref.split("[")[0]][1]))
+    return out
 
 
 def _assign(z_vec: ca.SX, z_labels: list[dict], block: str, value: ca.SX) -> ca.SX:

@@ -62,11 +62,11 @@ class Scenario:
             if key == "duration":
                 s = replace(s, duration=_duration(value, f"--set {key}"))
             elif head in ("initial", "inputs", "parameters") and rest:
-                s = replace(s, **{head: {**getattr(s, head), rest: _numbers(value, f"--set {key}")}})
+                s = replace(s, **{head: {**getattr(s, head), rest: _numbers(_switch(value), f"--set {key}")}})
             elif head == "integrator" and rest:
                 s = replace(s, integrator=_integrator({**_settings_dict(s.integrator), rest: value}, f"--set {key}"))
             else:
-                s = replace(s, parameters={**s.parameters, key: _numbers(value, f"--set {key}")})
+                s = replace(s, parameters={**s.parameters, key: _numbers(_switch(value), f"--set {key}")})
         return s
 
     def vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -76,6 +76,11 @@ class Scenario:
                     plant.parameters.vector(self.parameters))
         except (PlantError, ValueError) as exc:
             raise ScenarioError(f"scenario {self.name!r}: {exc}") from None
+
+
+def _switch(value):
+    """true/false stand for 1/0 (switch parameters such as acs.enabled)."""
+    return float(value) if isinstance(value, bool) else value
 
 
 def _duration(value, where: str) -> float:
@@ -138,7 +143,7 @@ def load_scenarios(path: str | Path) -> dict[str, Scenario]:
             raise ScenarioError(f"{where}.{sorted(unknown)[0]}: unknown key")
         for key in ("initial", "inputs", "parameters"):
             for label, value in table.get(key, {}).items():
-                _numbers(value, f"{where}.{key}.{label}")
+                table[key][label] = _numbers(_switch(value), f"{where}.{key}.{label}")
         out[table["name"]] = Scenario(
             name=table["name"],
             description=str(table.get("description", "")),

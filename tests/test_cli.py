@@ -56,6 +56,12 @@ def test_simulate_writes_results_and_plots(tmp_path):
     assert result.metadata["status"] == "completed"
     assert result.time[-1] == pytest.approx(63 * 0.128)  # whole ticks, up to the first one past 8 s
     assert result.units["bus.rate"] == "rad/s" and result.units["mls_scan.angle"] == "rad"
+    stable = {"bus.attitude.roll": "rad", "bus.attitude.pitch": "rad", "bus.attitude.yaw": "rad",
+              "bus.rate.roll": "rad/s", "bus.rate.pitch": "rad/s", "bus.rate.yaw": "rad/s",
+              "mls.antenna.angle": "rad", "haloe.elevation": "rad", "haloe.azimuth": "rad", "sad.angle": "rad",
+              **{f"{i}.los": "1" for i in ("mls", "haloe", "hrdi", "sspp", "windii", "isams", "claes")}}
+    assert {label: result.units[label] for label in stable} == stable
+    assert (result.signals["bus.rate.roll"] == result.signals["bus.rate"][:, 0]).all()
     assert abs(result.signals["mls_scan.angle"]).max() > 1e-3  # the scan moved
     assert sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
 
@@ -129,6 +135,8 @@ BAD_MODELS = [
     (('name = "hga_dish"', 'name = "mls_antenna"'), "duplicate name 'mls_antenna'"),
     (('parent = "im.mls_base"', 'parent = "im.mls_bass"'), "body 'im' has no node 'mls_bass'"),
     (("mass = 2005.0", "mass = 0.0"), "bus.mass: expected a positive number"),
+    (('name = "haloe.elevation"', 'name = "sad.angle"'), "'sad.angle' names an existing output"),
+    (('name = "haloe.elevation"', 'name = "haloe.elev ation"'), "output[8].name: expected a name"),
     (('inputs = ["bus.attitude", "bus.rate_error"]', 'inputs = ["bus.attitude", "bus.rates"]'), "unknown signal 'bus.rates'"),
 ]
 

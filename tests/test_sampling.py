@@ -40,6 +40,10 @@ def test_discrete_pd_matches_exact_zoh_solution(compile_plant):
         assert rate[k] == pytest.approx(x[1], abs=1e-9 * 0.01)
         x = (Phi - Gam @ K) @ x
     assert abs(roll).max() > 1e-3  # the loop really moved the bus
+    # switched off, the controller commands nothing: the bus keeps its initial rate
+    p_off = plant.parameters.vector({"roll_pd.enabled": 0.0})
+    off = Stepper(plant, settings).run(10.0, x0=x0, p=p_off)
+    np.testing.assert_allclose(off.signal("bus.rate[0]"), 0.01, rtol=1e-12)
 
 
 def test_multirate_blocks_fire_exactly_on_their_instants_without_drift(compile_plant):
