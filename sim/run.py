@@ -40,13 +40,19 @@ class IntegratorSettings:
     extra: dict = field(default_factory=dict)
 
     def rk_steps(self, plant: Plant) -> int:
-        """RK4 steps per output substep."""
+        """RK4 steps per output substep: eight per period of the highest kept mode and per
+        stepper pulse, and within the stability limit of the fastest eigenvalue at the
+        nominal state (|lambda h| <= 2; RK4 is unstable beyond about 2.8)."""
         if self.rk_steps_per_tick:
             total = self.rk_steps_per_tick
         else:
             f_max = max((max(b["frequencies_hz"], default=0.0) for b in plant.manifest["flexible_bodies"]), default=0.0)
             pulses = [d["step_time"] for d in plant.drivers if d["kind"] == "steps"]
-            h = min([plant.base_tick / 4, *([1 / (8 * f_max)] if f_max else []), *(t / 8 for t in pulses)])
+            A = plant.state_jacobian(0.0, plant.states.nominal(), plant.discrete.nominal(), plant.inputs.nominal(),
+                                     plant.parameters.nominal())
+            rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
+            h = min([plant.base_tick / 4, *([1 / (8 * f_max)] if f_max else []), *(t / 8 for t in pulses),
+                     *([2.0 / rho] if rho > 0 else [])])
             total = math.ceil(plant.base_tick / h - 1e-9)
         return max(1, math.ceil(total / self.log_substeps))
 
@@ -94,10 +100,13 @@ class Stepper:
                           [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)], ca.dyn_in(), ca.dyn_out())
         grid = [dt * (i + 1) / m for i in range(m)]
         if settings.method == "rk4":
+            # number_of_finite_elements counts the steps over the whole tick, all output times
             self.integrator = ca.integrator("tick", "rk", dae, 0.0, grid,
-                                            {"number_of_finite_elements": settings.rk_steps(plant)})
+                                            {"number_of_finite_elements": settings.rk_steps(plant) * m,
+                                             "error_on_fail": True})
         else:
-            self.integrator = ca.integrator("tick", "cvodes", dae, 0.0, grid, settings.cvodes_options(plant))
+            self.integrator = ca.integrator("tick", "cvodes", dae, 0.0, grid,
+                                            {**settings.cvodes_options(plant), "error_on_fail": True})
 
         xk, zk = ca.MX.sym("x", nx), ca.MX.sym("zd", nz)
         k, u, p = ca.MX.sym("k"), ca.MX.sym("u", nu), ca.MX.sym("p", npar)
@@ -131,12 +140,14 @@ class Stepper:
             n = min(s.chunk_ticks, n_ticks - k0)
             ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
             try:
-                X, Z, Y = self.loop(n)(x, zd, ticks, u, p)
+                X, Z, Y = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
             except RuntimeError as exc:
-                self._locate_failure(x, zd, k0, n, u, p, sink, exc)
+                self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
+            if not (np.isfinite(X).all() and np.isfinite(Y).all()):
+                self._locate_failure(x, zd, k0, n, u, p, sink, "non-finite state")
             t = (np.repeat(ticks.ravel(), s.log_substeps) + np.tile(np.arange(s.log_substeps) / s.log_substeps, n)) * plant.base_tick
-            y = np.array(Y).T
-            x, zd = np.array(X[:, -1]).ravel(), np.array(Z[:, -1]).ravel()
+            y = Y.T
+            x, zd = X[:, -1], Z[:, -1]
             times.append(t)
             ys.append(y)
             if sink is not None:
@@ -152,22 +163,25 @@ class Stepper:
         ys.append(y_end)
         return Trajectory(np.concatenate(times), np.vstack(ys), x, zd, plant)
 
-    def _locate_failure(self, x, zd, k0, n, u, p, sink, exc):
+    def _locate_failure(self, x, zd, k0, n, u, p, sink, reason: str):
         """Re-run a failed chunk tick by tick, keep the good ticks, and say where it failed."""
         plant = self.plant
         for k in range(k0, k0 + n):
             try:
-                x_next, z_next, Y = self.step(x, zd, k, u, p)
+                x_next, z_next, Y = (np.array(a) for a in self.step(x, zd, k, u, p))
+                good = np.isfinite(x_next).all() and np.isfinite(Y).all()
             except RuntimeError:
+                good = False
+            if not good:
                 t = k * plant.base_tick
                 dx = plant.xdot(t, x, zd, u, p)
-                worst = np.argsort(-np.abs(dx))[:3]
+                worst = np.argsort(-np.abs(np.nan_to_num(dx, nan=np.inf)))[:3]
                 names = ", ".join(f"{plant.states.scalar_labels()[i]} (rate {dx[i]:.3g})" for i in worst)
                 raise SimulationError(
                     f"integration failed between t = {t:.6g} s and {t + plant.base_tick:.6g} s "
-                    f"(last good step ends at t = {t:.6g} s); fastest states: {names}") from None
+                    f"(results kept up to t = {t:.6g} s); fastest states: {names}") from None
             if sink is not None:
                 m = self.settings.log_substeps
-                sink((k + np.arange(m) / m) * plant.base_tick, np.array(Y).T)
-            x, zd = np.array(x_next).ravel(), np.array(z_next).ravel()
-        raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({exc})")
+                sink((k + np.arange(m) / m) * plant.base_tick, Y.T)
+            x, zd = x_next.ravel(), z_next.ravel()
+        raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({reason}) but not when rerun tick by tick")
