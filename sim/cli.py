@@ -23,6 +23,7 @@ EPILOG = """examples:
   csi generate my_craft.toml --out build/   compile your own spacecraft
   csi modes                                 modal table of every flexible body
   csi scenarios                             list the named scenarios
+  csi validate                              the reference study's flight values vs simulation
   csi simulate mls-scan --duration 100 --out out/mls.h5 --set bus.mass=2100
   csi report out/mls.h5                     an HTML page of a run
   csi compare out/mls.h5 flight.csv --map bus.rate[0]=roll_rate
@@ -112,6 +113,26 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_validate(args) -> int:
+    from . import validation
+    from .results import read_result
+    from .scenario import load_scenarios
+    from .session import run_scenario
+
+    plant, model = _plant_for(args)
+    scenarios = load_scenarios(_scenarios_file(model))
+    for case, reduce in validation.CASES.items():
+        sc = scenarios[case]
+        if args.duration is not None:
+            sc = sc.with_overrides([f"duration={args.duration}"])
+        out = Path(args.out) / f"{case}.h5"
+        run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
+        print(validation.format_checks(case, reduce(read_result(out)), out))
+    for case, what in validation.NOT_MODELLED.items():
+        print(f"{case}: not modelled yet ({what})")
+    return 0
+
+
 def _say(args):
     return (lambda *_: None) if getattr(args, "quiet", False) else (lambda msg: print(msg, file=sys.stderr))
 
@@ -152,6 +173,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter or setting")
     p.add_argument("--plots", metavar="DIR", help="also write the standard plots (PNG) into DIR")
+    p = add("validate", cmd_validate, "run the reference study's cases and compare with its flight values",
+            "csi validate --out out/validate")
+    p.add_argument("--model", help="TOML description (default: the embedded UARS)")
+    p.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
+    p.add_argument("--out", default="out/validate", help="folder for the result files (default: out/validate)")
+    p.add_argument("--duration", type=float, help="shorter runs than the study's, s (for a quick look)")
+
     register_linear_commands(sub)
     register_result_commands(sub)
     return parser

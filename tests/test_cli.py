@@ -156,3 +156,13 @@ def test_missing_compiler_is_a_user_error(tmp_path):
 def test_debug_shows_the_traceback():
     out = csi("--debug", "generate", "nothere.toml")
     assert out.returncode != 0 and "Traceback" in out.stderr
+
+
+def test_validate_prints_the_study_table(tmp_path):
+    out = csi("validate", "--duration", "70", "--out", tmp_path, "--quiet")
+    assert out.returncode == 0, out.stderr
+    rows = {line[:42].strip(): line.split() for line in out.stdout.splitlines() if line.startswith("  ")}
+    assert rows["antenna excursion per scan"][-1] == "1.00"  # 1.32 deg over the 28 + 2 displacements
+    assert rows["forward displacements per scan"][-2:] == ["28", "1.00"]
+    assert rows["return displacements per scan"][-2:] == ["2", "1.00"]
+    assert "sad-start: not modelled yet" in out.stdout

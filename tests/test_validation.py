@@ -1,0 +1,13 @@
+"""Reduction of results to the study's flight quantities."""
+
+import numpy as np
+
+from sim.validation import displacements
+
+
+def test_displacements_counts_forward_and_return_motions():
+    t = np.linspace(0, 10, 10001)
+    # three forward ramps and one return ramp, with rests between
+    angle = np.interp(t, [0, 1, 2, 3, 4, 5, 6, 7, 8, 10], [0, 0, 1, 1, 2, 2, 3, 3, 0, 0])
+    assert displacements(t, angle, period=10.0) == (3, 1)
+    assert displacements(t, angle, period=5.0) == (2, 0)  # only the first cycle counts
