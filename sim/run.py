@@ -36,7 +36,7 @@ class IntegratorSettings:
     max_step: float = 0.0
     rk_steps_per_tick: int = 0
     log_substeps: int = 1
-    chunk_ticks: int = 2000
+    chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick)
     extra: dict = field(default_factory=dict)
 
     def rk_steps(self, plant: Plant) -> int:
