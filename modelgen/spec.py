@@ -222,6 +222,12 @@ class _Table:
             return default
         return _convert(self.source, self.key(k), self.data[k], kind)
 
+    def choice(self, k: str, options: tuple[str, ...], default: Any = ...) -> str:
+        value = self.get(k, default, kind="str")
+        if value not in options:
+            raise ModelError(self.source, self.key(k), f"expected one of {', '.join(options)}, got {value!r}")
+        return value
+
     def table(self, k: str, default_empty: bool = False) -> "_Table":
         self._used.add(k)
         if k not in self.data and default_empty:
@@ -386,9 +392,7 @@ _DRIVE_KINDS = ("free", "kinematic", "dynamic")
 
 
 def _driver(t: _Table) -> Driver:
-    kind = t.get("kind", kind="str")
-    if kind not in _DRIVER_KINDS:
-        raise ModelError(t.source, t.key("kind"), f"expected one of {', '.join(_DRIVER_KINDS)}, got {kind!r}")
+    kind = t.choice("kind", _DRIVER_KINDS)
     if kind == "sine":
         d = Driver(
             kind,
@@ -414,9 +418,7 @@ def _driver(t: _Table) -> Driver:
 
 
 def _drive(t: _Table) -> Drive:
-    kind = t.get("kind", "free", kind="str")
-    if kind not in _DRIVE_KINDS:
-        raise ModelError(t.source, t.key("kind"), f"expected one of {', '.join(_DRIVE_KINDS)}, got {kind!r}")
+    kind = t.choice("kind", _DRIVE_KINDS, "free")
     if kind == "kinematic":
         d = Drive(kind, driver=_driver(t.table("driver")))
     elif kind == "dynamic":
@@ -425,8 +427,7 @@ def _drive(t: _Table) -> Drive:
             gear_ratio=t.get("gear_ratio", kind="positive"),
             stiffness=t.get("stiffness", kind="positive"),
             damping=t.get("damping", 0.0, kind="nonnegative"),
-            residual_compliance=t.get("residual_compliance", AUTO, kind="nonnegative")
-            if "residual_compliance" in t.data else AUTO,
+            residual_compliance=t.get("residual_compliance", AUTO, kind="nonnegative"),
         )
     else:
         d = Drive(kind)
@@ -442,9 +443,7 @@ def _joint(t: _Table) -> Joint:
     pbody, pnode = parent.split(".")
     check_identifier(t.source, t.key("parent"), pbody)
     check_identifier(t.source, t.key("parent"), pnode)
-    kind = t.get("kind", "fixed", kind="str")
-    if kind not in ("fixed", "revolute"):
-        raise ModelError(t.source, t.key("kind"), f"expected 'fixed' or 'revolute', got {kind!r}")
+    kind = t.choice("kind", ("fixed", "revolute"), "fixed")
     orientation = t.get("orientation", Joint.orientation, kind="mat3")
     check_rotation(t.source, t.key("orientation"), orientation)
     axes: tuple = ()

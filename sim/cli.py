@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .commands import add_command
 from .commands_linear import register as register_linear_commands
 from .commands_results import register as register_result_commands
 from .compare import ComparisonError
@@ -60,9 +61,25 @@ def cmd_generate(args) -> int:
 def cmd_modes(args) -> int:
     from modelgen.modal_table import format_modes
 
-    craft = _load_craft(_model_arg(args.model))
-    print(format_modes(craft))
+    path = _model_arg(args.model)
+    bodies = _load_craft(path).flexible_bodies if path.suffix.lower() == ".toml" else (_modal_file(path, args),)
+    print(format_modes(bodies) if bodies else f"{path}: no flexible bodies")
     return 0
+
+
+def _modal_file(path: Path, args):
+    """A flexible body straight from a modal-data file (NASTRAN .op2/.op4/.pch or .npz)."""
+    from modelgen import modal_io
+    from modelgen.errors import ModelError
+    from modelgen.spec import FlexibleBody
+
+    nastran = path.suffix.lower() in modal_io.NASTRAN_SUFFIXES
+    if nastran and not args.attachment:
+        raise ModelError(str(path), "--attachment", "a NASTRAN file needs the grid id it is cantilevered at")
+    grids = {"attachment": args.attachment} if nastran else {}
+    modal = modal_io.load(path, key="modal data", source=str(path), grids=grids, attachment=args.attachment,
+                          length_scale=1.0, mass_scale=1.0)
+    return FlexibleBody(path.stem, modal.truncated(args.max_frequency), str(path))
 
 
 def _plant_for(args):
@@ -145,11 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     def add(name, func, help, example):
-        p = sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}",
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.set_defaults(func=func)
-        p.add_argument("--quiet", action="store_true", help="no progress output")
-        return p
+        return add_command(sub, name, func, help, example)
 
     p = add("generate", cmd_generate, "generate and compile C code for a spacecraft description",
             "csi generate my_craft.toml --out generated")
@@ -157,8 +170,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="generated", help="output folder (default: generated)")
     p.add_argument("--force", action="store_true", help="regenerate even when up to date")
 
-    p = add("modes", cmd_modes, "print the modes of every flexible body", "csi modes my_craft.toml")
-    p.add_argument("model", nargs="?", help="TOML description (default: the embedded UARS)")
+    p = add("modes", cmd_modes, "print the modes of every flexible body of a model, or of one modal-data file",
+            "csi modes modelgen/data/uars/solar_array.op4 --attachment 1")
+    p.add_argument("model", nargs="?", help="TOML description (default: the embedded UARS), or a .op2/.op4/.pch/.npz")
+    p.add_argument("--attachment", type=int, help="for a NASTRAN file: the grid id it is cantilevered at")
+    p.add_argument("--max-frequency", type=float, default=16.0, help="modes kept, Hz (default 16)")
 
     p = add("scenarios", cmd_scenarios, "list the named scenarios of a model", "csi scenarios")
     p.add_argument("--model", help="TOML description (default: the embedded UARS)")

@@ -6,10 +6,10 @@ All at the nominal operating point of the model, with ``--set label=value`` for 
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 
+from .commands import add_command
 from .plant import PlantError
 
 
@@ -161,11 +161,7 @@ def register(subparsers) -> None:
     """Add linearize, bode, jitter and sensitivity to the ``csi`` subparsers."""
 
     def add(name, func, help, example):
-        p = subparsers.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}",
-                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.set_defaults(func=func)
-        p.add_argument("--quiet", action="store_true", help="no progress output")
-        return p
+        return add_command(subparsers, name, func, help, example)
 
     def model_args(p):
         p.add_argument("--model", help="TOML description (default: the embedded UARS)")

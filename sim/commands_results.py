@@ -5,10 +5,10 @@ User errors raise ResultFileError, UnknownSignalError or ComparisonError (one li
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
+from .commands import add_command
 from .compare import ComparisonError, compare, parse_pairs, read_telemetry, write_plots
 from .export import export_csv
 from .results import read_result
@@ -72,11 +72,7 @@ def register(sub) -> None:
     """Add the report, compare and export subcommands to the ``csi`` subparsers."""
 
     def add(name, func, help, description, example):
-        p = sub.add_parser(name, help=help, description=description, epilog=f"example:\n  {example}",
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.set_defaults(func=func)
-        p.add_argument("--quiet", action="store_true", help="no progress output")
-        return p
+        return add_command(sub, name, func, help, example, description)
 
     p = add("report", cmd_report, "write an HTML page with the plots and the model summary of a run",
             "Write RESULT's report.html (one self-contained page: attitude, rates, lines of sight, gimbal "

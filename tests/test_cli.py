@@ -43,6 +43,14 @@ def test_modes_lists_the_uars_bodies():
     assert "0.8000" in out.stdout and "0.2500" in out.stdout
 
 
+def test_modes_of_a_nastran_file():
+    out = csi("modes", UARS.parent / "solar_array.pch", "--attachment", "1")
+    assert out.returncode == 0, out.stderr
+    assert "solar_array: 20 modes, mass 304.0 kg" in out.stdout
+    first = out.stdout.splitlines()[2].split()
+    assert first[:2] == ["1", "0.2500"] and first[5] == "0.480"  # 48 % of the array mass in z (data sheet)
+
+
 def test_scenarios_lists_mls_scan():
     out = csi("scenarios")
     assert out.returncode == 0 and "mls-scan" in out.stdout
@@ -79,7 +87,7 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     # far below the first flexible mode (0.34 Hz coupled) the observatory is a free rigid body:
     # |roll/torque_x| = (J^-1)_xx / w^2 with the data sheet's inertia about the centre of mass;
     # the flexible correction is of order (f / 0.34 Hz)^2 < 3.5e-3 on this band
-    J = np.array([[39372, -3225, 8151], [-3225, 74622, -359], [8151, -359, 93149]])
+    J = np.array([[39206, -3126, 8151], [-3126, 74622, -329], [8151, -329, 92983]])
     np.testing.assert_allclose(mag, np.linalg.inv(J)[0, 0] / omega**2, rtol=5e-3)
 
 
@@ -106,6 +114,8 @@ BAD = [
     (("generate", "nothere.toml"), "nothere.toml: cannot read the file"),
     (("modes", "nothere.toml"), "nothere.toml: cannot read the file"),
     (("scenarios", "--model", "nothere.toml"), "no scenarios file"),
+    (("modes", "modelgen/data/uars/solar_array.op2"), "--attachment: a NASTRAN file needs the grid id"),
+    (("modes", "modelgen/data/uars/solar_array.op2", "--attachment", "999"), "solar_array"),
 ]
 
 

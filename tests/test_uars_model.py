@@ -15,8 +15,8 @@ def uars(uars_plant):
 def test_mass_and_inertia_of_the_assembled_observatory(uars):
     """The rigid block of the mass matrix at rest is the observatory's mass, first moment and
     inertia about the bus origin; DATASHEET.md gives 5900.2 kg, centre of mass
-    (2.149, -0.222, 0.046) m and the inertia about it (array at zero drive angle, undeformed),
-    computed from the finite-element matrices and the rigid components independently."""
+    (2.1486, -0.2284, 0.0457) m and the inertia about it (array at zero drive angle, undeformed),
+    summed from the parts' own mass properties independently of the equations."""
     x = uars.states.nominal()
     M = uars.mass_matrix(0.0, x, uars.discrete.nominal(), uars.inputs.nominal(), uars.parameters.nominal())
     mass = M[0, 0]
@@ -26,10 +26,10 @@ def test_mass_and_inertia_of_the_assembled_observatory(uars):
     com = np.array([s[2, 1], s[0, 2], s[1, 0]]) / mass
     J_origin = M[3:6, 3:6]
     J_com = J_origin - mass * (com @ com * np.eye(3) - np.outer(com, com))
-    # the data sheet rounds to 0.1 kg, 1 mm and 1 kg m^2
+    # the data sheet rounds to 0.1 kg, 0.1 mm and 1 kg m^2 (the wheels it leaves out add < 0.3)
     assert mass == pytest.approx(5900.2, abs=0.1)
-    np.testing.assert_allclose(com, [2.149, -0.222, 0.046], atol=1e-3)
-    np.testing.assert_allclose(J_com, [[39372, -3225, 8151], [-3225, 74622, -359], [8151, -359, 93149]], atol=1.0)
+    np.testing.assert_allclose(com, [2.1486, -0.2284, 0.0457], atol=1e-4)
+    np.testing.assert_allclose(J_com, [[39206, -3126, 8151], [-3126, 74622, -329], [8151, -329, 92983]], atol=1.0)
 
 
 def test_modal_content_as_in_the_study(uars):
