@@ -1,6 +1,6 @@
 """A compiled System loaded from its manifest: read-only, shared by every run in a process.
 
-Needs neither the model sources nor sympy: only ``manifest.json`` and the shared library
+Needs no model sources: only ``manifest.json``, the shared library and the serialised graphs
 in ``generated/<system>/``.
 """
 
