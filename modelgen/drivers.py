@@ -31,6 +31,7 @@ def profile(driver: Driver, t, label: str, params: SymbolTable):
         w = 2 * math.pi * freq
         arg = w * t + driver.phase
         return amp * ca.sin(arg), amp * w * ca.cos(arg), -amp * w * w * ca.sin(arg)
+    scale = params.scalar(f"{label}.scale", "1", 1.0)  # 0 stops the schedule, 1 as described
     tau = t - driver.t0
     if driver.period > 0:
         cycles = ca.floor(tau / driver.period)
@@ -45,7 +46,7 @@ def profile(driver: Driver, t, label: str, params: SymbolTable):
         angle += d_i * a
         rate += d_i / T * r
         accel += d_i / T**2 * c
-    return angle, rate, accel
+    return scale * angle, scale * rate, scale * accel
 
 
 def pulse_times(driver: Driver, t_end: float) -> list[float]:

@@ -146,7 +146,7 @@ def cmd_validate(args) -> int:
         run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
         print(validation.format_checks(case, reduce(read_result(out)), out))
     for case, what in validation.NOT_MODELLED.items():
-        print(f"{case}: not modelled yet ({what})")
+        print(f"{case}: not modelled yet: {what}")
     return 0
 
 

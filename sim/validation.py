@@ -61,11 +61,41 @@ def mls_scan(result: Result, scan_period: float = 65.536) -> list[Check]:
     ]
 
 
-CASES = {"mls-scan": mls_scan}
+def dominant_frequency(t: np.ndarray, y: np.ndarray, band: tuple[float, float]) -> float:
+    """Frequency (Hz) of the largest Welch PSD value of ``y`` inside ``band``."""
+    from scipy.signal import welch
+
+    h = float(np.median(np.diff(t)))
+    f, psd = welch(y - np.mean(y), fs=1 / h, nperseg=min(len(y), int(round(40.0 / h))))
+    inside = (f >= band[0]) & (f <= band[1])
+    return float(f[inside][np.argmax(psd[inside])])
+
+
+def sad_start(result: Result, start: float = 10.0) -> list[Check]:
+    """The solar-array drive starting (study: Fig. 10)."""
+    t, rate = result.time, result.signal("bus.rate.roll")
+    after = t > start
+    rise = np.max(np.abs(rate[after] - rate[after][0])) * ARCSEC
+    return [Check("roll-rate rise after the drive starts", "arcsec/s", 110.0, rise),
+            Check("dominant roll-rate frequency", "Hz", 0.25, dominant_frequency(t[after], rate[after], (0.1, 2.0)))]
+
+
+def sad_steady(result: Result) -> list[Check]:
+    """The solar-array drive as the only disturbance (study: Fig. 11)."""
+    t, rate = result.time, result.signal("bus.rate.roll")
+    return [Check("roll-rate peak", "arcsec/s", 10.0, np.max(np.abs(rate - np.mean(rate))) * ARCSEC),
+            Check("dominant roll-rate frequency", "Hz", 0.25, dominant_frequency(t, rate, (0.1, 2.0)))]
+
+
+def haloe_sunrise(result: Result) -> list[Check]:
+    """HALOE solar scan and track (study: Figs. 7-8): the pitch response's spectral peak."""
+    t, rate = result.time, result.signal("bus.rate.pitch")
+    return [Check("pitch spectrum peak (ZEPS boom 0.8/0.9 Hz)", "Hz", 1.0, dominant_frequency(t, rate, (0.3, 3.0)))]
+
+
+CASES = {"mls-scan": mls_scan, "sad-start": sad_start, "sad-steady": sad_steady, "haloe-sunrise": haloe_sunrise}
 NOT_MODELLED = {
-    "haloe-sunrise": "HALOE pitch spectrum peak about 1 Hz, ZEPS 0.8/0.9 Hz modes excited",
-    "sad-start": "roll-rate rise about 110 arcsec/s with 0.25 Hz content",
-    "sad-steady": "roll-rate peak about 10 arcsec/s with 0.25 Hz content",
+    "haloe-sunrise": "the sun sensors and HALOE's closed-loop tracking: the sequence is scripted by timers",
 }
 
 

@@ -175,4 +175,5 @@ def test_validate_prints_the_study_table(tmp_path):
     assert rows["antenna excursion per scan"][-1] == "1.00"  # 1.32 deg over the 28 + 2 displacements
     assert rows["forward displacements per scan"][-2:] == ["28", "1.00"]
     assert rows["return displacements per scan"][-2:] == ["2", "1.00"]
-    assert "sad-start: not modelled yet" in out.stdout
+    assert "sad-start (" in out.stdout and "roll-rate rise after the drive starts" in out.stdout
+    assert "haloe-sunrise: not modelled yet" in out.stdout

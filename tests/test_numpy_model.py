@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -56,12 +58,13 @@ def test_numpy_model_matches_generated_plant(compile_plant, craft):
         assert_same_xdot(plant, model, t, random_state(plant, rng), u, rtol=1e-9)
 
 
-def test_numpy_model_matches_generated_uars(uars_plant):
+def test_numpy_model_matches_generated_uars(compile_plant):
     """The full UARS model: a flexible body behind a drive, two-axis gimbals, a stepper
     driver (times inside and between pulses), wheel torque and speed limits, thrusters,
-    and the gravity-gradient torque along the orbit."""
-    craft = spec.load(default_model())
-    plant = uars_plant
+    and the gravity-gradient torque along the orbit. Without its controller blocks, which
+    the NumPy model does not have, so that the thrusters and drives take external inputs."""
+    craft = replace(spec.load(default_model()), blocks=(), aliases=())
+    plant = compile_plant(craft)
     model = NumpyModel(craft, plant.states, plant.inputs)
     rng = np.random.default_rng(11)
     for t in (0.1, 2.3, 58.2, 61.05, 70.0, 130.9):  # rise, rest, rewind pulses, next cycle

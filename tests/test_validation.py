@@ -11,3 +11,12 @@ def test_displacements_counts_forward_and_return_motions():
     angle = np.interp(t, [0, 1, 2, 3, 4, 5, 6, 7, 8, 10], [0, 0, 1, 1, 2, 2, 3, 3, 0, 0])
     assert displacements(t, angle, period=10.0) == (3, 1)
     assert displacements(t, angle, period=5.0) == (2, 0)  # only the first cycle counts
+
+
+def test_dominant_frequency_finds_a_tone_in_its_band():
+    from sim.validation import dominant_frequency
+
+    t = np.arange(0, 400, 0.032)
+    y = np.sin(2 * np.pi * 0.25 * t) + 3 * np.sin(2 * np.pi * 4.0 * t)  # the stronger tone is out of band
+    # Welch segments of 40 s resolve 0.025 Hz
+    assert abs(dominant_frequency(t, y, (0.1, 2.0)) - 0.25) <= 0.025
