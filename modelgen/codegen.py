@@ -47,7 +47,12 @@ CFLAGS = ("-O1", "-fPIC")
 
 
 def fingerprint(craft: Spacecraft) -> str:
-    """SHA-256 of the model values, the modelgen sources and the CasADi version."""
+    """SHA-256 of the model, the modelgen sources and the CasADi version.
+
+    The description is hashed by its values rounded to single precision: values derived
+    from the files (modes re-normalised, invariants, residual compliances) differ in their
+    last bits with the BLAS threading, which must not make the same model look changed.
+    A description read from a file adds the bytes of the file and of its modal-data files."""
     h = hashlib.sha256()
 
     def feed(obj):
@@ -59,7 +64,9 @@ def fingerprint(craft: Spacecraft) -> str:
                     feed(getattr(obj, f.name))
         elif isinstance(obj, np.ndarray):
             h.update(str(obj.shape).encode())
-            h.update(np.ascontiguousarray(obj, dtype=float).tobytes())
+            h.update(np.ascontiguousarray(obj, dtype=np.float32).tobytes())
+        elif isinstance(obj, float):
+            h.update(np.float32(obj).tobytes())
         elif isinstance(obj, dict):
             for k in sorted(obj):
                 h.update(repr(k).encode())
@@ -73,6 +80,14 @@ def fingerprint(craft: Spacecraft) -> str:
             h.update(repr(obj).encode())
 
     feed(craft)
+    description = Path(craft.source)
+    if description.is_file():
+        h.update(description.read_bytes())
+        for fb in craft.flexible_bodies:
+            data = Path(fb.source)
+            for path in (data, data.with_suffix(".op4")) if data.suffix.lower() in (".op2", ".pch") else (data,):
+                if path.is_file():
+                    h.update(path.read_bytes())
     for src in sorted(Path(__file__).parent.glob("*.py")):
         h.update(src.read_bytes())
     h.update(ca.__version__.encode())

@@ -94,3 +94,18 @@ def test_missing_compiler_is_a_clear_error(tmp_path, monkeypatch):
     small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
     with pytest.raises(ToolchainError, match="no C compiler found"):
         codegen.generate(small, tmp_path / "gen", log=lambda *_: None)
+
+
+def test_fingerprint_ignores_last_bit_noise_but_not_changes():
+    """Values derived from the modal files differ in their last bits with the BLAS threading;
+    the same model must not look changed (it would regenerate for nothing), a real change must."""
+    from modelgen.codegen import fingerprint
+
+    craft = observatory()
+    boom = craft.flexible_bodies[0]
+    noisy = replace(boom.modal, rotation_participation=boom.modal.rotation_participation * (1 + 1e-13))
+    same = replace(craft, flexible_bodies=(replace(boom, modal=noisy), *craft.flexible_bodies[1:]),
+                   bus=replace(craft.bus, mass=craft.bus.mass * (1 + 1e-14)))
+    assert fingerprint(same) == fingerprint(craft)
+    changed = replace(craft, bus=replace(craft.bus, mass=craft.bus.mass * (1 + 1e-3)))
+    assert fingerprint(changed) != fingerprint(craft)
