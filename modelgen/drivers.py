@@ -47,17 +47,3 @@ def profile(driver: Driver, t, label: str, params: SymbolTable):
         rate += d_i / T * r
         accel += d_i / T**2 * c
     return scale * angle, scale * rate, scale * accel
-
-
-def pulse_times(driver: Driver, t_end: float) -> list[float]:
-    """Start and end instants of every pulse up to ``t_end`` (where the integrator should stop)."""
-    if driver.kind != "steps":
-        return []
-    out = []
-    offsets = [driver.t0]
-    if driver.period > 0:
-        offsets = [driver.t0 + k * driver.period for k in range(int(max(0.0, t_end - driver.t0) // driver.period) + 1)]
-    for off in offsets:
-        for t_i in driver.times:
-            out += [off + t_i, off + t_i + driver.step_time]
-    return sorted(t for t in out if 0 <= t <= t_end)

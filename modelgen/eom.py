@@ -112,7 +112,6 @@ class _Builder:
         self.eta: dict[str, ca.SX] = {}
         self.eta_dot: dict[str, ca.SX] = {}
         self.joint_coords: dict[str, list[Coordinate]] = {}
-        self.state_derivs: list[ca.SX] = []  # derivatives of the non-speed states, in order
         self.outputs: list[tuple[str, ca.SX, str]] = []
         self.breakpoints: list = []
 

@@ -157,12 +157,7 @@ def rms_from_psd(omega, psd, weight: Weight, *, sides: Literal["one", "two"]) ->
     with 3 / 6 log-spaced nodes per half-power bandwidth 2ζω_n the RMS is within ~2e-4 / 1e-5
     (linear interpolation would give 9e-3 / 2e-3).
     """
-    omega = np.asarray(omega, dtype=float)
-    psd = np.asarray(psd, dtype=float)
-    if omega.ndim != 1 or psd.shape != omega.shape or omega.size < 2:
-        raise ValueError("omega and psd must be 1-D arrays of equal length >= 2")
-    if not (np.all(np.isfinite(omega)) and np.all(np.isfinite(psd))):
-        raise ValueError("omega and psd must be finite")
+    omega, psd = _finite_pair(omega, psd, "omega", "psd")
     if omega[0] < 0 or np.any(np.diff(omega) <= 0):
         raise ValueError("omega must be strictly increasing and >= 0 rad/s (weights and real-signal PSDs are even)")
     if np.any(psd < 0):
@@ -233,14 +228,19 @@ def _is_multiple(duration: float, h: float) -> bool:
     return abs(duration / h - round(duration / h)) <= _REL_TOL
 
 
+def _finite_pair(a, b, name_a: str, name_b: str) -> tuple[np.ndarray, np.ndarray]:
+    """Two finite 1-D float arrays of equal length >= 2 (an abscissa and its values)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.ndim != 1 or b.shape != a.shape or a.size < 2:
+        raise ValueError(f"{name_a} and {name_b} must be 1-D arrays of equal length >= 2")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError(f"{name_a} and {name_b} must be finite")
+    return a, b
+
+
 def _uniform(t, y, durations: tuple[float, ...] = ()) -> _Grid:
     """Validate (t, y) and return uniform samples on which every duration is a whole number of steps."""
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if t.ndim != 1 or y.shape != t.shape or t.size < 2:
-        raise ValueError("t and y must be 1-D arrays of equal length >= 2")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
-        raise ValueError("t and y must be finite")
+    t, y = _finite_pair(t, y, "t", "y")
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = bad[0]

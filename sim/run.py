@@ -26,8 +26,8 @@ class SimulationError(RuntimeError):
 class IntegratorSettings:
     """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
     error control at ``reltol`` / ``abstol``, or "rk4": fixed-step Runge-Kutta without
-    error control, ``rk_steps_per_tick`` steps per base tick (0: eight per period of the
-    highest kept mode, and per stepper pulse). ``max_step`` in s for CVODES (0: a quarter
+    error control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`).
+    ``max_step`` in s for CVODES (0: a quarter
     of the shortest stepper pulse). ``log_substeps``: output samples per base tick."""
 
     method: str = "adams"
