@@ -163,17 +163,13 @@ class _Builder:
                 if j.parent not in out:
                     continue
                 pending.remove(j)
-                parent = out[j.parent]
-                rho, theta, rho_dot, theta_dot = self._node_motion(j.parent, j.parent_node, deformed)
-                C_node = parent.C @ (ca.SX.eye(3) + skew(theta))
-                C = C_node @ ca.SX(ca.DM(np.array(j.orientation)))
-                w = parent.w + parent.C @ theta_dot
+                node = self.node_frame(out, j.parent, j.parent_node, deformed)
+                C = node.C @ ca.SX(ca.DM(np.array(j.orientation)))
+                w = node.w
                 for axis, coord in zip(j.axes, self.joint_coords[j.name]):
                     w = w + C @ ca.SX(ca.DM(axis)) * coord.u
                     C = C @ axis_angle(axis, coord.q)
-                r = parent.r + parent.C @ rho
-                v = parent.v + ca.cross(parent.w, parent.C @ rho) + parent.C @ rho_dot
-                out[j.child] = Frame(r, C, v, w)
+                out[j.child] = Frame(node.r, C, node.v, w)
         return out
 
     def _node_motion(self, body_name: str, node: str, deformed: bool):
@@ -194,10 +190,15 @@ class _Builder:
             theta = ca.SX.zeros(3)
         return rho, theta, phi @ eta_dot, psi @ eta_dot
 
-    def node_velocity(self, frames, body_name: str, node: str):
+    def node_frame(self, frames, body_name: str, node: str, deformed: bool) -> Frame:
+        """Pose and velocity of the frame at a node: the body frame moved and turned by the
+        node's modal displacement and small rotation (slopes), their rates the node's
+        partial velocities."""
         f = frames[body_name]
-        rho, _, rho_dot, _ = self._node_motion(body_name, node, self.craft.second_order_terms)
-        return f.v + ca.cross(f.w, f.C @ rho) + f.C @ rho_dot
+        rho, theta, rho_dot, theta_dot = self._node_motion(body_name, node, deformed)
+        arm = f.C @ rho
+        return Frame(f.r + arm, f.C @ (ca.SX.eye(3) + skew(theta)), f.v + ca.cross(f.w, arm) + f.C @ rho_dot,
+                     f.w + f.C @ theta_dot)
 
     # ---- mass elements -----------------------------------------------------------
     def mass_elements(self, frames) -> list[MassElement]:
@@ -444,9 +445,7 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
         out.append((f"{wh.name}.speed", b.wheel_speed[wh.name], "rad/s"))
     frames_true = b.frames(deformed=True)
     for ins in craft.instruments:
-        C = frames_true[ins.body].C
-        if ins.node:
-            C = C @ (ca.SX.eye(3) + skew(b._node_motion(ins.body, ins.node, deformed=True)[1]))
+        C = b.node_frame(frames_true, ins.body, ins.node, deformed=True).C if ins.node else frames_true[ins.body].C
         out.append((f"{ins.name}.los", C_ib @ C @ ca.DM(ins.boresight), "1"))
     return Mechanics(xdot=xdot, outputs=out, plant_inputs=plant_inputs, mass_matrix=Mff, breakpoints=b.breakpoints)
 
@@ -485,7 +484,9 @@ def _attitude_outputs(orbit, t, C_ib, w, r):
 
 
 def _generalized_forces(b: _Builder, frames, u_all, rows, n_free_coords):
-    """Generalised forces Q (on u_all), potential energy V, plant inputs, joint torques."""
+    """Generalised forces Q (on u_all), potential energy V, plant inputs, joint torques.
+    A force at a node does work through the node's velocity, a torque through its angular
+    velocity (for a flexible body including the modal rotation rates): Q = J^T F."""
     craft, p, u = b.craft, b.p, b.u
     n = u_all.shape[0]
     Q = ca.SX.zeros(n)
@@ -547,10 +548,14 @@ def _generalized_forces(b: _Builder, frames, u_all, rows, n_free_coords):
     for th in craft.thrusters:
         cmd = new_input(f"{th.name}.thrust", 1, "N")
         thrust = ca.fmin(ca.fmax(cmd, 0), th.max_force) if math.isfinite(th.max_force) else ca.fmax(cmd, 0)
-        f = frames[th.body]
-        F_bus = f.C @ ca.DM(th.direction) * thrust
-        v_node = b.node_velocity(frames, th.body, th.node)
-        Q += ca.jacobian(v_node, u_all).T @ F_bus
+        F_bus = frames[th.body].C @ ca.DM(th.direction) * thrust
+        Q += ca.jacobian(b.node_frame(frames, th.body, th.node, craft.second_order_terms).v, u_all).T @ F_bus
+    for d in craft.disturbances:
+        C = frames[d.body].C
+        F_bus = C @ new_input(f"{d.name}.force", 3, "N")
+        T_bus = C @ new_input(f"{d.name}.torque", 3, "N m")
+        node = b.node_frame(frames, d.body, d.node, craft.second_order_terms)
+        Q += ca.jacobian(node.v, u_all).T @ F_bus + ca.jacobian(node.w, u_all).T @ T_bus
     return Q, V, plant_inputs, joint_torque
 
 

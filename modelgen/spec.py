@@ -141,6 +141,17 @@ class Thruster:
 
 
 @dataclass(frozen=True)
+class Disturbance:
+    """Injected force (N) and torque (N m) at a node of a body: plant inputs ``<name>.force``
+    and ``<name>.torque``, nominal zero, in the frame of the body (for a flexible body its
+    undeformed frame, not turned by the modes)."""
+
+    name: str
+    body: str
+    node: str
+
+
+@dataclass(frozen=True)
 class Instrument:
     """An instrument fixed to a body (at ``node`` of a flexible body, whose rotation by the
     modes then turns the line of sight); ``boresight`` is a direction in the body frame."""
@@ -172,6 +183,7 @@ class Spacecraft:
     joints: tuple[Joint, ...] = ()
     wheels: tuple[Wheel, ...] = ()
     thrusters: tuple[Thruster, ...] = ()
+    disturbances: tuple[Disturbance, ...] = ()
     instruments: tuple[Instrument, ...] = ()
     blocks: tuple[Block, ...] = ()
     second_order_terms: bool = False
@@ -475,20 +487,29 @@ def _wheel(t: _Table) -> Wheel:
     return w
 
 
-def _thruster(t: _Table) -> Thruster:
+def _node_ref(t: _Table) -> tuple[str, str]:
+    """``node = "body.node"``: the body and node names."""
     at = t.get("node", kind="str")
     if at.count(".") != 1:
         raise ModelError(t.source, t.key("node"), f"expected 'body.node', got {at!r}")
-    body, node = at.split(".")
+    return tuple(check_identifier(t.source, t.key("node"), part) for part in at.split("."))
+
+
+def _thruster(t: _Table) -> Thruster:
     th = Thruster(
-        name=t.get("name", kind="name"),
-        body=check_identifier(t.source, t.key("node"), body),
-        node=check_identifier(t.source, t.key("node"), node),
+        t.get("name", kind="name"),
+        *_node_ref(t),
         direction=t.get("direction", kind="unit3"),
         max_force=t.get("max_force", float("inf"), kind="positive"),
     )
     t.finish()
     return th
+
+
+def _disturbance(t: _Table) -> Disturbance:
+    d = Disturbance(t.get("name", kind="name"), *_node_ref(t))
+    t.finish()
+    return d
 
 
 def _instrument(t: _Table) -> Instrument:
@@ -562,6 +583,7 @@ def parse(data: dict, source: str = "<dict>", base: Path | None = None) -> Space
         joints=tuple(_joint(t) for t in root.tables("joint")),
         wheels=tuple(_wheel(t) for t in root.tables("wheel")),
         thrusters=tuple(_thruster(t) for t in root.tables("thruster")),
+        disturbances=tuple(_disturbance(t) for t in root.tables("disturbance")),
         instruments=tuple(_instrument(t) for t in root.tables("instrument")),
         blocks=tuple(_block(t) for t in root.tables("block")),
         second_order_terms=second,
@@ -611,14 +633,24 @@ def load(path: str | Path) -> Spacecraft:
     return parse(data, source=str(path), base=path.parent)
 
 
+def check_node(craft: Spacecraft, key: str, body: str, node: str) -> None:
+    """Raise unless ``body`` exists and has ``node``."""
+    try:
+        nodes = craft.body_nodes(body)
+    except KeyError:
+        raise ModelError(craft.source, key, f"unknown body {body!r}") from None
+    if node not in nodes:
+        raise ModelError(craft.source, key, f"body {body!r} has no node {node!r} (nodes: {', '.join(nodes) or 'none'})")
+
+
 def validate(craft: Spacecraft) -> None:
     """Cross-checks: unique names, joints forming a tree rooted at the bus, known nodes."""
     src = craft.source
     seen: dict[str, str] = {}
     groups = (
         ("rigid_body", craft.rigid_bodies), ("flexible_body", craft.flexible_bodies), ("joint", craft.joints),
-        ("wheel", craft.wheels), ("thruster", craft.thrusters), ("instrument", craft.instruments),
-        ("block", craft.blocks),
+        ("wheel", craft.wheels), ("thruster", craft.thrusters), ("disturbance", craft.disturbances),
+        ("instrument", craft.instruments), ("block", craft.blocks),
     )
     for group, items in groups:
         for i, item in enumerate(items):
@@ -630,11 +662,7 @@ def validate(craft: Spacecraft) -> None:
     attached: dict[str, str] = {}
     for i, j in enumerate(craft.joints):
         key = f"joint[{i}]"
-        if j.parent not in bodies:
-            raise ModelError(src, f"{key}.parent", f"unknown body {j.parent!r}")
-        if j.parent_node not in craft.body_nodes(j.parent):
-            raise ModelError(src, f"{key}.parent", f"body {j.parent!r} has no node {j.parent_node!r} "
-                                                    f"(nodes: {', '.join(craft.body_nodes(j.parent)) or 'none'})")
+        check_node(craft, f"{key}.parent", j.parent, j.parent_node)
         if j.child not in bodies or j.child == "bus":
             raise ModelError(src, f"{key}.child", f"unknown body {j.child!r} (the bus cannot be a child)")
         if j.child in attached:
@@ -652,9 +680,9 @@ def validate(craft: Spacecraft) -> None:
             if cur in chain:
                 raise ModelError(src, "joint", f"joints form a loop through {' -> '.join(chain + [cur])}")
             chain.append(cur)
-    for i, th in enumerate(craft.thrusters):
-        if th.body not in bodies or th.node not in craft.body_nodes(th.body):
-            raise ModelError(src, f"thruster[{i}].node", f"unknown node {th.body}.{th.node}")
+    for group, items in (("thruster", craft.thrusters), ("disturbance", craft.disturbances)):
+        for i, item in enumerate(items):
+            check_node(craft, f"{group}[{i}].node", item.body, item.node)
     flexible = {fb.name for fb in craft.flexible_bodies}
     for i, ins in enumerate(craft.instruments):
         if ins.body not in bodies:

@@ -257,6 +257,12 @@ class NumpyModel:
             rho, shapes = self.bodies[th.body].nodes[th.node]
             self.thrusters.append((th.max_force, th.body, node_transform(rho), shapes, np.array(th.direction),
                                    external(f"{th.name}.thrust")))
+        # disturbances: (body, the node's [v; w] from its body's, shapes there, force and torque inputs)
+        self.disturbances = []
+        for d in craft.disturbances:
+            rho, shapes = self.bodies[d.body].nodes[d.node]
+            self.disturbances.append((d.body, node_transform(rho), shapes, external(f"{d.name}.force"),
+                                      external(f"{d.name}.torque")))
 
     # ---- kinematics --------------------------------------------------------------
     def joint_motion(self, t: float, x: np.ndarray) -> dict:
@@ -331,7 +337,8 @@ class NumpyModel:
         return M, bias, G
 
     def forces(self, x: np.ndarray, u_in: np.ndarray, G: dict) -> np.ndarray:
-        """Generalised forces: inputs, modal stiffness and damping, drives, wheels, thrusters."""
+        """Generalised forces: inputs, modal stiffness and damping, drives, wheels, thrusters,
+        disturbances (a node force through the node's velocity, a torque through its rate)."""
         Q = np.zeros(self.n_speeds)
 
         def inp(i):
@@ -360,13 +367,24 @@ class NumpyModel:
             Q[k] += tau
         for max_force, body, X, shapes, direction, i_thrust in self.thrusters:
             thrust = min(max(inp(i_thrust), 0.0), max_force)
-            if thrust == 0.0:
-                continue
-            J = X[:3] @ G[body]  # node velocity in the body frame
-            if shapes is not None:
-                J[:, self.bodies[body].modes] += shapes[:3]
-            Q += J.T @ (direction * thrust)
+            if thrust != 0.0:
+                Q += self.node_jacobian(G, body, X, shapes)[:3].T @ (direction * thrust)
+        for body, X, shapes, i_force, i_torque in self.disturbances:
+            load = np.zeros(6)  # [force; torque] in the body frame
+            if i_force is not None:
+                load[:3] = u_in[i_force]
+            if i_torque is not None:
+                load[3:] = u_in[i_torque]
+            Q += self.node_jacobian(G, body, X, shapes).T @ load
         return Q
+
+    def node_jacobian(self, G: dict, body: str, X: np.ndarray, shapes) -> np.ndarray:
+        """[v; w] of a node in its body's frame over u (6 x n_speeds): the frame origin's
+        carried to the node, plus the mode shapes (displacements; rotations, the slopes)."""
+        J = X @ G[body]
+        if shapes is not None:
+            J[:, self.bodies[body].modes] += shapes
+        return J
 
     def gravity_gradient(self, t: float, C_ib: np.ndarray, M: np.ndarray) -> np.ndarray:
         """Gravity-gradient torque (bus axes) at time ``t`` on the circular reference orbit."""

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from modelgen.modal import from_lumped_masses
-from modelgen.spec import Drive, Driver, FlexibleBody, Instrument, Joint, RigidBody, Spacecraft, Wheel
+from modelgen.spec import Disturbance, Drive, Driver, FlexibleBody, Instrument, Joint, RigidBody, Spacecraft, Wheel
 
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -48,3 +50,12 @@ def observatory(*, kinematic: bool = True, damping: float = 0.0, second_order: b
     return Spacecraft("observatory", bus, rigid_bodies=(payload,), flexible_bodies=(boom, array), joints=joints,
                       wheels=wheels, instruments=(Instrument("antenna_los", "antenna", (1.0, 0.0, 0.0)),),
                       blocks=tuple(blocks), second_order_terms=second_order)
+
+
+def disturbed(craft: Spacecraft) -> Spacecraft:
+    """An :func:`observatory` with disturbances at a bus node, a boom node and a node "feed"
+    added to the antenna (a rigid body beyond the gimbal on the boom tip)."""
+    antenna = replace(craft.rigid_bodies[0], nodes={"feed": (0.2, -0.1, 0.4)})
+    return replace(craft, rigid_bodies=(antenna,), disturbances=(
+        Disturbance("bus_kick", "bus", "tip_of_bus"), Disturbance("boom_kick", "boom", "n2"),
+        Disturbance("feed_kick", "antenna", "feed")))

@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from models import observatory
+from models import disturbed, observatory
 from modelgen import spec
 from modelgen.embedded import default_model
 from sim.numpy_model import NumpyModel
@@ -46,10 +46,14 @@ def assert_same_xdot(plant, model, t, x, u, rtol):
 # difference of the two formulations near cond * eps = 1e-11 of the largest acceleration
 # (measured 1e-13); 1e-9 keeps a margin of 100 while a missing or wrong velocity term
 # (Coriolis, gyroscopic, the joint-angle derivatives of M) changes xdot at 1e-3 or more.
-@pytest.mark.parametrize("craft", [observatory(kinematic=True, damping=0.01), observatory(kinematic=False)],
+# Both with disturbance forces and torques at a bus node, a boom node (mode shapes and slopes)
+# and a node of the gimballed antenna (turned by the joint angles), random like every input.
+@pytest.mark.parametrize("craft", [disturbed(observatory(kinematic=True, damping=0.01)),
+                                   disturbed(observatory(kinematic=False))],
                          ids=["kinematic-gimbal-damped", "free-gimbal"])
 def test_numpy_model_matches_generated_plant(compile_plant, craft):
     plant = compile_plant(craft)
+    assert {"bus_kick.force", "boom_kick.torque", "feed_kick.force"} <= set(plant.inputs.by_label)
     model = NumpyModel(craft, plant.states, plant.inputs)
     rng = np.random.default_rng(7)
     for _ in range(8):
@@ -61,7 +65,8 @@ def test_numpy_model_matches_generated_plant(compile_plant, craft):
 def test_numpy_model_matches_generated_uars(compile_plant):
     """The full UARS model: a flexible body behind a drive, two-axis gimbals, a stepper
     driver (times inside and between pulses), wheel torque and speed limits, thrusters,
-    and the gravity-gradient torque along the orbit. Without its controller blocks, which
+    disturbance forces and torques at the IM mounts, and the gravity-gradient torque along
+    the orbit. Without its controller blocks, which
     the NumPy model does not have, so that the thrusters and drives take external inputs."""
     craft = replace(spec.load(default_model()), blocks=(), aliases=())
     plant = compile_plant(craft)
@@ -72,7 +77,9 @@ def test_numpy_model_matches_generated_uars(compile_plant):
         x[plant.states.index("rw_skew.speed")] = 260.0  # beyond max_speed: the limiter acts
         u = plant.inputs.vector({"rw_skew.torque": 0.5, "bus.torque": rng.normal(size=3),
                                  "oa_1.thrust": 30.0, "oa_2.thrust": 5.0, "oa_3.thrust": -1.0,
-                                 "sad.axis0.motor_rate": 0.2})
+                                 "sad.axis0.motor_rate": 0.2,
+                                 **{f"{d}_disturbance.{kind}": rng.normal(scale=20.0, size=3)
+                                    for d in ("mls", "haloe", "sad") for kind in ("force", "torque")}})
         # cond(M) = 8e7 (wheel and drive axes against the 5900 kg bus): round-off may reach
         # cond * eps = 2e-8 in the worst case; measured 1e-11, so 1e-8 still shows any wrong term
         assert_same_xdot(plant, model, t, x, u, rtol=1e-8)

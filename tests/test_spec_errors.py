@@ -53,6 +53,10 @@ GOOD = textwrap.dedent("""
     axis = [1.0, 0.0, 0.0]
     spin_inertia = 0.05
 
+    [[disturbance]]
+    name = "boom_shake"
+    node = "boom.n2"
+
     [[block]]
     name = "damper"
     kind = "gain"
@@ -80,6 +84,7 @@ def test_good_description_loads(model_dir):
     assert craft.flexible_bodies[0].modal.n_modes == 2
     np.testing.assert_allclose(craft.flexible_bodies[0].modal.damping, 0.005)
     assert craft.joints[1].drives[0].driver.frequency == 0.2
+    assert craft.disturbances == (spec.Disturbance("boom_shake", "boom", "n2"),)
 
 
 BAD = [
@@ -106,6 +111,14 @@ BAD = [
      "proper rotation matrix"),
     ("damping list of the wrong length", ("damping = 0.005", "damping = [0.01]"), "expected 2 ratios"),
     ("not TOML", ("[spacecraft]", "[spacecraft"), "not valid TOML"),
+    ("disturbance at an unknown node", ('node = "boom.n2"', 'node = "boom.n7"'),
+     "disturbance[0].node: body 'boom' has no node 'n7' (nodes: n0, n1, n2)"),
+    ("disturbance on an unknown body", ('node = "boom.n2"', 'node = "mast.n2"'), "disturbance[0].node: unknown body 'mast'"),
+    ("disturbance node not body.node", ('node = "boom.n2"', 'node = "n2"'), "disturbance[0].node: expected 'body.node'"),
+    ("disturbance bad name", ('name = "boom_shake"', 'name = "boom shake"'), "disturbance[0].name: expected a name"),
+    ("disturbance duplicate name", ('name = "boom_shake"', 'name = "rw1"'), "disturbance[0].name: duplicate name 'rw1'"),
+    ("disturbance unknown key", ('node = "boom.n2"', 'node = "boom.n2"\nframe = "inertial"'),
+     "disturbance[0].frame: unknown key"),
 ]
 
 
