@@ -4,6 +4,10 @@ File layout::
 
     /time               float64 (n,), attribute units = "s"
     /signals/<label>    float64 (n, width), or (n,) for width 1; attribute units
+    /states/<name>      float64 (n, width): the continuous state "x" and the held discrete
+                        state "zd" at every sample; attribute labels (JSON list)
+    /run/<name>         float64 (width,): the run's constant vectors, inputs "u" and
+                        parameters "p"; attribute labels (JSON list)
     /committed_rows     int64 scalar: rows complete in every dataset
     root attributes     format, model_hash, scenario, settings (JSON), seed,
                         csisynth_version, start_time, status
@@ -43,6 +47,7 @@ __all__ = [
     "ResultWriter",
     "RunMetadata",
     "UnknownSignalError",
+    "csisynth_version",
     "read_result",
 ]
 
@@ -81,6 +86,9 @@ class Result:
     signals: dict[str, np.ndarray]
     units: dict[str, str]
     metadata: dict[str, Any]
+    states: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (n, width)
+    vectors: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (width,)
+    labels: dict[str, list[str]] = field(default_factory=dict)  # scalar labels of states and vectors
 
     def signal(self, label: str) -> np.ndarray:
         """Return the samples of ``label``; unknown labels name close matches."""
@@ -105,9 +113,11 @@ def validate_label(label: str) -> str:
 class ResultWriter:
     """Write a run to an HDF5 file chunk by chunk, readable after a crash.
 
-    ``signals`` maps label -> (width, units) in output order.  Use as a context
-    manager: a normal exit records status "completed", an exception records
-    "failed: <exception>" and keeps the data written so far.
+    ``signals`` maps label -> (width, units) in output order; ``states`` maps a
+    state name ("x", "zd") to its scalar labels; ``vectors`` a constant vector's name
+    ("u", "p") to (values, scalar labels).  Use as a context manager: a normal exit
+    records status "completed", an exception records "failed: <exception>" and keeps
+    the data written so far.
     """
 
     def __init__(
@@ -117,6 +127,8 @@ class ResultWriter:
         metadata: RunMetadata,
         chunk_rows: int = 1024,
         overwrite: bool = False,
+        states: Mapping[str, list[str]] | None = None,
+        vectors: Mapping[str, tuple[np.ndarray, list[str]]] | None = None,
     ) -> None:
         self.path = Path(path)
         if chunk_rows < 1:
@@ -147,7 +159,7 @@ class ResultWriter:
         attrs["settings"] = settings
         if metadata.seed is not None:
             attrs["seed"] = int(metadata.seed)
-        attrs["csisynth_version"] = _csisynth_version()
+        attrs["csisynth_version"] = csisynth_version()
         attrs["start_time"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
         attrs.create("status", _status_bytes("running"), dtype=f"S{_STATUS_BYTES}")
 
@@ -163,6 +175,18 @@ class ResultWriter:
                 chunks=(chunk_rows,) + shape[1:], dtype="f8")
             ds.attrs["units"] = units[label]
             self._datasets[label] = ds
+        self._states: dict[str, h5py.Dataset] = {}
+        if states:
+            group = self._file.create_group("states", track_order=True)
+            for name, labels in states.items():
+                ds = group.create_dataset(name, shape=(0, len(labels)), maxshape=(None, len(labels)),
+                                          chunks=(chunk_rows, len(labels)) if labels else True, dtype="f8")
+                ds.attrs["labels"] = json.dumps(list(labels))
+                self._states[name] = ds
+        if vectors:
+            group = self._file.create_group("run", track_order=True)
+            for name, (values, labels) in vectors.items():
+                group.create_dataset(name, data=np.asarray(values, dtype="f8")).attrs["labels"] = json.dumps(list(labels))
         self._committed = self._file.create_dataset("committed_rows", data=np.int64(0))
         self._rows = 0
         self._file.swmr_mode = True
@@ -173,8 +197,10 @@ class ResultWriter:
         """Number of committed rows."""
         return self._rows
 
-    def append(self, t: np.ndarray, values: Mapping[str, np.ndarray]) -> None:
-        """Append samples at times ``t`` (m,); ``values[label]`` is (m, width).
+    def append(self, t: np.ndarray, values: Mapping[str, np.ndarray],
+               states: Mapping[str, np.ndarray] | None = None) -> None:
+        """Append samples at times ``t`` (m,); ``values[label]`` is (m, width),
+        ``states[name]`` (m, width) for every state the file was created with.
 
         Width-1 signals may also be given as (m,).  Returns once the chunk is
         committed to the file.
@@ -190,11 +216,18 @@ class ResultWriter:
         if missing or extra:
             raise ValueError(f"append: missing signals {missing}, unexpected signals {extra}")
         rows = {label: self._checked(label, values[label], m) for label in self._widths}
+        states = states or {}
+        if set(states) != set(self._states):
+            raise ValueError(f"append: states {sorted(states)}, expected {sorted(self._states)}")
+        for name, ds in self._states.items():
+            if np.shape(states[name]) != (m, ds.shape[1]):
+                raise ValueError(f"state {name!r}: expected shape {(m, ds.shape[1])}, got {np.shape(states[name])}")
         if m == 0:
             return
 
         start, stop = self._rows, self._rows + m
-        for ds, data in [(self._time, t), *((self._datasets[k], v) for k, v in rows.items())]:
+        for ds, data in [(self._time, t), *((self._datasets[k], v) for k, v in rows.items()),
+                         *((ds, states[k]) for k, ds in self._states.items())]:
             ds.resize(stop, axis=0)
             ds[start:stop] = data
         self._file.flush()
@@ -251,12 +284,17 @@ def read_result(path: str | Path) -> Result:
             group = f["signals"]
             signals = {label: _committed(path, group[label], rows) for label in group}
             units = {label: str(group[label].attrs["units"]) for label in group}
+            states = {name: _committed(path, ds, rows) for name, ds in f.get("states", {}).items()}
+            vectors = {name: ds[()] for name, ds in f.get("run", {}).items()}
+            labels = {name: json.loads(ds.attrs["labels"])
+                      for name, ds in [*f.get("states", {}).items(), *f.get("run", {}).items()]}
         except KeyError as exc:
             raise ResultFileError(f"{path}: incomplete csisynth result file ({_one_line(exc)})") from None
         metadata = {key: _python(value) for key, value in f.attrs.items() if key != "format"}
     metadata["settings"] = json.loads(metadata["settings"])
     metadata.setdefault("seed", None)
-    return Result(time=time, signals=signals, units=units, metadata=metadata)
+    return Result(time=time, signals=signals, units=units, metadata=metadata, states=states, vectors=vectors,
+                  labels=labels)
 
 
 def _committed(path: Path, ds: h5py.Dataset, rows: int) -> np.ndarray:
@@ -280,7 +318,8 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def _csisynth_version() -> str:
+def csisynth_version() -> str:
+    """The installed csisynth version (stored with every result)."""
     try:
         return importlib.metadata.version("csisynth")
     except importlib.metadata.PackageNotFoundError:

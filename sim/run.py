@@ -86,16 +86,22 @@ class Trajectory:
 
 
 class Stepper:
-    """The compiled tick loop of one plant and one set of integrator settings."""
+    """The compiled tick loop of one plant and one set of integrator settings. ``differentiable``:
+    the plant's functions come from the saved CasADi graphs instead of the generated C (which carries
+    first derivatives of the ode only), so the loop can be differentiated (sensitivity equations
+    need second derivatives of the ode); the CasADi virtual machine runs them some 10x slower."""
 
-    def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings()):
+    def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(),
+                 differentiable: bool = False):
         self.plant, self.settings = plant, settings
         dt, m = plant.base_tick, settings.log_substeps
         nx, nz, nu, npar = (plant.states.size, plant.discrete.size, plant.inputs.size, plant.parameters.size)
         tau = ca.MX.sym("tau")
         x = ca.MX.sym("x", nx)
         pa = ca.MX.sym("p_aug", 1 + npar + nz + nu)  # [t_k, p, zd, u]
-        ode = plant.ode(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
+        ode_fn, update, outputs = ((plant.graph("ode"), plant.graph("update"), plant.graph("outputs"))
+                                   if differentiable else (plant.ode, plant.update_fn, plant.output_fn))
+        ode = ode_fn(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
         dae = ca.Function("tick_ode", [tau, x, ca.MX(0, 1), pa, ca.MX(0, 1)],
                           [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)], ca.dyn_in(), ca.dyn_out())
         grid = [dt * (i + 1) / m for i in range(m)]
@@ -111,13 +117,13 @@ class Stepper:
         xk, zk = ca.MX.sym("x", nx), ca.MX.sym("zd", nz)
         k, u, p = ca.MX.sym("k"), ca.MX.sym("u", nu), ca.MX.sym("p", npar)
         tk = k * dt
-        z_new = plant.update_fn(tk, k, xk, zk, u, p)
+        z_new = update(tk, k, xk, zk, u, p)
         xf = self.integrator(x0=xk, p=ca.vertcat(tk, p, z_new, u))["xf"]
         x_log = ca.horzcat(xk, xf[:, :-1])
         t_log = tk + ca.DM([dt * i / m for i in range(m)]).T
-        y_log = plant.output_fn.map(m)(t_log, x_log, z_new, u, p)
-        self.step = ca.Function("step", [xk, zk, k, u, p], [xf[:, -1], z_new, y_log],
-                                ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y"])
+        y_log = outputs.map(m)(t_log, x_log, z_new, u, p)
+        self.step = ca.Function("step", [xk, zk, k, u, p], [xf[:, -1], z_new, y_log, x_log],
+                                ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y", "x_log"])
         self._loops: dict[int, ca.Function] = {}
 
     def loop(self, n: int) -> ca.Function:
@@ -127,7 +133,8 @@ class Stepper:
 
     def run(self, duration: float, x0=None, zd0=None, u=None, p=None, sink=None, progress=None) -> Trajectory:
         """Simulate whole ticks from t = 0 to the first tick boundary at or after ``duration`` s.
-        ``sink(t, y)`` receives each chunk as it is done; the last row is the final state."""
+        ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
+        discrete state, i.e. after the update of the tick); the last row is the final state."""
         plant, s = self.plant, self.settings
         n_ticks = max(1, math.ceil(duration / plant.base_tick - 1e-9))
         x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
@@ -140,7 +147,7 @@ class Stepper:
             n = min(s.chunk_ticks, n_ticks - k0)
             ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
             try:
-                X, Z, Y = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
+                X, Z, Y, XL = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
             except RuntimeError as exc:
                 self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
             if not (np.isfinite(X).all() and np.isfinite(Y).all()):
@@ -151,14 +158,14 @@ class Stepper:
             times.append(t)
             ys.append(y)
             if sink is not None:
-                sink(t, y)
+                sink(t, y, XL.T, np.repeat(Z, s.log_substeps, axis=1).T)
             if progress is not None:
                 progress(n)
             k0 += n
         t_end = n_ticks * plant.base_tick
         y_end = plant.y(t_end, x, zd, u, p)[None, :]
         if sink is not None:
-            sink(np.array([t_end]), y_end)
+            sink(np.array([t_end]), y_end, x[None, :], zd[None, :])
         times.append([t_end])
         ys.append(y_end)
         return Trajectory(np.concatenate(times), np.vstack(ys), x, zd, plant)
@@ -168,7 +175,7 @@ class Stepper:
         plant = self.plant
         for k in range(k0, k0 + n):
             try:
-                x_next, z_next, Y = (np.array(a) for a in self.step(x, zd, k, u, p))
+                x_next, z_next, Y, XL = (np.array(a) for a in self.step(x, zd, k, u, p))
                 good = np.isfinite(x_next).all() and np.isfinite(Y).all()
             except RuntimeError:
                 good = False
@@ -182,6 +189,6 @@ class Stepper:
                     f"(results kept up to t = {t:.6g} s); fastest states: {names}") from None
             if sink is not None:
                 m = self.settings.log_substeps
-                sink((k + np.arange(m) / m) * plant.base_tick, Y.T)
+                sink((k + np.arange(m) / m) * plant.base_tick, Y.T, XL.T, np.repeat(z_next.T, m, axis=0))
             x, zd = x_next.ravel(), z_next.ravel()
         raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({reason}) but not when rerun tick by tick")

@@ -28,11 +28,13 @@ def run_scenario(plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool
     meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
     n_ticks = round(scenario.duration / plant.base_tick)
     stepper = Stepper(plant, scenario.integrator)
-    with ResultWriter(out, signals, meta, overwrite=overwrite) as writer, \
+    states = {"x": plant.states.scalar_labels(), "zd": plant.discrete.scalar_labels()}
+    vectors = {"u": (u, plant.inputs.scalar_labels()), "p": (p, plant.parameters.scalar_labels())}
+    with ResultWriter(out, signals, meta, overwrite=overwrite, states=states, vectors=vectors) as writer, \
             tqdm(total=n_ticks, unit="tick", disable=not progress or n_ticks < PROGRESS_MIN_TICKS,
                  desc=scenario.name) as bar:
-        def sink(t, y):
-            writer.append(t, {e.label: y[:, e.slice] for e in plant.outputs.entries})
+        def sink(t, y, x, zd):
+            writer.append(t, {e.label: y[:, e.slice] for e in plant.outputs.entries}, {"x": x, "zd": zd})
 
         traj = stepper.run(scenario.duration, x0=x0, u=u, p=p, sink=sink, progress=bar.update)
     log(f"{scenario.name}: {scenario.duration:g} s simulated, {len(traj.time)} samples -> {out}")

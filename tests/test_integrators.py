@@ -38,6 +38,6 @@ def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_pla
     stepper = Stepper(plant, IntegratorSettings(method="rk4", rk_steps_per_tick=1))  # unstable: h w >> 2.8
     x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
     with pytest.raises(SimulationError, match=r"integration failed between t = [0-9.]+ s") as info:
-        stepper.run(200.0, x0=x0, sink=lambda t, y: kept.append(t))
+        stepper.run(200.0, x0=x0, sink=lambda t, *_: kept.append(t))
     assert "fastest states" in str(info.value)
     assert kept and np.all(np.isfinite(np.concatenate(kept)))
