@@ -10,6 +10,9 @@
   C    the CasADi expressions without C codegen: the synthesised System's SX Functions
        evaluated by CasADi's virtual machine, the same CVODES tick integrator
 
+  L    linear analysis: linearisation and the frequency response of every source -> line of
+       sight channel (against python-control's frequency_response), RMS-jitter gradient
+
 Each variant runs in a fresh process, one after another, so that its memory figure is its
 own: the growth of the peak resident set (ru_maxrss) over the run, setup excluded. A
 variant whose first ticks predict more than its time budget runs the longest whole number
@@ -38,6 +41,9 @@ PROBE_TICKS = 16        # ticks timed to predict a variant's cost
 TARGET_700 = 0.5        # s wall for 700 s (issue)
 TARGET_RATIO = 50.0     # A faster than B, per simulated second (issue)
 TARGET_ORBITS = 12.0    # s wall for three orbits (issue)
+TARGET_LINEAR = 1.0     # s: linearise + 1000-point Bode of every source -> line-of-sight channel (issue)
+TARGET_GRADIENT = 1.0   # s: gradient of an RMS jitter with respect to 50 parameters (issue)
+BODE_POINTS = 1000
 LABELS = {"A": "A   generated C, Stepper, CVODES Adams", "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
           "B": "B   NumPy + solve_ivp DOP853",
           "C": "C   CasADi SX VM (no codegen), CVODES Adams"}
@@ -196,6 +202,39 @@ def _reference(directory: str, duration: float) -> np.ndarray:
     return Stepper(plant, scenario.integrator).run(duration, x0=x0, u=u, p=p).x_final
 
 
+def _linear(directory: str) -> dict:
+    """Linear analysis, cold (a fresh process): linearise at the nominal point and the 1000-point
+    frequency response of every default source to every line-of-sight component, against
+    python-control's frequency_response of the same model; the gradient of an RMS jitter with respect
+    to 50 parameters (modal damping and frequencies first), cold and warm."""
+    import control
+
+    from sim import jitter, linear, sensitivity
+    from sim.plant import Plant
+
+    plant = Plant(directory)
+    op = linear.OperatingPoint.nominal(plant)
+    t0 = time.perf_counter()
+    sources, insts = linear.default_sources(plant), linear.instruments(plant)
+    sys = linear.linearize(plant, op, sources, [f"{i}{linear.LOS_ANGLE}" for i in insts])
+    omega = 2 * np.pi * np.logspace(-2, np.log10(20.0), BODE_POINTS)
+    t1 = time.perf_counter()
+    H = linear.frequency_response(sys, omega)
+    t2 = time.perf_counter()
+    H_ref = np.asarray(control.frequency_response(sys, omega).frdata).transpose(2, 0, 1)
+    t3 = time.perf_counter()
+    labels = [lab for lab in plant.parameters.scalar_labels() if ".damping[" in lab or ".frequency[" in lab][:50]
+    args = (plant, op, sources[0], f"{insts[0]}{linear.LOS_ANGLE}[0]", jitter.Weight("rpe", window=2.0))
+    t4 = time.perf_counter()
+    sens = sensitivity.sensitivities(*args, labels)
+    t5 = time.perf_counter()
+    sensitivity.sensitivities(*args[:2], sources[1], *args[3:], labels)
+    t6 = time.perf_counter()
+    return {"linearize": t1 - t0, "response": t2 - t1, "response_ref": t3 - t2, "channels": H.shape[1] * H.shape[2],
+            "states": sys.nstates, "response_diff": float(np.max(np.abs(H - H_ref)) / np.max(np.abs(H_ref))),
+            "gradient_cold": t5 - t4, "gradient_warm": t6 - t5, "parameters": len(labels), "rms": sens.value}
+
+
 def _in_child(ctx, fn, *args):
     with ctx.Pool(1) as pool:
         return pool.apply(fn, args)
@@ -288,6 +327,18 @@ def main(argv=None) -> int:
         wall = orbits[0]["wall"] / orbits[0]["duration"] * ORBITS
         print(f"  A: three orbits in <= {TARGET_ORBITS} s wall: {wall:.1f} s{projected(orbits[0], ORBITS)}, "
               f"{verdict(wall <= TARGET_ORBITS)}")
+    lin = _in_child(ctx, _linear, directory)
+    bode = lin["linearize"] + lin["response"]
+    print(f"\nlinear analysis (fresh process, nominal point; {lin['states']} states):")
+    print(f"  linearise {lin['linearize']:.2f} s, {BODE_POINTS}-point response of {lin['channels']} source -> "
+          f"line-of-sight channels {lin['response']:.2f} s; python-control frequency_response of the same "
+          f"model {lin['response_ref']:.2f} s ({lin['response_ref'] / lin['response']:.1f}x; max difference "
+          f"{lin['response_diff']:.1e} of the largest |H|)")
+    print(f"  RMS-jitter gradient, {lin['parameters']} parameters: {lin['gradient_cold']:.2f} s cold, "
+          f"{lin['gradient_warm']:.2f} s warm (another source)")
+    print(f"  linearise + Bode of every channel in <= {TARGET_LINEAR} s: {bode:.2f} s, {verdict(bode <= TARGET_LINEAR)}")
+    print(f"  gradient for 50 parameters in <= {TARGET_GRADIENT} s: {lin['gradient_cold']:.2f} s cold, "
+          f"{verdict(lin['gradient_cold'] <= TARGET_GRADIENT)}")
     print(f"\npeak RSS: growth of ru_maxrss over the run, setup excluded; bench wall time "
           f"{time.perf_counter() - t_start:.0f} s")
     return 0

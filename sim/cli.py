@@ -11,8 +11,10 @@ import sys
 from pathlib import Path
 
 from .commands import add_command
+from .commands_batch import register as register_batch_commands
 from .commands_linear import register as register_linear_commands
 from .commands_results import register as register_result_commands
+from .commands_tune import register as register_tune_commands
 from .compare import ComparisonError
 from .plant import PlantError
 from .results import ResultFileError, UnknownSignalError
@@ -29,6 +31,8 @@ EPILOG = """examples:
   csi report out/mls.h5                     an HTML page of a run
   csi compare out/mls.h5 flight.csv --map bus.rate[0]=roll_rate
   csi export out/mls.h5 --signals bus.rate --out rates.csv
+  csi montecarlo mls-scan --duration 20 --runs 8 --vary bus.mass=normal:2% --metric bus.rate[0]:rms
+  csi tune all-payloads --duration 30 --signal bus.attitude[0] --tune acs.gain[9]=500:10000
 """
 
 USER_ERRORS = (PlantError, ScenarioError, ResultFileError, UnknownSignalError, ComparisonError, FileExistsError)
@@ -94,31 +98,19 @@ def _plant_for(args):
 
 
 def cmd_scenarios(args) -> int:
-    from .scenario import load_scenarios
+    from .scenario import load_scenarios, scenarios_file
 
-    for sc in load_scenarios(_scenarios_file(_model_arg(args.model))).values():
+    for sc in load_scenarios(scenarios_file(_model_arg(args.model))).values():
         print(f"{sc.name:16s} {sc.duration:8.1f} s  {sc.description}")
     return 0
 
 
-def _scenarios_file(model: Path) -> Path:
-    path = model.with_name(model.stem + ".scenarios.toml")
-    if not path.is_file():
-        raise ScenarioError(f"{model}: no scenarios file beside it (expected {path.name})")
-    return path
-
-
 def cmd_simulate(args) -> int:
-    from .scenario import load_scenarios
+    from .scenario import named_scenario
     from .session import run_scenario
 
     plant, model = _plant_for(args)
-    scenarios = load_scenarios(_scenarios_file(model))
-    if args.name not in scenarios:
-        raise ScenarioError(f"unknown scenario {args.name!r} (known: {', '.join(scenarios)})")
-    sc = scenarios[args.name].with_overrides(args.set or [])
-    if args.duration is not None:
-        sc = sc.with_overrides([f"duration={args.duration}"])
+    sc = named_scenario(model, args.name, args.set, args.duration)
     out = Path(args.out or f"out/{sc.name}.h5")
     run_scenario(plant, sc, out, overwrite=args.overwrite, progress=not args.quiet, log=_say(args))
     if args.plots:
@@ -133,15 +125,12 @@ def cmd_simulate(args) -> int:
 def cmd_validate(args) -> int:
     from . import validation
     from .results import read_result
-    from .scenario import load_scenarios
+    from .scenario import named_scenario
     from .session import run_scenario
 
     plant, model = _plant_for(args)
-    scenarios = load_scenarios(_scenarios_file(model))
     for case, reduce in validation.CASES.items():
-        sc = scenarios[case]
-        if args.duration is not None:
-            sc = sc.with_overrides([f"duration={args.duration}"])
+        sc = named_scenario(model, case, duration=args.duration)
         out = Path(args.out) / f"{case}.h5"
         run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
         print(validation.format_checks(case, reduce(read_result(out)), out))
@@ -198,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_linear_commands(sub)
     register_result_commands(sub)
+    register_tune_commands(sub)
+    register_batch_commands(sub)
     return parser
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .commands import add_command
+from .commands_tune import METRIC_CHOICES, metric_args
 from .plant import PlantError
 
 
@@ -20,8 +21,21 @@ def _plant_for(args):
 
 
 def _op(plant, args):
+    """The nominal operating point, or a result's state at ``--time`` (``--at-result``), then ``--set``."""
+    import dataclasses
+
     from .linear import OperatingPoint
 
+    if args.at_result:
+        from .results import read_result
+
+        if args.time is None:
+            raise PlantError("--at-result needs --time T (s): the instant to linearise at")
+        op = OperatingPoint.from_result(plant, read_result(args.at_result), args.time)
+    elif args.time is not None:
+        raise PlantError("--time needs --at-result RESULT.h5")
+    else:
+        op = OperatingPoint.nominal(plant)
     values = {"states": {}, "parameters": {}}
     for item in args.set or []:
         key, sep, value = item.partition("=")
@@ -37,7 +51,8 @@ def _op(plant, args):
             values["parameters"][key] = number
         else:
             raise PlantError(plant.parameters.unknown(key) + " (nor a state)")
-    return OperatingPoint.nominal(plant, **values)
+    return dataclasses.replace(op, x=plant.states.vector(values["states"], op.x),
+                               p=plant.parameters.vector(values["parameters"], op.p))
 
 
 def _weight(args):
@@ -149,10 +164,21 @@ def cmd_jitter(args) -> int:
 
 def cmd_sensitivity(args) -> int:
     from . import sensitivity
+    from .commands_tune import WEIGHTED, time_domain_sensitivity
 
-    plant = _plant_for(args)
-    s = sensitivity.sensitivities(plant, _op(plant, args), args.input, args.output, _weight(args), args.parameter)
-    print(f"{args.metric} of {args.output} under unit white noise at {args.input}, flexible modes")
+    if args.scenario:
+        s = time_domain_sensitivity(args)
+        print(f"{args.metric} of {args.signal} in scenario {args.scenario} (window {args.window:g} s), "
+              "forward sensitivities")
+    else:
+        if not (args.input and args.output):
+            raise PlantError("give --input and --output (linear model), or --scenario and --signal (time domain)")
+        if args.metric not in WEIGHTED:
+            raise PlantError(f"--metric {args.metric} is a time-domain peak: use it with --scenario")
+        plant = _plant_for(args)
+        s = sensitivity.sensitivities(plant, _op(plant, args), args.input, args.output, _weight(args),
+                                      args.parameter)
+        print(f"{args.metric} of {args.output} under unit white noise at {args.input}, flexible modes")
     print(s.format(args.top))
     return 0
 
@@ -168,6 +194,8 @@ def register(subparsers) -> None:
         p.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
         p.add_argument("--set", action="append", metavar="LABEL=VALUE",
                        help="operating point: a state or parameter value (default nominal)")
+        p.add_argument("--at-result", metavar="RESULT.h5", help="linearise at the state of a simulation result ...")
+        p.add_argument("--time", type=float, help="... at its last sample at or before this time, s")
 
     p = add("linearize", cmd_linearize, "linearise at the nominal operating point and list the modes",
             "csi linearize --sampled --output mls.los_angle")
@@ -203,14 +231,20 @@ def register(subparsers) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="with --matrix: heat map")
     model_args(p)
 
-    p = add("sensitivity", cmd_sensitivity, "rank parameters by their effect on an instrument's RMS jitter",
-            "csi sensitivity --input haloe_gimbal.axis0.motor_rate --output haloe.los_angle[0] --metric rpe")
+    p = add("sensitivity", cmd_sensitivity, "rank parameters by their effect on an instrument's jitter: RMS under "
+            "white noise on the linear model (AD), or a scenario's time-domain metric (forward sensitivities)",
+            "csi sensitivity --input haloe_gimbal.axis0.motor_rate --output haloe.los_angle[0] --metric rpe\n"
+            "  csi sensitivity --scenario mls-scan --duration 60 --signal bus.attitude[0] --metric peak_to_peak "
+            "--parameter im.damping[0] --parameter im.frequency[0]")
     model_args(p)
-    p.add_argument("--input", required=True, help="white-noise input (unit intensity)")
-    p.add_argument("--output", required=True, help="scalar output, e.g. <instrument>.los_angle[0]")
-    p.add_argument("--metric", default="rpe", choices=["ape", "mpe", "rpe", "stability", "pde"],
-                   help="error index (default rpe)")
-    p.add_argument("--window", type=float, default=2.0, help="window Δt, s (default 2)")
-    p.add_argument("--ts", type=float, help="stability time Ts, s (stability, pde)")
-    p.add_argument("--parameter", action="append", help="scalar parameter label (repeatable; default all)")
+    p.add_argument("--input", help="linear model: white-noise input (unit intensity)")
+    p.add_argument("--output", help="linear model: scalar output, e.g. <instrument>.los_angle[0]")
+    p.add_argument("--scenario", help="time domain: the scenario to run (--set then overrides its settings)")
+    p.add_argument("--signal", help="time domain: scalar signal, an output component or <instrument>.los_angle[i]")
+    p.add_argument("--duration", type=float, help="time domain: simulated time, s")
+    p.add_argument("--metric", default="rpe", choices=METRIC_CHOICES,
+                   help="error index: RMS of ape/mpe/rpe/stability/pde, or (time domain) a peak (default rpe)")
+    metric_args(p)
+    p.add_argument("--parameter", action="append",
+                   help="scalar parameter label (repeatable; linear model default: all)")
     p.add_argument("--top", type=int, default=10, help="rows shown (default 10)")

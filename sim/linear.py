@@ -10,9 +10,9 @@ discrete states (``acs.output[1]``: in the continuous plant a held block output 
 also how a disturbance on a block-driven wheel torque enters). Outputs are output labels, plus
 ``<instrument>.los_angle``: the two small-angle components (rad) of the line-of-sight change along
 e1, e2 = the unit vectors perpendicular to the nominal boresight l0 (e1 in the plane of l0 and the
-inertial axis least aligned with it, e2 = l0 x e1). A force or torque at a structural node is not
-available: the partial velocities of nodes are not exported by modelgen (thrusters use them
-internally); disturb through the inputs above.
+inertial axis least aligned with it, e2 = l0 x e1). A force or torque at a structural node enters
+as the inputs ``<name>.force`` and ``<name>.torque`` (N, N m, body axes) of a ``[[disturbance]]``
+of the description.
 
 Multirate. The sampled closed loop at base tick h has state [x; zd] taken just before the updates of
 a tick; block i fires when tick mod n_i == 0, so the loop is periodic with L = lcm(n_i) ticks. For
@@ -34,7 +34,7 @@ from scipy import linalg
 
 from . import jitter
 from .plant import Plant, PlantError
-from .run import Trajectory
+from .results import Result
 
 LOS_ANGLE = ".los_angle"
 
@@ -67,14 +67,22 @@ class OperatingPoint:
                    plant.parameters.vector(parameters), round(t / plant.base_tick))
 
     @classmethod
-    def end_of(cls, trajectory: Trajectory, u=None, p=None) -> OperatingPoint:
-        """The last instant of a simulation (the only one whose state a Trajectory keeps);
-        ``u``, ``p``: the run's input and parameter vectors (default nominal)."""
-        plant = trajectory.plant
-        t = float(trajectory.time[-1])
-        return cls(t, trajectory.x_final, trajectory.zd_final,
-                   plant.inputs.nominal() if u is None else np.asarray(u, float),
-                   plant.parameters.nominal() if p is None else np.asarray(p, float), round(t / plant.base_tick))
+    def from_result(cls, plant: Plant, result: Result, t: float) -> OperatingPoint:
+        """The state of a simulation result at its last sample at or before ``t`` (s), with the
+        run's inputs and parameters; the held discrete state is the one after that tick's update."""
+        if result.metadata.get("model_hash") != plant.manifest["model_hash"]:
+            raise PlantError(f"the result is of model {result.metadata.get('model_hash')!r}, "
+                             f"not of {plant.name} ({plant.manifest['model_hash']})")
+        if "x" not in result.states or "p" not in result.vectors:
+            raise PlantError("the result holds no states (written before csisynth kept them): run it again")
+        if not result.time.size or not result.time[0] <= t <= result.time[-1]:
+            raise PlantError(f"t = {t:g} s is outside the result "
+                             f"({result.time[0]:g} .. {result.time[-1]:g} s)" if result.time.size else "empty result")
+        i = int(np.searchsorted(result.time, t, side="right")) - 1
+        ti = float(result.time[i])
+        zd = result.states["zd"][i] if "zd" in result.states else plant.discrete.nominal()
+        return cls(ti, result.states["x"][i].copy(), zd.copy(), result.vectors["u"].copy(),
+                   result.vectors["p"].copy(), math.floor(ti / plant.base_tick + 1e-9))
 
 
 # --------------------------------------------------------------------------- signals
@@ -143,17 +151,22 @@ def default_inputs(plant: Plant) -> list[str]:
 
 @cache
 def _jacobian_fns(plant: Plant) -> tuple[ca.Function, ca.Function]:
-    """(t, x, zd, u, p) -> continuous (A, Bz, Bu, Cx, Dz, Du); (t, tick, x, zd, u, p) -> update (Fx, Fz, Fu)."""
-    ode, out, upd = plant.graph("ode"), plant.graph("outputs"), plant.graph("update")
+    """(t, x, zd, u, p) -> continuous (A, Bz, Bu, Cx, Dz, Du); (t, tick, x, zd, u, p) -> update (Fx, Fz, Fu).
+    The ode's Jacobians come from its generated forward derivative (fwd1_ode, C), the outputs' and
+    updates' from their graphs expanded as SX (built in well under a second for UARS; as MX calls, 5x longer)."""
     t, tick = ca.MX.sym("t"), ca.MX.sym("tick")
     x, zd = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
     u, p = ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
-    f = ode(t, x, ca.MX(0, 1), ca.vertcat(p, zd, u), ca.MX(0, 1))[0]
-    y = out(t, x, zd, u, p)
-    g = upd(t, tick, x, zd, u, p)
-    cont = ca.Function("linear_plant", [t, x, zd, u, p],
-                       [ca.jacobian(f, v) for v in (x, zd, u)] + [ca.jacobian(y, v) for v in (x, zd, u)])
-    disc = ca.Function("linear_update", [t, tick, x, zd, u, p], [ca.jacobian(g, v) for v in (x, zd, u)])
+    f = plant.ode(t, x, ca.MX(0, 1), ca.vertcat(p, zd, u), ca.MX(0, 1))[0]
+    plant_x = ca.Function("linear_ode", [t, x, zd, u, p], [ca.jacobian(f, v) for v in (x, zd, u)])
+    ts, ticks = ca.SX.sym("t"), ca.SX.sym("tick")
+    xs, zs = ca.SX.sym("x", plant.states.size), ca.SX.sym("zd", plant.discrete.size)
+    us, ps = ca.SX.sym("u", plant.inputs.size), ca.SX.sym("p", plant.parameters.size)
+    y = plant.graph("outputs")(ts, xs, zs, us, ps)
+    g = plant.graph("update")(ts, ticks, xs, zs, us, ps)
+    plant_y = ca.Function("linear_outputs", [ts, xs, zs, us, ps], [ca.jacobian(y, v) for v in (xs, zs, us)])
+    cont = ca.Function("linear_plant", [t, x, zd, u, p], [*plant_x(t, x, zd, u, p), *plant_y(t, x, zd, u, p)])
+    disc = ca.Function("linear_update", [ts, ticks, xs, zs, us, ps], [ca.jacobian(g, v) for v in (xs, zs, us)])
     return cont, disc
 
 
@@ -259,14 +272,50 @@ def bode(sys: control.StateSpace, input: str, output: str, omega, delay: float =
     z = exp(jω dt). ``delay`` (s): an exact transport delay, factor exp(-jω delay)."""
     A, b, c, d = _siso(sys, input, output)
     w = np.atleast_1d(np.asarray(omega, float))
-    s = np.exp(1j * w * sys.dt) if sys.isdtime(strict=True) else 1j * w
-    # solves, not one eigen-decomposition: that is inaccurate for a defective (rigid-body) A
-    h = np.empty(s.size, complex)
-    for k in range(0, s.size, 512):
-        sk = s[k:k + 512, None, None]
-        h[k:k + 512] = (c @ np.linalg.solve(sk * np.eye(A.shape[0]) - A, np.broadcast_to(b, (sk.size, *b.shape))))[:, 0, 0]
-    h += d
-    return h * np.exp(-1j * w * delay)
+    return _response(A, b, c, np.array([[d]]), w, sys.dt if sys.isdtime(strict=True) else 0.0)[:, 0, 0] \
+        * np.exp(-1j * w * delay)
+
+
+def frequency_response(sys: control.StateSpace, omega, delay: float = 0.0) -> np.ndarray:
+    """H(jω) of every channel, (n_omega, n_outputs, n_inputs) complex, as `bode`."""
+    w = np.atleast_1d(np.asarray(omega, float))
+    H = _response(sys.A, sys.B, sys.C, sys.D, w, sys.dt if sys.isdtime(strict=True) else 0.0)
+    return H * np.exp(-1j * w * delay)[:, None, None]
+
+
+_MAX_CONDITION = 1e8  # of the flexible block's eigenvectors, beyond which modal sums lose digits
+
+
+def _response(A, B, C, D, w, dt: float) -> np.ndarray:
+    """C (sI − A)^-1 B + D at s = jω (dt = 0) or z = exp(jω dt). Continuous: the ordered real Schur
+    form splits off the damped (flexible) modes, decoupled by a Sylvester equation; they are summed
+    as poles (diagonalisable, distinct), the rest (rigid, undamped: possibly defective) is solved."""
+    s = np.exp(1j * w * dt) if dt else 1j * w
+    if dt or A.shape[0] == 0:
+        return _solved(A, B, C, s) + D
+    T, U, nf = linalg.schur(A, output="real", sort=lambda re, im: bool(is_flexible(complex(re, im))))
+    Bt, Ct = U.T @ B, C @ U
+    X = linalg.solve_sylvester(T[:nf, :nf], -T[nf:, nf:], -T[:nf, nf:])  # T11 X - X T22 = -T12
+    B1, B2 = Bt[:nf] - X @ Bt[nf:], Bt[nf:]
+    C1, C2 = Ct[:, :nf], Ct[:, :nf] @ X + Ct[:, nf:]
+    lam, V = np.linalg.eig(T[:nf, :nf])
+    if nf and np.linalg.cond(V) > _MAX_CONDITION:
+        return _solved(A, B, C, s) + D
+    cv, vb = C1 @ V, np.linalg.solve(V, B1) if nf else np.zeros((0, B.shape[1]))
+    H = np.einsum("ik,wk,kj->wij", cv, 1.0 / (s[:, None] - lam[None, :]), vb, optimize=True)
+    return H + _solved(T[nf:, nf:], B2, C2, s) + D
+
+
+def _solved(A, B, C, s) -> np.ndarray:
+    """C (sI − A)^-1 B by batched LU solves (exact also for a defective A)."""
+    H = np.empty((s.size, C.shape[0], B.shape[1]), complex)
+    if A.shape[0] == 0:
+        H[:] = 0.0
+        return H
+    for k in range(0, s.size, 256):
+        sk = s[k:k + 256, None, None]
+        H[k:k + 256] = C @ np.linalg.solve(sk * np.eye(A.shape[0]) - A, np.broadcast_to(B, (sk.size, *B.shape)))
+    return H
 
 
 @dataclass(frozen=True)
@@ -309,7 +358,7 @@ def format_modes(ms: list[Mode]) -> str:
 
 # --------------------------------------------------------------------------- flexible part and RMS jitter
 
-RIGID_TOL = 1e-3  # rad/s: |eigenvalue| below this is rigid-body motion (period > 100 min)
+RIGID_TOL = 1e-2  # rad/s: |eigenvalue| below this is rigid-body motion, orbit-rate librations included (period > 10 min)
 MIN_DAMPING = 1e-6  # damping ratio below which a mode counts as undamped (gyroscopic, free)
 
 

@@ -77,6 +77,15 @@ class Table:
             raise PlantError(f"{self.kind} {label!r}: index out of range (size {e.size})")
         return e.offset + i
 
+    def scalar_index(self, label: str) -> int:
+        """Index of one scalar (``name[i]``, or a size-1 ``name``)."""
+        i = self.index(label)
+        if isinstance(i, slice):
+            if i.stop - i.start != 1:
+                raise PlantError(f"{label!r}: give a scalar {self.kind} (e.g. '{label}[0]')")
+            i = i.start
+        return i
+
     def scalar_labels(self) -> list[str]:
         out = []
         for e in self.entries:

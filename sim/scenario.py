@@ -123,6 +123,23 @@ def _integrator(table: dict, where: str) -> IntegratorSettings:
     return settings
 
 
+def scenarios_file(model: Path) -> Path:
+    """``<model>.scenarios.toml`` beside a model description."""
+    path = model.with_name(model.stem + ".scenarios.toml")
+    if not path.is_file():
+        raise ScenarioError(f"{model}: no scenarios file beside it (expected {path.name})")
+    return path
+
+
+def named_scenario(model: Path, name: str, overrides=(), duration: float | None = None) -> Scenario:
+    """The scenario ``name`` of a model with ``--set`` overrides and an optional duration (s)."""
+    scenarios = load_scenarios(scenarios_file(model))
+    if name not in scenarios:
+        raise ScenarioError(f"unknown scenario {name!r} (known: {', '.join(scenarios)})")
+    sc = scenarios[name].with_overrides(list(overrides or []))
+    return sc if duration is None else sc.with_overrides([f"duration={duration}"])
+
+
 def load_scenarios(path: str | Path) -> dict[str, Scenario]:
     """All scenarios of a file, by name."""
     path = Path(path)

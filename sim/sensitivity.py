@@ -123,13 +123,20 @@ def _one(pair, label):
 
 @dataclass(frozen=True)
 class Sensitivity:
-    """σ and dσ/dp_i (output units per parameter unit); elasticity = (p_i / σ) dσ/dp_i."""
+    """A metric σ and dσ/dp_i (metric units per parameter unit); elasticity = (p_i / σ) dσ/dp_i;
+    ``chain``: the frequency-domain σ(p) it came from (None for a time-domain metric)."""
 
-    rms: float
+    value: float
     labels: list[str]
     derivative: np.ndarray
     elasticity: np.ndarray
-    chain: Chain
+    chain: Chain | None = None
+
+    @classmethod
+    def of(cls, value: float, labels, derivative, parameter_values, chain: Chain | None = None) -> Sensitivity:
+        derivative = np.asarray(derivative, float)
+        elasticity = np.asarray(parameter_values, float) / value * derivative if value else np.zeros_like(derivative)
+        return cls(float(value), list(labels), derivative, elasticity, chain)
 
     def ranked(self) -> list[tuple[str, float, float]]:
         """(label, elasticity, derivative) by decreasing |elasticity|."""
@@ -137,9 +144,9 @@ class Sensitivity:
         return [(self.labels[i], float(self.elasticity[i]), float(self.derivative[i])) for i in order]
 
     def format(self, top: int = 10) -> str:
-        lines = [f"rms {self.rms:.6g}; {'parameter':32s} {'(p/σ) dσ/dp':>14} {'dσ/dp':>14}"]
-        lines += [f"{'':>{len(f'rms {self.rms:.6g}; ')}}{lab:32s} {e:14.4g} {d:14.4g}"
-                  for lab, e, d in self.ranked()[:top]]
+        head = f"value {self.value:.6g}; "
+        lines = [f"{head}{'parameter':32s} {'(p/σ) dσ/dp':>14} {'dσ/dp':>14}"]
+        lines += [f"{'':>{len(head)}}{lab:32s} {e:14.4g} {d:14.4g}" for lab, e, d in self.ranked()[:top]]
         return "\n".join(lines)
 
 
@@ -148,17 +155,9 @@ def sensitivities(plant: Plant, op: linear.OperatingPoint, input: str, output: s
     """dσ/dp for ``parameters`` (labels; default every scalar parameter), ranked by elasticity."""
     chain = jitter_chain(plant, op, input, output, weight, q, rigid_tol)
     labels = plant.parameters.scalar_labels() if parameters is None else list(parameters)
-    cols = []
-    for lab in labels:
-        i = plant.parameters.index(lab)
-        if isinstance(i, slice):
-            if i.stop - i.start != 1:
-                raise PlantError(f"{lab!r}: give scalar parameters (e.g. '{lab}[0]')")
-            i = i.start
-        cols.append(i)
+    cols = [plant.parameters.scalar_index(lab) for lab in labels]
     p = ca.MX.sym("p", plant.parameters.size)
     sigma = chain.function(p)
     grad = ca.Function("grad", [p], [sigma, ca.gradient(sigma, p)])
     s, dp = grad(op.p)
-    s, dp = float(s), np.array(dp).ravel()[cols]
-    return Sensitivity(s, labels, dp, op.p[cols] / s * dp, chain)
+    return Sensitivity.of(float(s), labels, np.array(dp).ravel()[cols], op.p[cols], chain)

@@ -23,7 +23,7 @@ def csi(*args, env=None, cwd=ROOT):
 
 def test_help_shows_an_example_for_each_command():
     for command in ("generate", "modes", "scenarios", "simulate", "report", "compare", "export", "linearize", "bode",
-                    "jitter", "sensitivity"):
+                    "jitter", "sensitivity", "tune", "montecarlo"):
         out = csi(command, "--help")
         assert out.returncode == 0
         assert "example:" in out.stdout and f"csi {command}" in out.stdout
@@ -89,6 +89,9 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     # the flexible correction is of order (f / 0.34 Hz)^2 < 3.5e-3 on this band
     J = np.array([[39206, -3126, 8151], [-3126, 74622, -329], [8151, -329, 92983]])
     np.testing.assert_allclose(mag, np.linalg.inv(J)[0, 0] / omega**2, rtol=5e-3)
+    at = csi("linearize", "--at-result", tmp_path / "r.h5", "--time", "3", "--output", "mls.los_angle", "--quiet")
+    assert at.returncode == 0, at.stderr
+    assert "continuous" in at.stdout and "damping" in at.stdout
 
 
 def test_existing_result_is_not_overwritten(tmp_path):

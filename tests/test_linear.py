@@ -108,6 +108,48 @@ def test_lifted_sampled_loop_matches_simulation(plant):
     assert np.max(np.abs(sys.A[:nx, :nx] - frozen)) > 1e3 * 1e-5 * np.max(np.abs(frozen))
 
 
+def test_operating_point_from_a_result_is_the_simulated_state(plant, tmp_path):
+    """The state a result keeps at a sample is the one the tick loop reaches there (same compiled
+    loop and settings: equal to round-off), with the run's inputs and parameters."""
+    from sim.results import read_result
+    from sim.scenario import Scenario
+    from sim.session import run_scenario
+
+    sc = Scenario("spin", duration=3.0, initial={"bus.rate": [0.01, -0.02, 0.015], "boom.eta": [0.01, 0.0, 0.0]},
+                  inputs={"gimbal.axis1.torque": 0.2}, parameters={"boom.damping[0]": 0.03})
+    run_scenario(plant, sc, tmp_path / "r.h5", progress=False, log=lambda *_: None)
+    res = read_result(tmp_path / "r.h5")
+    op = linear.OperatingPoint.from_result(plant, res, 1.3)
+    assert op.tick == 10 and op.t == pytest.approx(10 * plant.base_tick)
+    x0, u, p = sc.vectors(plant)
+    reached = Stepper(plant, sc.integrator).run(10 * plant.base_tick, x0=x0, u=u, p=p)
+    np.testing.assert_allclose(op.x, reached.x_final, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(op.u, u)
+    np.testing.assert_array_equal(op.p, p)
+    # the held discrete state at tick 10 is the update from the state reached there
+    z_held = plant.update(op.t, 10, reached.x_final, reached.zd_final, u, p)
+    np.testing.assert_allclose(op.zd, z_held, rtol=0, atol=1e-12)
+    with pytest.raises(linear.PlantError, match="outside the result"):
+        linear.OperatingPoint.from_result(plant, res, 10.0)
+
+
+def test_frequency_response_of_every_channel_equals_direct_solves(plant, op):
+    """The modal sum over the split-off damped modes plus the solved rigid block is a similarity
+    transform of C (jωI - A)^-1 B: equal to LU solves of the full system to round-off (the
+    eigenvector condition number, ~1e3 here, times 1e-16, times the resonant peaks' gain)."""
+    sys = linear.linearize(plant, op, ["gimbal.axis1.torque", "bus.torque[2]", "acs.output[0]"],
+                           ["antenna_los.los_angle", "bus.rate"])
+    omega = 2 * np.pi * np.logspace(-3, 1.5, 400)
+    H = linear.frequency_response(sys, omega, delay=0.05)
+    direct = (linear._solved(sys.A, sys.B, sys.C, 1j * omega) + sys.D) * np.exp(-0.05j * omega)[:, None, None]
+    scale = np.max(np.abs(direct), axis=0)  # per channel
+    assert np.max(np.abs(H - direct) / scale) < 1e-9
+    for i, inp in enumerate(sys.input_labels):
+        for j, out in enumerate(sys.output_labels):
+            np.testing.assert_allclose(linear.bode(sys, inp, out, omega, delay=0.05), H[:, j, i], rtol=0,
+                                       atol=1e-9 * scale[j, i])
+
+
 SINGLE = dict(J_hub=300.0, J_app=50.0, l=6.0, f=0.5, zeta=0.02)
 
 
@@ -215,6 +257,6 @@ def test_sensitivities_equal_finite_differences(plant):
         assert d == pytest.approx(fd, rel=1e-6), label
     # the discretised chain is the exact RMS to the linear interpolation of |H|² (16 nodes per bandwidth)
     sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
-    assert s.rms == pytest.approx(linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w),
+    assert s.value == pytest.approx(linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w),
                                   rel=1e-4)
     assert [r[0] for r in s.ranked()][0] in PARAMS and abs(s.ranked()[0][1]) >= abs(s.ranked()[-1][1])
