@@ -87,9 +87,10 @@ class Trajectory:
 
 class Stepper:
     """The compiled tick loop of one plant and one set of integrator settings. ``differentiable``:
-    the plant's functions come from the saved CasADi graphs instead of the generated C (which carries
-    first derivatives of the ode only), so the loop can be differentiated (sensitivity equations
-    need second derivatives of the ode); the CasADi virtual machine runs them some 10x slower."""
+    the updates and outputs come from the saved CasADi graphs instead of the generated C (which carries
+    first derivatives of the ode only), so the loop can be differentiated; with CVODES the ode too
+    (its sensitivity equations need second derivatives; the CasADi virtual machine runs some 10x
+    slower), while RK4 steps differentiate with the generated first derivatives."""
 
     def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(),
                  differentiable: bool = False):
@@ -99,8 +100,11 @@ class Stepper:
         tau = ca.MX.sym("tau")
         x = ca.MX.sym("x", nx)
         pa = ca.MX.sym("p_aug", 1 + npar + nz + nu)  # [t_k, p, zd, u]
-        ode_fn, update, outputs = ((plant.graph("ode"), plant.graph("update"), plant.graph("outputs"))
-                                   if differentiable else (plant.ode, plant.update_fn, plant.output_fn))
+        # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
+        # differentiate with the first derivatives that the generated C carries (fwd1_ode)
+        ode_fn = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
+        update, outputs = ((plant.graph("update"), plant.graph("outputs")) if differentiable
+                           else (plant.update_fn, plant.output_fn))
         ode = ode_fn(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
         dae = ca.Function("tick_ode", [tau, x, ca.MX(0, 1), pa, ca.MX(0, 1)],
                           [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)], ca.dyn_in(), ca.dyn_out())

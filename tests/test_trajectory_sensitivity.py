@@ -21,18 +21,21 @@ ROOT = Path(__file__).resolve().parents[1]
 # CVODES at reltol 1e-12: with finite-difference steps of 1e-5 relative, integration noise adds
 # ~1e-12 / 1e-5 = 1e-7 relative to a central difference, and its truncation error (1e-5)^2 x the
 # signal's third derivative scale is below that too: a 1e-6 comparison has a margin of 10.
+# RK4 (fixed steps) is differentiated exactly as a discrete map: only the truncation error remains.
 SETTINGS = IntegratorSettings(reltol=1e-12, abstol=1e-14)
+METHODS = {"adams": SETTINGS, "rk4": IntegratorSettings(method="rk4")}
 SIGNAL = "antenna_los.los_angle[0]"
 PARAMS = ["boom.damping[0]", "boom.frequency[1]", "acs.gain[0]", "damper.gain", "bus.inertia_xx"]
 
 
-@pytest.fixture(scope="module")
-def case(compile_plant):
-    """Spinning, deformed observatory under two sampled loops and a gimbal torque; its forward sensitivities."""
+@pytest.fixture(scope="module", params=list(METHODS))
+def case(compile_plant, request):
+    """Spinning, deformed observatory under two sampled loops and a gimbal torque; its forward
+    sensitivities with CVODES (graphs) and RK4 (generated C)."""
     plant = compile_plant(models.observatory(kinematic=False, damping=0.01, blocks=BLOCKS))
     x0 = plant.states.vector({"bus.rate": [0.01, -0.02, 0.015], "boom.eta": [0.01, 0.0, 0.0]})
     u = plant.inputs.vector({"gimbal.axis1.torque": 0.2})
-    stepper = Stepper(plant, SETTINGS, differentiable=True)
+    stepper = Stepper(plant, METHODS[request.param], differentiable=True)
     run = sens.signal_sensitivity(plant, SIGNAL, PARAMS, 6.0, x0=x0, u=u, stepper=stepper)
 
     def perturbed(label, h):
