@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -37,6 +37,8 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 __all__ = [
     "ARCSEC_PER_RAD",
+    "NEEDS_TS",
+    "REPORT_METRICS",
     "JitterReport",
     "Stat",
     "Weight",
@@ -429,6 +431,9 @@ def report(t, y, window: float, ts: float | None = None) -> JitterReport:
         pde_rms=None if ts is None else _pde(g, window, ts).rms,
     )
 
+
+REPORT_METRICS = tuple(f.name for f in fields(JitterReport) if f.name not in ("window", "ts"))
+NEEDS_TS = ("stability_rms", "pde_rms")  # report metrics that need ts
 
 _ROWS = [("peak_to_peak", "peak-to-peak in window"), ("ape_max", "APE max"), ("ape_rms", "APE rms"),
          ("mpe_rms", "MPE rms"), ("rpe_rms", "RPE rms"), ("rpe_peak", "RPE peak"),

@@ -30,8 +30,7 @@ from .session import run_scenario
 
 TABLE = "montecarlo.h5"
 SIMPLE_KINDS = ("peak", "rms", "final")  # max |y|, sqrt(mean y^2), y at the end
-JITTER_KINDS = ("peak_to_peak", "mpe_rms", "rpe_rms", "rpe_peak", "stability_rms", "pde_rms")  # sim.jitter.report
-NEEDS_TS = ("stability_rms", "pde_rms")
+JITTER_KINDS = tuple(m for m in jitter.REPORT_METRICS if not m.startswith("ape_"))  # ape: peak and rms above
 
 
 # --------------------------------------------------------------------------- metrics
@@ -66,7 +65,7 @@ def parse_metric(text: str, window: float, ts: float | None) -> Metric:
     signal, _, kind = text.rpartition(":") if ":" in text else (text, "", "peak")
     if kind not in SIMPLE_KINDS + JITTER_KINDS:
         raise ScenarioError(f"--metric {text}: unknown kind {kind!r} (known: {', '.join(SIMPLE_KINDS + JITTER_KINDS)})")
-    if kind in NEEDS_TS and ts is None:
+    if kind in jitter.NEEDS_TS and ts is None:
         raise ScenarioError(f"--metric {text}: {kind} needs --ts")
     return Metric(signal.strip(), kind, window, ts)
 

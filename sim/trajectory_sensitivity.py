@@ -16,7 +16,7 @@ with a step of 1e-7 of the signal's range, exact while the maximising samples do
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from . import jitter
 from .plant import Plant, PlantError
 from .run import IntegratorSettings, Stepper
 
-METRICS = tuple(f.name for f in fields(jitter.JitterReport) if f.name not in ("window", "ts"))
+METRICS = jitter.REPORT_METRICS
 _PEAK_STEP = 1e-7  # of the signal's range: piecewise-linear metrics keep their active samples
 
 
