@@ -446,7 +446,10 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
     frames_true = b.frames(deformed=True)
     for ins in craft.instruments:
         C = b.node_frame(frames_true, ins.body, ins.node, deformed=True).C if ins.node else frames_true[ins.body].C
-        out.append((f"{ins.name}.los", C_ib @ C @ ca.DM(ins.boresight), "1"))
+        los = C_ib @ C @ ca.DM(ins.boresight)
+        out.append((f"{ins.name}.los", los, "1"))
+        if craft.orbit is not None:  # in the Earth-pointing reference frame: what pointing error is about
+            out.append((f"{ins.name}.los_reference", craft.orbit.lvlh_to_inertial(t).T @ los, "1"))
     return Mechanics(xdot=xdot, outputs=out, plant_inputs=plant_inputs, mass_matrix=Mff, breakpoints=b.breakpoints)
 
 

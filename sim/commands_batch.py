@@ -69,7 +69,7 @@ def register(subparsers) -> None:
     p = add_command(subparsers, "montecarlo", cmd_montecarlo,
                     "run a scenario many times with dispersed parameters and initial states (dask)",
                     "csi montecarlo mls-scan --duration 60 --runs 200 --vary bus.mass=normal:2% "
-                    "--vary initial.bus.rate[0]=uniform:-1e-5:1e-5 --metric mls.los[2]:rpe_rms --out out/mc",
+                    "--vary initial.bus.rate[0]=uniform:-1e-5:1e-5 --metric mls.los_reference[2]:rpe_rms --out out/mc",
                     DESCRIPTION)
     p.add_argument("name", help="scenario name (see 'csi scenarios')")
     p.add_argument("--model", help="TOML description (default: the embedded UARS)")

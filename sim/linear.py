@@ -10,9 +10,10 @@ discrete states (``acs.output[1]``: in the continuous plant a held block output 
 also how a disturbance on a block-driven wheel torque enters). Outputs are output labels, plus
 ``<instrument>.los_angle``: the two small-angle components (rad) of the line-of-sight change along
 e1, e2 = the unit vectors perpendicular to the nominal boresight l0 (e1 in the plane of l0 and the
-inertial axis least aligned with it, e2 = l0 x e1). A force or torque at a structural node enters
-as the inputs ``<name>.force`` and ``<name>.torque`` (N, N m, body axes) of a ``[[disturbance]]``
-of the description.
+axis least aligned with it, e2 = l0 x e1), in the Earth-pointing reference frame when the model has
+an orbit (output ``<instrument>.los_reference``), else inertial. A force or torque at a structural
+node enters as the inputs ``<name>.force`` and ``<name>.torque`` (N, N m, body axes) of a
+``[[disturbance]]`` of the description.
 
 Multirate. The sampled closed loop at base tick h has state [x; zd] taken just before the updates of
 a tick; block i fires when tick mod n_i == 0, so the loop is periodic with L = lcm(n_i) ticks. For
@@ -127,7 +128,8 @@ def output_rows(plant: Plant, op: OperatingPoint, labels) -> tuple[list[str], np
     for label in labels:
         base, _, index = label.partition("[")
         if base.endswith(LOS_ANGLE):
-            sl = plant.outputs.index(base[: -len(LOS_ANGLE)] + ".los")
+            los = base[: -len(LOS_ANGLE)] + ".los"
+            sl = plant.outputs.index(los + "_reference" if los + "_reference" in plant.outputs else los)
             S = np.zeros((2, ny))
             S[:, sl] = los_basis(plant.y(op.t, op.x, op.zd, op.u, op.p)[sl])
             keep = [0, 1] if not index else [int(index.rstrip("]"))] if index.rstrip("]") in ("0", "1") else None

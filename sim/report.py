@@ -1,7 +1,8 @@
 """The HTML report of a run: one self-contained page (plots embedded as base64 PNG).
 
 Sections, each present when the result has the signals: attitude (``bus.attitude``), body
-rates (``bus.rate``), lines of sight (``*.los``: cross-axis angles about the mean boresight),
+rates (``bus.rate``), lines of sight (``*.los_reference`` in the Earth-pointing frame, else
+``*.los``: cross-axis angles about the mean boresight),
 gimbal angles (``*.angle``), jitter against window length (the study's peak-to-peak over
 windows 0.1..100 s), spectra (Welch PSD of the body rates), the model summary (result
 metadata and, when found, the generated manifest with the result's model hash) and a
@@ -131,7 +132,8 @@ def _component_names(result: Result, label: str) -> list[str]:
 def _figures(result: Result) -> list[tuple[str, str]]:
     """(section title, base64 PNG) for each section the result has signals for."""
     t, sig = result.time, result.signals
-    los = [lab for lab in sig if lab.endswith(".los")]
+    # in the Earth-pointing reference where the model has an orbit (inertially it turns at the orbit rate)
+    los = [lab for lab in sig if lab.endswith(".los_reference")] or [lab for lab in sig if lab.endswith(".los")]
     gimbals = [lab for lab in sig if lab.endswith(".angle")]
     out = []
     if "bus.attitude" in sig:
