@@ -156,7 +156,7 @@ def _jacobian_fns(plant: Plant) -> tuple[ca.Function, ca.Function]:
     """(t, x, zd, u, p) -> continuous (A, Bz, Bu, Cx, Dz, Du); (t, tick, x, zd, u, p) -> update (Fx, Fz, Fu).
     The ode's Jacobians come from its generated forward derivative (fwd1_ode, C), the outputs' and
     updates' from their graphs expanded as SX (built in well under a second for UARS; as MX calls, 5x longer)."""
-    t, tick = ca.MX.sym("t"), ca.MX.sym("tick")
+    t = ca.MX.sym("t")
     x, zd = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
     u, p = ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
     f = plant.ode(t, x, ca.MX(0, 1), ca.vertcat(p, zd, u), ca.MX(0, 1))[0]

@@ -94,6 +94,23 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     assert "continuous" in at.stdout and "damping" in at.stdout
 
 
+def test_report_interaction_table_and_linear_sensitivity(tmp_path):
+    run = csi("simulate", "mls-scan", "--duration", "3", "--out", tmp_path / "r.h5", "--quiet")
+    assert run.returncode == 0, run.stderr
+    rep = csi("report", tmp_path / "r.h5", "--out", tmp_path / "rep", "--quiet")
+    assert rep.returncode == 0, rep.stderr
+    assert "<img" in (tmp_path / "rep" / "report.html").read_text()
+    table = csi("jitter", "--matrix", "--source", "mls_disturbance.torque[0]", "--source", "sad_disturbance.force[2]",
+                "--instrument", "haloe", "--plot", tmp_path / "matrix.png", "--quiet")
+    assert table.returncode == 0, table.stderr
+    assert "mls_disturbance/torque[0]" in table.stdout and "haloe/los_angle[1]" in table.stdout
+    assert (tmp_path / "matrix.png").stat().st_size > 1000
+    sens = csi("sensitivity", "--input", "mls_disturbance.torque[0]", "--output", "haloe.los_angle[0]",
+               "--parameter", "im.damping[0]", "--parameter", "im.frequency[0]", "--quiet")
+    assert sens.returncode == 0, sens.stderr
+    assert "im.damping[0]" in sens.stdout and "im.frequency[0]" in sens.stdout
+
+
 def test_existing_result_is_not_overwritten(tmp_path):
     target = tmp_path / "kept.h5"
     target.write_bytes(b"precious")

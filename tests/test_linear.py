@@ -241,22 +241,72 @@ PARAMS = ["boom.damping[0]", "boom.frequency[1]", "array.frequency[0]", "bus.ine
 
 
 def test_sensitivities_equal_finite_differences(plant):
-    # at rest: spinning, the gyroscopic modes come close to the flexible ones and no circle separates them
+    # at rest: spinning, unstable gyroscopic modes lie among the flexible ones
     op = linear.OperatingPoint.nominal(plant, states={"gimbal.axis0.angle": 0.3, "gimbal.axis1.angle": -0.2})
     w = jitter.Weight("rpe", window=2.0)
     args = (plant, op, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w)
     s = sensitivity.sensitivities(*args, parameters=PARAMS)
-    chain = s.chain
     for label, d in zip(s.labels, s.derivative):
-        i = plant.parameters.index(label).start
-        h = 1e-4 * abs(op.p[i])  # central FD: truncation ~h², round-off ~1e-16/1e-4: both << 1e-6
-        pp, pm = op.p.copy(), op.p.copy()
-        pp[i] += h
-        pm[i] -= h
-        fd = (float(chain.function(pp)) - float(chain.function(pm))) / (2 * h)
-        assert d == pytest.approx(fd, rel=1e-6), label
+        # central FD of the same σ(p) (grid and weights frozen), relative step 1e-4: truncation ~h² << 1e-6;
+        # round-off: σ's rounding noise here (<~1e-13 relative) over the step, which only matters for
+        # sad.axis0.stiffness (elasticity 2e-5: 5e-6 relative)
+        fd, round_off = _central_chain(s, plant, op.p, label, noise=1e-13)
+        assert d == pytest.approx(fd, rel=1e-6, abs=round_off), label
     # the discretised chain is the exact RMS to the linear interpolation of |H|² (16 nodes per bandwidth)
     sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
     assert s.value == pytest.approx(linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w),
                                   rel=1e-4)
+    assert s.chain(op.p) == s.value
     assert [r[0] for r in s.ranked()][0] in PARAMS and abs(s.ranked()[0][1]) >= abs(s.ranked()[-1][1])
+
+
+def _central_chain(s, plant, p0, label, noise, step=1e-4):
+    """Central difference of s.chain in ``label`` (relative step), and its round-off for a σ(p) with
+    relative rounding noise ``noise``."""
+    i = plant.parameters.scalar_index(label)
+    h = step * abs(p0[i])
+    pp, pm = p0.copy(), p0.copy()
+    pp[i] += h
+    pm[i] -= h
+    return (s.chain(pp) - s.chain(pm)) / (2 * h), noise * s.value / (2 * h)
+
+
+def test_uars_sensitivities_equal_finite_differences(uars_plant):
+    """The embedded UARS model (110 states, 26 of them rigid-body or undamped): the gradient to every
+    parameter, checked on the largest elasticities and modal parameters by central differences."""
+    plant = uars_plant
+    op = linear.OperatingPoint.nominal(plant)
+    w = jitter.Weight("rpe", window=2.0)
+    s = sensitivity.sensitivities(plant, op, "sspp_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w)
+    assert len(s.labels) == plant.parameters.size
+    for label in [lab for lab, _, _ in s.ranked()[:4]] + ["im.frequency[8]", "im.frequency[9]", "im.damping[8]"]:
+        # σ(p) has a rounding noise of up to ~1e-10 relative on UARS (sim.sensitivity; ~1e-12 for this
+        # pair): the FD round-off is ~1e-10 / (2e-4 |elasticity|), < 1e-6 for elasticities > 0.4 (all but
+        # im.damping[8], 3e-3); truncation ~1e-8
+        fd, round_off = _central_chain(s, plant, op.p, label, noise=1e-10)
+        assert s.derivative[s.labels.index(label)] == pytest.approx(fd, rel=1e-6, abs=round_off), label
+    sys = linear.flexible_part(linear.linearize(plant, op, ["sspp_gimbal.axis0.motor_rate"], ["sspp.los_angle"]))
+    assert s.value == pytest.approx(linear.jitter_rms(sys, "sspp_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w),
+                                  rel=1e-4)
+
+
+@pytest.mark.parametrize("weight", [jitter.Weight("ape"), jitter.Weight("mpe", window=0.5),
+                                    jitter.Weight("rpe", window=2.0), jitter.Weight("stability", ts=3.0),
+                                    jitter.Weight("pde", window=1.0, ts=5.0),
+                                    jitter.Weight("pde", window=1.0, ts=1.001)])
+def test_hat_weights_are_the_integrals_of_the_weight(weight):
+    # intervals as frequency_grid makes them (50 per decade, up to many periods of W each: Gauss-Legendre
+    # on short ones, closed forms on long ones), against 20-point Gauss-Legendre on panels of 0.5 rad
+    # of the longest lag (error ~1e-30)
+    omega = np.logspace(-3, 4, 351)
+    x20, w20 = np.polynomial.legendre.leggauss(20)
+    ref = np.zeros(omega.size)
+    for i, (a, b) in enumerate(zip(omega[:-1], omega[1:])):
+        edges = np.linspace(a, b, max(1, math.ceil(2 * (b - a) * weight.timescale)) + 1)
+        mid, half = (edges[1:] + edges[:-1])[:, None] / 2, (edges[1:] - edges[:-1])[:, None] / 2
+        x = (mid + half * x20).ravel()
+        f = (weight(x) * (half * w20).ravel())
+        ref[i] += f @ ((b - x) / (b - a))
+        ref[i + 1] += f @ ((x - a) / (b - a))
+    # to 1e-10 but where the weight's own formula cancels (1 - sinc² for rpe: ~1e-10 at 1e-3 rad/s)
+    np.testing.assert_allclose(sensitivity.hat_weights(omega, weight), ref, rtol=1e-9)
