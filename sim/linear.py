@@ -153,28 +153,39 @@ def default_inputs(plant: Plant) -> list[str]:
 
 @cache
 def _jacobian_fns(plant: Plant) -> tuple[ca.Function, ca.Function]:
-    """(t, x, zd, u, p) -> continuous (A, Bz, Bu, Cx, Dz, Du); (t, tick, x, zd, u, p) -> update (Fx, Fz, Fu).
-    The ode's Jacobians come from its generated forward derivative (fwd1_ode, C), the outputs' and
-    updates' from their graphs expanded as SX (built in well under a second for UARS; as MX calls, 5x longer)."""
+    """(t, x, zd, u, p) -> the ode's (A, Bz, Bu), from its generated forward derivative (fwd1_ode, C);
+    (t, tick, x, zd, u, p) -> the update's (Fx, Fz, Fu), from its graph expanded as SX."""
     t = ca.MX.sym("t")
     x, zd = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
     u, p = ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
     f = plant.ode(t, x, ca.MX(0, 1), ca.vertcat(p, zd, u), ca.MX(0, 1))[0]
-    plant_x = ca.Function("linear_ode", [t, x, zd, u, p], [ca.jacobian(f, v) for v in (x, zd, u)])
-    ts, ticks = ca.SX.sym("t"), ca.SX.sym("tick")
-    xs, zs = ca.SX.sym("x", plant.states.size), ca.SX.sym("zd", plant.discrete.size)
-    us, ps = ca.SX.sym("u", plant.inputs.size), ca.SX.sym("p", plant.parameters.size)
-    y = plant.graph("outputs")(ts, xs, zs, us, ps)
+    cont = ca.Function("linear_ode", [t, x, zd, u, p], [ca.jacobian(f, v) for v in (x, zd, u)])
+    ts, ticks, xs, zs, us, ps = _sx_args(plant, "t", "tick")
     g = plant.graph("update")(ts, ticks, xs, zs, us, ps)
-    plant_y = ca.Function("linear_outputs", [ts, xs, zs, us, ps], [ca.jacobian(y, v) for v in (xs, zs, us)])
-    cont = ca.Function("linear_plant", [t, x, zd, u, p], [*plant_x(t, x, zd, u, p), *plant_y(t, x, zd, u, p)])
     disc = ca.Function("linear_update", [ts, ticks, xs, zs, us, ps], [ca.jacobian(g, v) for v in (xs, zs, us)])
     return cont, disc
 
 
-def _plant_matrices(plant: Plant, op: OperatingPoint) -> list[np.ndarray]:
+def _sx_args(plant: Plant, *scalars: str) -> list[ca.SX]:
+    return [*(ca.SX.sym(n) for n in scalars), ca.SX.sym("x", plant.states.size), ca.SX.sym("zd", plant.discrete.size),
+            ca.SX.sym("u", plant.inputs.size), ca.SX.sym("p", plant.parameters.size)]
+
+
+@cache
+def _output_jacobian(plant: Plant, rows: tuple[int, ...]) -> ca.Function:
+    """(t, x, zd, u, p) -> (Cx, Dz, Du) of the output components ``rows``, from the outputs graph as SX
+    (for the rows asked only: for UARS's 21 line-of-sight rows 7 ms to build, for all 170 0.7 s)."""
+    ts, xs, zs, us, ps = _sx_args(plant, "t")
+    y = plant.graph("outputs")(ts, xs, zs, us, ps)[list(rows)]
+    return ca.Function("linear_outputs", [ts, xs, zs, us, ps], [ca.jacobian(y, v) for v in (xs, zs, us)])
+
+
+def _plant_matrices(plant: Plant, op: OperatingPoint, S: np.ndarray) -> list[np.ndarray]:
+    """A, Bz, Bu, and S Cx, S Dz, S Du for the selection S of output components."""
     cont, _ = _jacobian_fns(plant)
-    return [np.array(m) for m in cont(op.t, op.x, op.zd, op.u, op.p)]
+    rows = np.flatnonzero(np.any(S != 0, axis=0))
+    C = _output_jacobian(plant, tuple(int(i) for i in rows))(op.t, op.x, op.zd, op.u, op.p)
+    return [np.array(m) for m in cont(op.t, op.x, op.zd, op.u, op.p)] + [S[:, rows] @ np.array(m) for m in C]
 
 
 def _input_matrix(cols, Bz: np.ndarray, Bu: np.ndarray) -> np.ndarray:
@@ -187,8 +198,8 @@ def linearize(plant: Plant, op: OperatingPoint, inputs=None, outputs=None) -> co
     inputs). ``inputs`` default: every external input and discrete state; ``outputs``: every output."""
     in_names, cols = input_columns(plant, default_inputs(plant) if inputs is None else inputs)
     out_names, S = output_rows(plant, op, [e.label for e in plant.outputs.entries] if outputs is None else outputs)
-    A, Bz, Bu, Cx, Dz, Du = _plant_matrices(plant, op)
-    return control.ss(A, _input_matrix(cols, Bz, Bu), S @ Cx, S @ _input_matrix(cols, Dz, Du),
+    A, Bz, Bu, Cx, Dz, Du = _plant_matrices(plant, op, S)
+    return control.ss(A, _input_matrix(cols, Bz, Bu), Cx, _input_matrix(cols, Dz, Du),
                       states=_names(plant.states.scalar_labels()), inputs=_names(in_names), outputs=_names(out_names),
                       name=f"{plant.name}_plant")
 
@@ -222,7 +233,7 @@ def sampled_closed_loop(plant: Plant, op: OperatingPoint, inputs=None, outputs=N
     if any(kind == "zd" for kind, _ in cols):
         raise PlantError("discrete states are states of the sampled closed loop, not inputs")
     out_names, S = output_rows(plant, op, [e.label for e in plant.outputs.entries] if outputs is None else outputs)
-    A, Bz, Bu, Cx, Dz, Du = _plant_matrices(plant, op)
+    A, Bz, Bu, Cx, Dz, Du = _plant_matrices(plant, op, S)
     nx, nz = A.shape[0], Bz.shape[1]
     sel = np.eye(plant.inputs.size)[:, [i for _, i in cols]]
     Ad, Bd = zoh(A, np.hstack([Bz, Bu @ sel]), plant.base_tick)
@@ -235,8 +246,8 @@ def sampled_closed_loop(plant: Plant, op: OperatingPoint, inputs=None, outputs=N
         Fu = Fu @ sel
         phis.append(np.block([[Ad + Bdz @ Fx, Bdz @ Fz], [Fx, Fz]]))
         gammas.append(np.vstack([Bdu + Bdz @ Fu, Fu]))
-        cs.append(S @ np.hstack([Cx + Dz @ Fx, Dz @ Fz]))
-        ds.append(S @ (Du @ sel + Dz @ Fu))
+        cs.append(np.hstack([Cx + Dz @ Fx, Dz @ Fz]))
+        ds.append(Du @ sel + Dz @ Fu)
     states = _names(plant.states.scalar_labels() + plant.discrete.scalar_labels())
     in_names, out_names = _names(in_names), _names(out_names)
     if L == 1:
