@@ -300,23 +300,20 @@ _MAX_CONDITION = 1e8  # of the flexible block's eigenvectors, beyond which modal
 
 
 def _response(A, B, C, D, w, dt: float) -> np.ndarray:
-    """C (sI − A)^-1 B + D at s = jω (dt = 0) or z = exp(jω dt). Continuous: the ordered real Schur
-    form splits off the damped (flexible) modes, decoupled by a Sylvester equation; they are summed
-    as poles (diagonalisable, distinct), the rest (rigid, undamped: possibly defective) is solved."""
+    """C (sI − A)^-1 B + D at s = jω (dt = 0) or z = exp(jω dt). Continuous: the damped (flexible)
+    modes split off by `SchurSplit` are summed as poles (diagonalisable, distinct), the rest
+    (rigid, undamped: possibly defective) is solved."""
     s = np.exp(1j * w * dt) if dt else 1j * w
     if dt or A.shape[0] == 0:
         return _solved(A, B, C, s) + D
-    T, U, nf = linalg.schur(A, output="real", sort=lambda re, im: bool(is_flexible(complex(re, im))))
-    Bt, Ct = U.T @ B, C @ U
-    X = linalg.solve_sylvester(T[:nf, :nf], -T[nf:, nf:], -T[:nf, nf:])  # T11 X - X T22 = -T12
-    B1, B2 = Bt[:nf] - X @ Bt[nf:], Bt[nf:]
-    C1, C2 = Ct[:, :nf], Ct[:, :nf] @ X + Ct[:, nf:]
-    lam, V = np.linalg.eig(T[:nf, :nf])
-    if nf and np.linalg.cond(V) > _MAX_CONDITION:
+    split = SchurSplit.of(A)
+    (B1, B2), (C1, C2) = split.inputs(B), split.outputs(C)
+    lam, V = np.linalg.eig(split.Tf)
+    if split.nf and np.linalg.cond(V) > _MAX_CONDITION:
         return _solved(A, B, C, s) + D
-    cv, vb = C1 @ V, np.linalg.solve(V, B1) if nf else np.zeros((0, B.shape[1]))
+    cv, vb = C1 @ V, np.linalg.solve(V, B1) if split.nf else np.zeros((0, B.shape[1]))
     H = np.einsum("ik,wk,kj->wij", cv, 1.0 / (s[:, None] - lam[None, :]), vb, optimize=True)
-    return H + _solved(T[nf:, nf:], B2, C2, s) + D
+    return H + _solved(split.Tr, B2, C2, s) + D
 
 
 def _solved(A, B, C, s) -> np.ndarray:
@@ -381,18 +378,55 @@ def is_flexible(lam, rigid_tol: float = RIGID_TOL) -> np.ndarray:
     return (np.abs(lam) >= rigid_tol) & (-lam.real > MIN_DAMPING * np.abs(lam))
 
 
+@dataclass(frozen=True)
+class SchurSplit:
+    """A = Q diag(T_f, T_r) Q⁻¹ with the damped (flexible, `is_flexible`) modes in T_f and the rest
+    (rigid-body, undamped: possibly defective) in T_r, from an ordered real Schur form of the balanced
+    D⁻¹ A D = U [[T_f, T_fr], [0, T_r]] (D = diag(d), powers of 2: exact; it keeps the backward error
+    of stiff models from moving their lowest modes) decoupled by T_f X − X T_r = T_fr:
+    Q = D U [[I, −X], [0, I]]."""
+
+    d: np.ndarray
+    U: np.ndarray
+    X: np.ndarray  # (n_f, n_r)
+    Tf: np.ndarray
+    Tr: np.ndarray
+
+    @classmethod
+    def of(cls, A: np.ndarray, rigid_tol: float = RIGID_TOL) -> SchurSplit:
+        _, (d, _) = linalg.matrix_balance(A, permute=False, separate=True)
+        T, U, nf = linalg.schur(A * (1 / d)[:, None] * d, output="real",
+                                sort=lambda re, im: bool(is_flexible(complex(re, im), rigid_tol)))
+        X = linalg.solve_sylvester(T[:nf, :nf], -T[nf:, nf:], T[:nf, nf:]) if 0 < nf < T.shape[0] else \
+            np.zeros((nf, T.shape[0] - nf))
+        return cls(d, U, X, T[:nf, :nf], T[nf:, nf:])
+
+    @property
+    def nf(self) -> int:
+        return self.Tf.shape[0]
+
+    def inputs(self, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B_f, B_r) = Q⁻¹ B, split (B: (n,) or (n, m))."""
+        bt = self.U.T @ (B.T / self.d).T
+        return bt[:self.nf] + self.X @ bt[self.nf:], bt[self.nf:]
+
+    def outputs(self, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(C_f, C_r) = C Q, split (C: (n,) or (p, n))."""
+        ct = (C * self.d) @ self.U
+        return ct[..., :self.nf], ct[..., self.nf:] - ct[..., :self.nf] @ self.X
+
+
 def flexible_part(sys: control.StateSpace, rigid_tol: float = RIGID_TOL) -> control.StateSpace:
     """The continuous model without its rigid-body and undamped modes (free attitude and position, free
-    gimbal axes, integrators, undamped gyroscopic nutation: not `is_flexible`), by an ordered real Schur
-    form and Sylvester decoupling; the transfer function is exactly that of the remaining damped
-    (flexible) modes, which is stable. States: ``flex[i]``."""
-    T, U, nf = linalg.schur(sys.A, output="real", sort=lambda re, im: bool(is_flexible(complex(re, im), rigid_tol)))
-    if nf == 0:
+    gimbal axes, integrators, undamped gyroscopic nutation: not `is_flexible`), by `SchurSplit`; the
+    transfer function is exactly that of the remaining damped (flexible) modes, which is stable.
+    States: ``flex[i]``."""
+    split = SchurSplit.of(sys.A, rigid_tol)
+    if split.nf == 0:
         raise PlantError(f"no damped mode above {rigid_tol} rad/s: nothing flexible to analyse")
-    B, C = U.T @ sys.B, sys.C @ U
-    X = linalg.solve_sylvester(T[:nf, :nf], -T[nf:, nf:], T[:nf, nf:]) if nf < T.shape[0] else np.zeros((nf, 0))
-    return control.ss(T[:nf, :nf], B[:nf] + X @ B[nf:], C[:, :nf], sys.D, states=[f"flex[{i}]" for i in range(nf)],
-                      inputs=sys.input_labels, outputs=sys.output_labels, name=f"{sys.name}_flexible")
+    return control.ss(split.Tf, split.inputs(sys.B)[0], split.outputs(sys.C)[0], sys.D,
+                      states=[f"flex[{i}]" for i in range(split.nf)], inputs=sys.input_labels,
+                      outputs=sys.output_labels, name=f"{sys.name}_flexible")
 
 
 def _shaped(sys, input, output, shaping):

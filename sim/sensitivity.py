@@ -16,9 +16,9 @@ with 16 points per half-power bandwidth keeps it within ~1e-4 of the exact (Lyap
 act only in the sampled loop, which this continuous chain (held block outputs) does not contain: their
 sensitivity here is zero.
 
-Value (`_Modal`). On the balanced A (D⁻¹ A D, D a diagonal of powers of 2), an ordered real Schur form
-U T Uᵀ, flexible block first, decoupled by the Sylvester equation T11 X - X T22 = T12, gives
-Q diag(A_f, A_r) Q⁻¹ with Q = U [[I, -X], [0, I]]. A_f is diagonalisable, A_f = V Λ V⁻¹; A_r (rigid,
+Value (`_Modal`). `sim.linear.SchurSplit`: on the balanced A (D⁻¹ A D, D a diagonal of powers of 2),
+an ordered real Schur form U T Uᵀ, flexible block first, decoupled by the Sylvester equation
+T11 X - X T22 = T12, gives Q diag(A_f, A_r) Q⁻¹ with Q = D U [[I, -X], [0, I]]. A_f is diagonalisable, A_f = V Λ V⁻¹; A_r (rigid,
 defective) is never diagonalised. Then h(s) = Σ_k γ_k β_k / (s - λ_k) with γ = c_f V, β = V⁻¹ b_f:
 O(n_ω n_f) for σ. It agrees with direct solves on `sim.linear.flexible_part` to rounding; σ(p) carries
 a rounding noise of ~1e-10 relative on UARS (the lowest modes move by ~ε|A| in the eigensolver, and
@@ -238,24 +238,18 @@ class _Modal:
 
     @classmethod
     def of(cls, A: np.ndarray, b: np.ndarray, c: np.ndarray, rigid_tol: float) -> _Modal:
-        # balanced first (D⁻¹ A D, D powers of 2: exact): the stiff modes make |A| ~ 1e6 on UARS, and a
-        # backward error ε|A| would move the lowest modes by ~1e-8 of their bandwidth (σ noise 3e-8;
-        # 3e-10 balanced)
-        _, (d, _) = linalg.matrix_balance(A, permute=False, separate=True)
-        T, U, nf = linalg.schur(A * (1 / d)[:, None] * d, output="real",
-                                sort=lambda re, im: bool(linear.is_flexible(complex(re, im), rigid_tol)))
-        if nf == 0:
+        # balanced (`linear.SchurSplit`): the stiff modes make |A| ~ 1e6 on UARS, and a backward error
+        # ε|A| would move the lowest modes by ~1e-8 of their bandwidth (σ noise 3e-8; 3e-10 balanced)
+        split = linear.SchurSplit.of(A, rigid_tol)
+        if split.nf == 0:
             raise PlantError(f"no damped mode above {rigid_tol} rad/s: nothing flexible to analyse")
-        X = linalg.solve_sylvester(T[:nf, :nf], -T[nf:, nf:], T[:nf, nf:]) if nf < T.shape[0] else \
-            np.zeros((nf, 0))
-        bt, ct = U.T @ (b / d), (c * d) @ U
-        bf, cf = bt[:nf] + X @ bt[nf:], ct[:nf]
-        lam, V = linalg.eig(T[:nf, :nf])
+        (bf, br), (cf, cr) = split.inputs(b), split.outputs(c)
+        lam, V = linalg.eig(split.Tf)
         if np.linalg.cond(V) > 1e12:
             raise PlantError("the flexible modes are (nearly) defective (coincident, coupled modes): "
                              "their modal form is too ill-conditioned")
         Vinv = linalg.inv(V)
-        return cls(d, U, T[:nf, :nf], X, T[nf:, nf:], lam, V, Vinv, Vinv @ bf, cf @ V, bt[nf:], ct[nf:] - cf @ X)
+        return cls(split.d, split.U, split.Tf, split.X, split.Tr, lam, V, Vinv, Vinv @ bf, cf @ V, br, cr)
 
     def sums(self, omega: np.ndarray, wq: np.ndarray, adjoint: bool):
         """σ = sqrt(Σ wq_i |h(jω_i)|²); with ``adjoint`` also e and M (module doc)."""
