@@ -25,7 +25,7 @@ about the nominal (the scenario's value, else the model's):
   uniform:LO:HI    uniform between the absolute bounds LO and HI
   uniform:HALF%    uniform within nominal +- HALF per cent of |nominal|
 
---metric SIGNAL[:KIND] (repeatable), SIGNAL a scalar output or component (mls.los[2]).
+--metric SIGNAL[:KIND] (repeatable), SIGNAL a scalar output or component (mls.los_reference[2]).
 KIND: peak (max |y|, default), rms, final, or a jitter metric over --window (see 'csi jitter'):
 peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two need --ts).
 

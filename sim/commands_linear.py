@@ -1,7 +1,8 @@
 """``csi`` subcommands of linear analysis: linearize, bode, jitter, sensitivity.
 
 Wired into ``sim/cli.py`` by ``register(sub)``; user errors raise the classes ``cli.main`` catches.
-All at the nominal operating point of the model, with ``--set label=value`` for states and parameters.
+At the nominal operating point of the model or a result's state (``--at-result R.h5 --time T``), with
+``--set label=value`` for states and parameters (scenario overrides for ``sensitivity --scenario``).
 """
 
 from __future__ import annotations
@@ -193,11 +194,11 @@ def register(subparsers) -> None:
         p.add_argument("--model", help="TOML description (default: the embedded UARS)")
         p.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
         p.add_argument("--set", action="append", metavar="LABEL=VALUE",
-                       help="operating point: a state or parameter value (default nominal)")
+                       help="operating point: a state or parameter value (default nominal; with --scenario: a scenario override)")
         p.add_argument("--at-result", metavar="RESULT.h5", help="linearise at the state of a simulation result ...")
         p.add_argument("--time", type=float, help="... at its last sample at or before this time, s")
 
-    p = add("linearize", cmd_linearize, "linearise at the nominal operating point and list the modes",
+    p = add("linearize", cmd_linearize, "linearise at the nominal operating point (or a result's state) and list the modes",
             "csi linearize --sampled --output mls.los_angle")
     model_args(p)
     p.add_argument("--input", action="append", help="input label (repeatable; default all)")
@@ -220,7 +221,7 @@ def register(subparsers) -> None:
     p.add_argument("--signal", help="the simulated signal for --result")
 
     p = add("jitter", cmd_jitter, "jitter metrics of a simulated signal, or the linear interaction table",
-            "csi jitter out/mls-scan.h5 --signal mls.los --window 2")
+            "csi jitter out/mls-scan.h5 --signal mls.los_reference --window 2")
     p.add_argument("result", nargs="?", metavar="RESULT.h5", help="result file of 'csi simulate'")
     p.add_argument("--signal", help="signal label (a vector gives one column per component)")
     p.add_argument("--window", type=float, default=2.0, help="window Δt, s (default 2)")

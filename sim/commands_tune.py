@@ -25,14 +25,17 @@ def report_metric(metric: str) -> str:
 
 
 def _scenario_run(args):
-    """(plant, scenario, x0, u, p) of ``args.scenario`` with --set and --duration."""
+    """(plant, scenario, x0, u, p) of ``args.scenario`` with --set and --duration; the metric is
+    checked against the run's samples before anything runs."""
     from .cli import _plant_for
     from .scenario import named_scenario
+    from .trajectory_sensitivity import check_metric, sample_times
 
     plant, model = _plant_for(args)
     sc = named_scenario(model, args.scenario, args.set, args.duration)
     x0, u, p = sc.vectors(plant)
     plant.check_mass_matrix(x0, p)
+    check_metric(sample_times(plant, sc.integrator, sc.duration), report_metric(args.metric), args.window, args.ts)
     return plant, sc, x0, u, p
 
 

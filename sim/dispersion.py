@@ -95,6 +95,12 @@ def scalar_index(table: Table, label: str, where: str) -> int:
         raise ScenarioError(f"{where}: {exc}") from None
 
 
+def scalar_target(d: Dispersion, plant: Plant, scenario: Scenario) -> tuple[str, int]:
+    """The vector (its kind) and the index of the scalar that ``d`` sets."""
+    table, _, key = _target(plant, scenario, d.label)
+    return table.kind, scalar_index(table, key, f"--vary {d.label}")
+
+
 def resolve_dispersion(d: Dispersion, plant: Plant, scenario: Scenario) -> tuple[Dispersion, str]:
     """``d`` with its nominal value, and its unit; unknown labels are one-line errors."""
     table, vector, key = _target(plant, scenario, d.label)

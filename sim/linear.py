@@ -69,17 +69,19 @@ class OperatingPoint:
 
     @classmethod
     def from_result(cls, plant: Plant, result: Result, t: float) -> OperatingPoint:
-        """The state of a simulation result at its last sample at or before ``t`` (s), with the
-        run's inputs and parameters; the held discrete state is the one after that tick's update."""
+        """The state of a simulation result at its last sample at or before ``t`` (s; a sample within
+        1e-9 s counts as at ``t``), with the run's inputs and parameters; the held discrete state is the
+        one held after that sample (after its tick's update; at the final sample, the last tick's)."""
         if result.metadata.get("model_hash") != plant.manifest["model_hash"]:
             raise PlantError(f"the result is of model {result.metadata.get('model_hash')!r}, "
                              f"not of {plant.name} ({plant.manifest['model_hash']})")
         if "x" not in result.states or "p" not in result.vectors:
             raise PlantError("the result holds no states (written before csisynth kept them): run it again")
-        if not result.time.size or not result.time[0] <= t <= result.time[-1]:
+        tol = 1e-9 * max(1.0, abs(t))  # sample times are k h in floating point: 0.288 is 0.28800000000000003
+        if not result.time.size or not result.time[0] - tol <= t <= result.time[-1] + tol:
             raise PlantError(f"t = {t:g} s is outside the result "
                              f"({result.time[0]:g} .. {result.time[-1]:g} s)" if result.time.size else "empty result")
-        i = int(np.searchsorted(result.time, t, side="right")) - 1
+        i = max(0, int(np.searchsorted(result.time, t + tol, side="right")) - 1)
         ti = float(result.time[i])
         zd = result.states["zd"][i] if "zd" in result.states else plant.discrete.nominal()
         return cls(ti, result.states["x"][i].copy(), zd.copy(), result.vectors["u"].copy(),

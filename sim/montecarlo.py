@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from . import jitter
 from .batch_table import TableWriter
-from .dispersion import Dispersion, draw, entry, resolve_dispersion, run_seeds, scalar_index
+from .dispersion import Dispersion, draw, entry, resolve_dispersion, run_seeds, scalar_index, scalar_target
 from .plant import Plant, PlantError
 from .run import SimulationError, Stepper, Trajectory
 from .scenario import Scenario, ScenarioError
@@ -166,9 +166,14 @@ def run_batch(plant: Plant, scenario: Scenario, dispersions: list[Dispersion], m
         raise ScenarioError(f"--workers {workers}: need 0 or more")
     if seed < 0:
         raise ScenarioError(f"--seed {seed}: need 0 or more")
-    for option, names in (("--vary", [d.label for d in dispersions]), ("--metric", [m.name for m in metrics])):
-        if len(set(names)) < len(names):
-            raise ScenarioError(f"{option}: {sorted(n for n in names if names.count(n) > 1)[0]} given twice")
+    names = [m.name for m in metrics]
+    if len(set(names)) < len(names):
+        raise ScenarioError(f"--metric: {sorted(n for n in names if names.count(n) > 1)[0]} given twice")
+    targets = [scalar_target(d, plant, scenario) for d in dispersions]  # bus.mass = parameters.bus.mass
+    for i, t in enumerate(targets):
+        if t in targets[:i]:
+            raise ScenarioError(f"--vary {dispersions[i].label}: sets the same value as "
+                                f"--vary {dispersions[targets.index(t)].label}")
     resolved = [resolve_dispersion(d, plant, scenario) for d in dispersions]
     dispersions = [d for d, _ in resolved]
     units = {d.label: unit for d, unit in resolved} | {m.name: check_metric(m, plant, scenario) for m in metrics}

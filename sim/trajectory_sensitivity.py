@@ -1,10 +1,12 @@
 """Time-domain sensitivities: d(signal)/d(parameters) along a simulation, and of its jitter metrics.
 
-The compiled tick loop (`sim.run.Stepper`) is differentiated in forward mode: CasADi turns each
-CVODES call into an integration of the state together with its forward sensitivity equations
-(the plant's forward derivative ``fwd1_ode`` is generated C), and the discrete updates are
+The tick loop (`sim.run.Stepper`, differentiable) is differentiated in forward mode: CasADi turns
+each CVODES call into an integration of the state together with its forward sensitivity equations
+(on the saved graphs: they need second derivatives of the ode), or differentiates the fixed RK4
+steps through the generated C and its forward derivative ``fwd1_ode``; the discrete updates are
 differentiated exactly (almost everywhere: a saturation or a mode switch has a kink). Chunks are
-chained by their state sensitivities, so memory does not grow with the duration.
+chained by their state sensitivities, so memory does not grow with the duration. The samples are
+those of `sim.run.Stepper.run`: every logged substep, then the final state.
 
 Metrics. Every RMS metric of `sim.jitter` is the root of a quadratic form Q(y) (a linear operation
 on the samples, squared and averaged), so its derivative along dy is B(y, dy) / σ with the exact
@@ -56,13 +58,13 @@ def signal_sensitivity(plant: Plant, signal: str, parameters, duration: float, x
                        progress=None) -> SignalSensitivity:
     """Simulate ``duration`` s and return ``signal`` with its forward sensitivities to ``parameters``
     (scalar parameter labels). ``stepper``: reuse a differentiable loop of the same plant and settings."""
-    stepper = stepper or Stepper(plant, settings, differentiable=True)
     x = plant.states.nominal() if x0 is None else np.asarray(x0, float)
     zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, float)
     u = plant.inputs.nominal() if u is None else np.asarray(u, float)
     p = plant.parameters.nominal() if p is None else np.asarray(p, float)
     cols = [plant.parameters.scalar_index(lab) for lab in parameters]
     row = signal_row(plant, signal, x, zd, u, p)
+    stepper = stepper or Stepper(plant, settings, differentiable=True)
     nf, m, h = len(cols), stepper.settings.log_substeps, plant.base_tick
     dp = np.zeros((p.size, nf))
     dp[cols, range(nf)] = 1.0
@@ -93,8 +95,28 @@ def signal_sensitivity(plant: Plant, signal: str, parameters, duration: float, x
         if progress is not None:
             progress(n)
         k0 += n
+    t_end = n_ticks * h
+    out = plant.graph("outputs")
+    y_end = out(t_end, x, zd, u, p)
+    dy_end = np.array(out.forward(nf)(t_end, x, zd, u, p, y_end, np.zeros((1, nf)), dx, dz, np.zeros((u.size, nf)),
+                                      dp))
+    times.append([t_end])
+    ys.append(np.array(y_end).T @ row)
+    dys.append((row @ dy_end)[None, :])
     return SignalSensitivity(np.concatenate(times), np.concatenate(ys), np.vstack(dys),
                              list(parameters), p[cols])
+
+
+def sample_times(plant: Plant, settings: IntegratorSettings, duration: float) -> np.ndarray:
+    """The sample times (s) of a run of ``duration`` s (as `sim.run.Stepper.run` logs them)."""
+    n, m = max(1, math.ceil(duration / plant.base_tick - 1e-9)), settings.log_substeps
+    ticks = np.repeat(np.arange(n, dtype=float), m) + np.tile(np.arange(m) / m, n)
+    return np.append(ticks, n) * plant.base_tick
+
+
+def check_metric(t, metric: str, window: float, ts: float | None) -> None:
+    """A one-line error, before any run, for a metric that a record at times ``t`` cannot give."""
+    metric_gradient(t, np.zeros(len(t)), np.zeros((len(t), 0)), metric, window, ts)
 
 
 def metric_gradient(t, y, dy, metric: str, window: float, ts: float | None = None) -> tuple[float, np.ndarray]:
@@ -103,7 +125,10 @@ def metric_gradient(t, y, dy, metric: str, window: float, ts: float | None = Non
         raise PlantError(f"unknown metric {metric!r} (known: {', '.join(METRICS)})")
 
     def value(v):
-        out = getattr(jitter.report(t, v, window, ts), metric)
+        try:
+            out = getattr(jitter.report(t, v, window, ts), metric)
+        except ValueError as exc:  # a window or ts the record cannot hold
+            raise PlantError(f"{metric}: {exc}") from None
         if out is None:
             raise PlantError(f"metric {metric} needs --ts")
         return out

@@ -59,12 +59,15 @@ def tune(plant: Plant, bounds: list[Bound], signal: str, metric: str, duration: 
         raise PlantError("give at least one parameter to tune")
     p = plant.parameters.nominal() if p is None else np.asarray(p, float)
     cols = [plant.parameters.scalar_index(b.label) for b in bounds]
+    if len(set(cols)) < len(cols):
+        raise PlantError("a parameter is given twice: " + ", ".join(b.label for b in bounds))
     lo, hi = np.array([b.lower for b in bounds]), np.array([b.upper for b in bounds])
     p0 = p[cols].copy()
     for b, v in zip(bounds, p0):
         if not b.lower <= v <= b.upper:
             raise PlantError(f"{b.label} = {v:g} is outside its bounds [{b.lower:g}, {b.upper:g}]")
-    scale = np.where(p0 != 0, np.abs(p0), np.maximum(hi - lo, 1e-300))
+    # the optimiser works on p / scale: the initial magnitude, else the range (1 for an unbounded zero)
+    scale = np.where(p0 != 0, np.abs(p0), np.where(np.isfinite(hi - lo), np.maximum(hi - lo, 1e-300), 1.0))
     stepper = Stepper(plant, settings, differentiable=True)
     labels = [b.label for b in bounds]
     cache: dict[bytes, tuple[float, np.ndarray]] = {}
@@ -80,9 +83,12 @@ def tune(plant: Plant, bounds: list[Bound], signal: str, metric: str, duration: 
                 progress(cache[key][0])
         return cache[key]
 
-    f0, _ = evaluate(p0 / scale)
+    f0, g0 = evaluate(p0 / scale)
     if f0 == 0:
         raise PlantError(f"{metric} of {signal} is zero at the initial values: nothing to tune")
+    if not np.any(g0):
+        raise PlantError(f"{metric} of {signal} does not depend on {', '.join(labels)} here (zero gradient; "
+                         "is the block enabled?)")
 
     def objective(v):
         f, g = evaluate(v)

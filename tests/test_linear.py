@@ -129,6 +129,9 @@ def test_operating_point_from_a_result_is_the_simulated_state(plant, tmp_path):
     # the held discrete state at tick 10 is the update from the state reached there
     z_held = plant.update(op.t, 10, reached.x_final, reached.zd_final, u, p)
     np.testing.assert_allclose(op.zd, z_held, rtol=0, atol=1e-12)
+    # a time typed as printed picks its sample although 9 h = 1.1520000000000001 in floating point
+    assert linear.OperatingPoint.from_result(plant, res, 1.152).tick == 9
+    assert linear.OperatingPoint.from_result(plant, res, float(f"{res.time[-1]:g}")).t == res.time[-1]
     with pytest.raises(linear.PlantError, match="outside the result"):
         linear.OperatingPoint.from_result(plant, res, 10.0)
 
@@ -140,6 +143,8 @@ def test_frequency_response_of_every_channel_equals_direct_solves(plant, op):
     sys = linear.linearize(plant, op, ["gimbal.axis1.torque", "bus.torque[2]", "acs.output[0]"],
                            ["antenna_los.los_angle", "bus.rate"])
     omega = 2 * np.pi * np.logspace(-3, 1.5, 400)
+    # the modal path is taken (not its fallback to the same solves): well-conditioned eigenvectors
+    assert np.linalg.cond(np.linalg.eig(linear.SchurSplit.of(sys.A).Tf)[1]) < linear._MAX_CONDITION
     H = linear.frequency_response(sys, omega, delay=0.05)
     direct = (linear._solved(sys.A, sys.B, sys.C, 1j * omega) + sys.D) * np.exp(-0.05j * omega)[:, None, None]
     scale = np.max(np.abs(direct), axis=0)  # per channel

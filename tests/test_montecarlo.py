@@ -249,6 +249,15 @@ def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_p
     assert not (tmp_path / "mc").exists()
 
 
+def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):
+    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED),
+            "--out", str(tmp_path / "mc"), "--quiet", "--metric", "bus.rate.roll", "--runs", "2",
+            "--vary", "bus.mass=normal:1", "--vary", "parameters.bus.mass=normal:2"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--vary parameters.bus.mass: sets the same value as --vary bus.mass" in err, err
+
+
 def test_an_existing_batch_is_not_overwritten(rigid, tmp_path):
     batch(rigid, tmp_path, VARY[:1], RATE[:1], runs=1)
     with pytest.raises(FileExistsError, match="already holds a Monte Carlo batch"):

@@ -61,6 +61,32 @@ def test_signal_sensitivities_equal_central_differences(case):
         np.testing.assert_allclose(run.dy[:, j], fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)), err_msg=label)
 
 
+def test_substeps_chunks_and_final_sample(compile_plant):
+    """Several output substeps per tick and several chunks: the same samples as a simulation (time and
+    signal, to round-off: graphs against generated C), derivatives still equal to central differences."""
+    plant = compile_plant(models.observatory(kinematic=False, damping=0.01, blocks=BLOCKS))
+    settings = IntegratorSettings(method="rk4", log_substeps=3, chunk_ticks=7)
+    x0 = plant.states.vector({"bus.rate": [0.01, -0.02, 0.015], "boom.eta": [0.01, 0.0, 0.0]})
+    stepper = Stepper(plant, settings, differentiable=True)
+    run = sens.signal_sensitivity(plant, SIGNAL, ["boom.damping[0]"], 2.0, x0=x0, stepper=stepper)
+    traj = Stepper(plant, settings).run(2.0, x0=x0)
+    np.testing.assert_array_equal(run.time, traj.time)
+    np.testing.assert_array_equal(run.time, sens.sample_times(plant, settings, 2.0))
+    row = sens.signal_row(plant, SIGNAL, x0, plant.discrete.nominal(), plant.inputs.nominal(),
+                          plant.parameters.nominal())
+    np.testing.assert_allclose(run.y, traj.y @ row, rtol=0, atol=1e-13)
+    h = _step(plant, "boom.damping[0]")
+    p = plant.parameters.nominal()
+    i = plant.parameters.scalar_index("boom.damping[0]")
+    ys = []
+    for sign in (1, -1):
+        q = p.copy()
+        q[i] += sign * h
+        ys.append(sens.signal_sensitivity(plant, SIGNAL, [], 2.0, x0=x0, p=q, stepper=stepper).y)
+    fd = (ys[0] - ys[1]) / (2 * h)
+    np.testing.assert_allclose(run.dy[:, 0], fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
+
+
 @pytest.mark.parametrize("metric", sens.METRICS)
 def test_metric_gradients_equal_central_differences(case, metric):
     plant, run, perturbed = case
@@ -142,6 +168,10 @@ def test_tune_and_time_domain_sensitivity_commands(tmp_path):
                            "unknown output 'bus.rat'"),
                           (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=-9:0"),
                            "outside its bounds"),
-                          (("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]"), "--parameter")]:
+                          (("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]"), "--parameter"),
+                          (("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]", "--parameter",
+                            "damper.gain", "--window", "9"), "longer than the record"),
+                          (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=-9000:0",
+                            "--tune", "damper.gain=-9000:0"), "given twice")]:
         bad = _csi(*args, *common)
         assert bad.returncode == 2 and message in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr
