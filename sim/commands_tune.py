@@ -33,8 +33,7 @@ def _scenario_run(args):
 
     plant, model = _plant_for(args)
     sc = named_scenario(model, args.scenario, args.set, args.duration)
-    x0, u, p = sc.vectors(plant)
-    plant.check_mass_matrix(x0, p)
+    x0, u, p = sc.checked_vectors(plant)
     check_metric(sample_times(plant, sc.integrator, sc.duration), report_metric(args.metric), args.window, args.ts)
     return plant, sc, x0, u, p
 

@@ -162,13 +162,14 @@ def _jacobian_fns(plant: Plant) -> tuple[ca.Function, ca.Function]:
     u, p = ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
     f = plant.ode(t, x, ca.MX(0, 1), ca.vertcat(p, zd, u), ca.MX(0, 1))[0]
     cont = ca.Function("linear_ode", [t, x, zd, u, p], [ca.jacobian(f, v) for v in (x, zd, u)])
-    ts, ticks, xs, zs, us, ps = _sx_args(plant, "t", "tick")
+    ts, ticks, xs, zs, us, ps = sx_args(plant, "t", "tick")
     g = plant.graph("update")(ts, ticks, xs, zs, us, ps)
     disc = ca.Function("linear_update", [ts, ticks, xs, zs, us, ps], [ca.jacobian(g, v) for v in (xs, zs, us)])
     return cont, disc
 
 
-def _sx_args(plant: Plant, *scalars: str) -> list[ca.SX]:
+def sx_args(plant: Plant, *scalars: str) -> list[ca.SX]:
+    """SX symbols: the named scalars, then x, zd, u, p of ``plant``."""
     return [*(ca.SX.sym(n) for n in scalars), ca.SX.sym("x", plant.states.size), ca.SX.sym("zd", plant.discrete.size),
             ca.SX.sym("u", plant.inputs.size), ca.SX.sym("p", plant.parameters.size)]
 
@@ -177,7 +178,7 @@ def _sx_args(plant: Plant, *scalars: str) -> list[ca.SX]:
 def _output_jacobian(plant: Plant, rows: tuple[int, ...]) -> ca.Function:
     """(t, x, zd, u, p) -> (Cx, Dz, Du) of the output components ``rows``, from the outputs graph as SX
     (for the rows asked only: for UARS's 21 line-of-sight rows 7 ms to build, for all 170 0.7 s)."""
-    ts, xs, zs, us, ps = _sx_args(plant, "t")
+    ts, xs, zs, us, ps = sx_args(plant, "t")
     y = plant.graph("outputs")(ts, xs, zs, us, ps)[list(rows)]
     return ca.Function("linear_outputs", [ts, xs, zs, us, ps], [ca.jacobian(y, v) for v in (xs, zs, us)])
 

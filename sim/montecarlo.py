@@ -122,8 +122,7 @@ def run_file(folder: str | Path, index: int) -> Path:
 
 def _trajectory(plant: Plant, scenario: Scenario) -> Trajectory:
     """What `run_scenario` simulates, without writing a result file."""
-    x0, u, p = scenario.vectors(plant)
-    plant.check_mass_matrix(x0, p)
+    x0, u, p = scenario.checked_vectors(plant)
     return Stepper(plant, scenario.integrator).run(scenario.duration, x0=x0, u=u, p=p)
 
 

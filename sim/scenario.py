@@ -77,6 +77,12 @@ class Scenario:
         except (PlantError, ValueError) as exc:
             raise ScenarioError(f"scenario {self.name!r}: {exc}") from None
 
+    def checked_vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`vectors`, with the mass matrix checked positive definite at the initial state."""
+        x0, u, p = self.vectors(plant)
+        plant.check_mass_matrix(x0, p)
+        return x0, u, p
+
 
 def _switch(value):
     """true/false stand for 1/0 (switch parameters such as acs.enabled)."""

@@ -186,9 +186,7 @@ class _Graphs:
         """For s on the outputs ``rows``: (t, x, zd, u, p, s, e_w) -> (c = sᵀ ∂y/∂x, sᵀ (∂y/∂w) e_w) and
         (t, x, zd, u, p, s, g) -> ∇_p sᵀ (∂y/∂x) g."""
         if rows not in self.by_rows:
-            plant = self.plant
-            t, x, p = ca.SX.sym("t"), ca.SX.sym("x", plant.states.size), ca.SX.sym("p", plant.parameters.size)
-            zd, u = ca.SX.sym("zd", plant.discrete.size), ca.SX.sym("u", plant.inputs.size)
+            t, x, zd, u, p = linear.sx_args(self.plant, "t")
             s, e_w, g = ca.SX.sym("s", len(rows)), ca.SX.sym("e_w", zd.numel() + u.numel()), ca.SX.sym("g", x.numel())
             sy = ca.dot(s, self.out_graph(t, x, zd, u, p)[list(rows)])
             value = ca.Function("c", [t, x, zd, u, p, s, e_w],
@@ -207,8 +205,7 @@ def _graphs(plant: Plant) -> _Graphs:
     ab = ca.Function("ab", [t, x, pa, e_w], [ca.jacobian(f, x), ca.jtimes(f, pa, ca.vertcat(ca.MX(npar, 1), e_w))])
     # the second derivatives on the SX graph, forward over reverse: ∂/∂(x, w) of ∇_p λᵀf along (v, v_w)
     ode = plant.graph("ode")
-    t, x, p = ca.SX.sym("t"), ca.SX.sym("x", n), ca.SX.sym("p", npar)
-    zd, u = ca.SX.sym("zd", nz), ca.SX.sym("u", nu)
+    t, x, zd, u, p = linear.sx_args(plant, "t")
     lam, v, v_w = ca.SX.sym("lam", n), ca.SX.sym("v", n), ca.SX.sym("v_w", nz + nu)
     f = ode(t, x, ca.SX(0, 1), ca.vertcat(p, zd, u), ca.SX(0, 1))[0]
     column = ca.Function("column", [t, x, zd, u, p, lam, v, v_w],

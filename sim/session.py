@@ -18,8 +18,7 @@ PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar
 def run_scenario(plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool = False, progress: bool = True,
                  log=print) -> Trajectory:
     """Simulate ``scenario`` and write every plant output to ``out`` as the run goes."""
-    x0, u, p = scenario.vectors(plant)
-    plant.check_mass_matrix(x0, p)
+    x0, u, p = scenario.checked_vectors(plant)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     signals = {e.label: (e.size, e.unit) for e in plant.outputs.entries}
