@@ -30,7 +30,7 @@ Numeric settings are parameters ``<block>.<setting>`` so tuning needs no regener
                       <block>.num, <block>.den (or num_z, den_z) of that transfer function
     digital_delay     samples = N                       y_k = u_(k-N), exact
     analog_delay      delay = tau [, history = 2500]    period 0; y(t) = u(t - tau), see below
-    mode_logic        modes, transitions, mode_output [, initial]    see below
+    mode_logic        modes, transitions, mode_output [, mode_gain, initial]    see below
     stepper           step_angle, step_time and pulse_rate | inputs | pulse_times    see below
 
 analog_delay: the input is recorded at every base tick into a FIFO (``<block>.history``,
@@ -57,8 +57,12 @@ At each sampling instant the first transition (in the order given) out of the cu
 whose conditions all hold fires (at most one per instant); the timer restarts on entry.
 ``when`` is a conjunction of ``input[i] OP number`` with OP one of < <= > >=, joined by
 ``and``, read by a small parser (never evaluated as code); thresholds and timers are
-constants, ``<block>.mode_output`` (one row per mode) is a parameter. Outputs: the held
-``<block>.output`` (the row of the current mode) and ``<block>.mode`` (its index).
+constants, ``<block>.mode_output`` (one row per mode) is a parameter. An optional
+``mode_gain`` table (mode -> n_out x n_in matrix, a list of n_in for one output; modes left
+out have zero gain) makes the output a gain-scheduled law of the inputs sampled at the
+instant: y = mode_output[mode] + mode_gain[mode] u, e.g. a tracking loop closed only in its
+track mode; the parameter ``<block>.mode_gain`` stacks the matrices mode by mode (n_modes
+n_out rows). Outputs: the held ``<block>.output`` and ``<block>.mode`` (the mode's index).
 
 stepper: drives ``<joint>.axisN.motor_rate`` of a dynamic drive. Each pulse turns the
 motor shaft by ``step_angle`` (rad) at the preset rate step_angle / step_time: the rate
@@ -101,12 +105,12 @@ SETTINGS = {
     "lead_lag": {"gain": True, "lead": True, "lag": True, "discretize": False},
     "digital_delay": {"samples": True},
     "analog_delay": {"delay": True, "history": False},
-    "mode_logic": {"modes": True, "transitions": True, "mode_output": True, "initial": False},
+    "mode_logic": {"modes": True, "transitions": True, "mode_output": True, "mode_gain": False, "initial": False},
     "stepper": {"step_angle": True, "step_time": True, "pulse_rate": False, "pulse_times": False,
                 "directions": False, "pulse_period": False, "t0": False},
 }
 CONTINUOUS = {"gain", "saturation", "state_space", "transfer_function", "lead_lag", "analog_delay"}
-NOT_NUMERIC = {"discretize", "modes", "transitions", "mode_output", "initial"}
+NOT_NUMERIC = {"discretize", "modes", "transitions", "mode_output", "mode_gain", "initial"}
 NEVER = 1e30  # start time of an unused stepper pulse slot, s
 DEFAULT_HISTORY = 2500  # samples of the analog-delay FIFO (the reference study needed 2500)
 
@@ -268,6 +272,12 @@ def _check_mode_logic(source, path, block):
     widths = {np.size(np.array(v, dtype=float)) for v in out.values() if _numeric(v)}
     if len(widths) != 1 or not all(_numeric(v) and np.ndim(v) <= 1 for v in out.values()):
         raise ModelError(source, f"{path}.mode_output", "expected a number or a list of numbers of the same length for each mode")
+    gains = s.get("mode_gain", {})
+    if not isinstance(gains, dict) or not set(gains) <= set(modes):
+        raise ModelError(source, f"{path}.mode_gain", "expected a table of gain matrices keyed by mode names")
+    for m, g in gains.items():
+        if not _numeric(g) or np.ndim(g) > 2:
+            raise ModelError(source, f"{path}.mode_gain.{m}", "expected a matrix (a list of rows) of numbers")
     trans = s["transitions"]
     if not isinstance(trans, list):
         raise ModelError(source, f"{path}.transitions", "expected a list of tables {from, to, when, after}")
@@ -451,6 +461,10 @@ def make_block(source: str, path: str, block: Block, n_in: int, x: SymbolTable, 
         rows = [np.atleast_1d(np.array(s["mode_output"][m], dtype=float)) for m in modes]
         n_out = rows[0].size
         p["mode_output"] = _param(params, f"{name}.mode_output", np.vstack(rows))
+        if "mode_gain" in s:
+            p["mode_gain"] = _param(params, f"{name}.mode_gain",
+                                    np.vstack([_mode_gain(source, f"{path}.mode_gain.{m}", s["mode_gain"].get(m), n_out, n_in)
+                                               for m in modes]))
         initial = modes.index(s.get("initial", modes[0]))
         sym["transitions"] = []
         for j, tr in enumerate(s["transitions"]):
@@ -470,6 +484,19 @@ def make_block(source: str, path: str, block: Block, n_in: int, x: SymbolTable, 
 
 
 # ---- linear blocks ----------------------------------------------------------------------
+def _mode_gain(source, key, value, n_out, n_in) -> np.ndarray:
+    """One mode's gain matrix (n_out x n_in); zero for a mode without one."""
+    if value is None:
+        return np.zeros((n_out, n_in))
+    g = np.array(value, dtype=float)
+    if g.ndim < 2 and n_out == 1:
+        g = g.reshape(1, -1)
+    if g.shape != (n_out, n_in):
+        raise ModelError(source, key, f"expected a {n_out} x {n_in} matrix ({n_out} outputs, {n_in} inputs), "
+                                      f"got shape {g.shape}")
+    return g
+
+
 def _linear_realisation(source, path, block, params, n_in):
     """(A, B, C, D) of a state_space, transfer_function or lead_lag block, in parameters."""
     s, name = block.settings, block.name
@@ -589,8 +616,11 @@ def _update_mode_logic(b: BlockModel, u, clock):
             cond = ca.logic_and(cond, elapsed >= after - 1e-9 * max(1.0, after))
         new_mode = ca.if_else(cond, dst, new_mode)
         fired = ca.logic_or(fired, cond)
-    rows = b.params["mode_output"]
-    y = sum(((new_mode == k) * rows[k, :].T for k in range(rows.shape[0])), ca.SX.zeros(b.n_out))
+    rows, n = b.params["mode_output"], b.n_out
+    laws = [rows[k, :].T for k in range(rows.shape[0])]
+    if "mode_gain" in b.params:
+        laws = [law + b.params["mode_gain"][k * n:(k + 1) * n, :] @ u for k, law in enumerate(laws)]
+    y = sum(((new_mode == k) * law for k, law in enumerate(laws)), ca.SX.zeros(n))
     return ca.vertcat(new_mode, ca.if_else(fired, clock.tick, entered), y)
 
 

@@ -450,6 +450,9 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
         out.append((f"{ins.name}.los", los, "1"))
         if craft.orbit is not None:  # in the Earth-pointing reference frame: what pointing error is about
             out.append((f"{ins.name}.los_reference", craft.orbit.lvlh_to_inertial(t).T @ los, "1"))
+            # what a sun sensor on the instrument sees: the sun direction in the instrument's axes
+            sun = environment.sun_direction(craft.orbit.epoch_jd + t / 86400.0)
+            out.append((f"{ins.name}.sun", C.T @ (C_ib.T @ sun), "1"))
     return Mechanics(xdot=xdot, outputs=out, plant_inputs=plant_inputs, mass_matrix=Mff, breakpoints=b.breakpoints)
 
 

@@ -156,7 +156,8 @@ def synthesise(craft: Spacecraft) -> System:
         if bm.ticks(h) > 1:
             z_next = ca.if_else(ca.fmod(tick, bm.ticks(h)) == 0, z_next, bm.z)
         z_cur = _assign(z_cur, z_labels, name, z_next)
-    blocks = [{"name": b.name, "kind": b.kind, "period": b.period, "ticks": round(b.period / h)}
+    blocks = [{"name": b.name, "kind": b.kind, "period": b.period, "ticks": round(b.period / h),
+               **({"modes": list(b.settings["modes"])} if b.kind == "mode_logic" else {})}
               for b in craft.blocks]
     drivers = [{"label": lab, "kind": d.kind, "times": list(d.times), "step_time": d.step_time,
                 "period": d.period, "t0": d.t0} for lab, d in mech.breakpoints]

@@ -133,9 +133,8 @@ def cmd_validate(args) -> int:
         sc = named_scenario(model, case, duration=args.duration)
         out = Path(args.out) / f"{case}.h5"
         run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
-        print(validation.format_checks(case, reduce(read_result(out)), out))
-    for case, what in validation.NOT_MODELLED.items():
-        print(f"{case}: not modelled yet: {what}")
+        extra = (plant.blocks,) if case in validation.NEEDS_BLOCKS else ()
+        print(validation.format_checks(case, reduce(read_result(out), *extra), out))
     return 0
 
 

@@ -358,6 +358,19 @@ def peak_to_peak(t, y, window: float) -> float:
     return float(np.max(windowed_peak_to_peak(t, y, window)[1]))
 
 
+def peak_to_peak_about_trend(t, y, window: float) -> float:
+    """Jitter without drift: the largest peak-to-peak excursion of y about its least-squares
+    straight line within any closed window of length `window`, rad (a ramp gives 0)."""
+    g = _uniform(t, y, (window,))
+    n = g.steps(window) + 1
+    g.need(n, f"window {window!r} s")
+    w = np.lib.stride_tricks.sliding_window_view(g.y, n)
+    tau = np.arange(n) - (n - 1) / 2
+    slope = (w @ tau) / (tau @ tau)
+    residual = w - slope[:, None] * tau  # the mean leaves peak-to-peak unchanged
+    return float(np.max(np.ptp(residual, axis=1)))
+
+
 def window_mean(t, y, window: float) -> tuple[np.ndarray, np.ndarray]:
     """Mean of y over every Δt window (the MPE signal): (window centre times, s; means, rad)."""
     g = _uniform(t, y, (window,))

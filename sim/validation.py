@@ -44,17 +44,26 @@ def displacements(t: np.ndarray, angle: np.ndarray, period: float, threshold: fl
     return int(np.sum(moves > 0)), int(np.sum(moves < 0))
 
 
-def mls_scan(result: Result, scan_period: float = 65.536) -> list[Check]:
-    """MLS limb scan with the attitude control off (study: Figs. 4-6)."""
+def mls_scan(result: Result, scan_period: float = 65.536, baseline: float = 20.0) -> list[Check]:
+    """MLS limb scan with the attitude control off (study: Figs. 4-6). The drift is reported
+    on its own; the spikes and the jitter are read about it, as on the study's plots: the
+    roll-rate spikes above the rate's ``baseline``-s running mean, the 2-s jitter about each
+    window's straight-line trend (the flight's 0.29 deg drift alone, quadratic under a
+    constant torque, ends at about 3 arcsec/s, 6 arcsec in a 2-s window: more than the whole
+    2.5 arcsec jitter reported with it)."""
+    from scipy.ndimage import uniform_filter1d
+
     t = result.time
     roll = result.signal("bus.attitude.roll")
     rate = result.signal("bus.rate.roll")
     antenna = result.signal("mls.antenna.angle")
     forward, back = displacements(t, antenna, scan_period)
+    h = float(np.median(np.diff(t)))
+    spikes = rate - uniform_filter1d(rate, max(1, int(round(baseline / h))), mode="nearest")
     return [
         Check(f"roll drift over {t[-1] - t[0]:.0f} s", "deg", 0.29, abs(roll[-1] - roll[0]) * DEG),
-        Check("roll-rate spike peak (flight 5-8)", "arcsec/s", 6.5, np.max(np.abs(rate)) * ARCSEC),
-        Check("peak 2-s roll jitter", "arcsec", 2.5, jitter.peak_to_peak(t, roll, 2.0) * ARCSEC),
+        Check(f"roll-rate spikes over {baseline:.0f}-s mean (5-8)", "arcsec/s", 6.5, np.max(np.abs(spikes)) * ARCSEC),
+        Check("peak 2-s roll jitter about trend", "arcsec", 2.5, jitter.peak_to_peak_about_trend(t, roll, 2.0) * ARCSEC),
         Check("antenna excursion per scan", "deg", 1.32, np.ptp(antenna[t < t[0] + scan_period]) * DEG),
         Check("forward displacements per scan", "", 28, forward),
         Check("return displacements per scan", "", 2, back),
@@ -87,16 +96,21 @@ def sad_steady(result: Result) -> list[Check]:
             Check("dominant roll-rate frequency", "Hz", 0.25, dominant_frequency(t, rate, (0.1, 2.0)))]
 
 
-def haloe_sunrise(result: Result) -> list[Check]:
-    """HALOE solar scan and track (study: Figs. 7-8): the pitch response's spectral peak."""
+def haloe_sunrise(result: Result, blocks: list[dict]) -> list[Check]:
+    """HALOE sun tracking (study: Figs. 7-8): the spectral peak of the pitch response while
+    HALOE tracks the sun on its fine sensor (the modes of ``haloe_control`` named *_track*)."""
+    modes = next(b["modes"] for b in blocks if b["name"] == "haloe_control")
+    track = [i for i, m in enumerate(modes) if m.endswith("_track")]
     t, rate = result.time, result.signal("bus.rate.pitch")
-    return [Check("pitch spectrum peak (ZEPS boom 0.8/0.9 Hz)", "Hz", 1.0, dominant_frequency(t, rate, (0.3, 3.0)))]
+    tracking = np.isin(np.round(result.signal("haloe_control.mode")), track)
+    quantity = "pitch peak while tracking (0.3-3 Hz)"
+    if np.count_nonzero(tracking) < 2:  # a run cut short before the fine tracking (56 s)
+        return [Check(quantity + ": HALOE never tracked", "Hz", 1.0, float("nan"))]
+    return [Check(quantity, "Hz", 1.0, dominant_frequency(t[tracking], rate[tracking], (0.3, 3.0)))]
 
 
 CASES = {"mls-scan": mls_scan, "sad-start": sad_start, "sad-steady": sad_steady, "haloe-sunrise": haloe_sunrise}
-NOT_MODELLED = {
-    "haloe-sunrise": "the sun sensors and HALOE's closed-loop tracking: the sequence is scripted by timers",
-}
+NEEDS_BLOCKS = {"haloe-sunrise"}  # reductions that read the model's block table (plant.blocks)
 
 
 def format_checks(case: str, checks: list[Check], result_path: Path) -> str:

@@ -52,6 +52,8 @@ LIBRARY = [
     Block("adc", "quantiser", 0.128, ANGLE, (), {"step": 0.05}),
     Block("pid_aw", "pid", 0.128, ANGLE, (), {"kp": 1.0, "ki": 2.0, "limit": 0.25}),
     Block("mode", "mode_logic", 0.256, ANGLE, (), MODES),
+    # the same machine, gain-scheduled: y = mode index + mode_gain[mode] u (a list and a 1 x 1 matrix)
+    Block("sched", "mode_logic", 0.256, ANGLE, (), {**MODES, "mode_gain": {"high": [2.0], "low": [[-1.5]]}}),
     Block("late", "analog_delay", 0.0, ("swing.angle", "swing.rate"), (), {"delay": 1.3}),
     Block("late_tick", "analog_delay", 0.0, ANGLE, (), {"delay": 0.256}),  # a whole number of ticks
     # a loop with sampled blocks in it: roll rate -> analog delay -> sampled gain -> roll torque
@@ -156,6 +158,11 @@ def test_mode_logic_transitions_at_the_right_instants(library):
         expected.append(mode)
     np.testing.assert_array_equal(modes, expected)
     np.testing.assert_array_equal(out, expected)  # mode_output = the mode index here
+    sched, _ = _at_instants(traj, "sched.output", 0.256)
+    gain = np.select([np.array(expected) == 1, np.array(expected) == 3], [2.0, -1.5], 0.0)
+    # the input sampled at the instant, one multiply-add: exact to round-off of the O(1) values
+    np.testing.assert_allclose(sched, np.array(expected) + gain * swing(t), rtol=0, atol=1e-12)
+    assert np.any(gain * swing(t) != 0)
     # idle -> high when the swing first exceeds 0.2 rad (t = 0.3875 s), at the next 0.256 s instant
     assert visits[0] == (pytest.approx(0.512), 1)
     assert visits[1][0] == pytest.approx(0.512 + 1.536)  # 1.5 s timer: six 0.256 s samples
@@ -263,6 +270,10 @@ BAD_BLOCKS = [
      "block[0].transitions[0].to", "unknown mode"),
     (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_output": {"idle": 0.0}}),
      "block[0].mode_output", "one output per mode"),
+    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"busy": [1.0]}}),
+     "block[0].mode_gain", "keyed by mode names"),
+    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"high": ["x"]}}),
+     "block[0].mode_gain.high", "matrix"),
     (Block("b", "stepper", 0.128, (), (), {"step_angle": 0.01, "step_time": 1.0}), "block[0].pulse_rate", "either"),
     (Block("b", "stepper", 0.128, (), (), {"step_angle": 0.01, "step_time": 1.0, "pulse_times": [0.0, 0.5]}),
      "block[0].pulse_times", "at least step_time"),
@@ -275,6 +286,12 @@ def test_block_settings_errors_name_the_key(block, key, message):
         check_block_settings("m.toml", "block[0]", block)
     assert info.value.key == key
     assert message in info.value.problem
+
+
+def test_mode_gain_of_the_wrong_shape_is_refused():
+    craft = _craft("shape", [Block("m", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"high": [1.0, 2.0]}})])
+    with pytest.raises(ModelError, match=r"block\[0\].mode_gain.high: expected a 1 x 1 matrix"):
+        synthesise(craft)
 
 
 def test_delay_outside_the_history_is_refused():

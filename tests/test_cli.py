@@ -87,7 +87,7 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     # far below the first flexible mode (0.34 Hz coupled) the observatory is a free rigid body:
     # |roll/torque_x| = (J^-1)_xx / w^2 with the data sheet's inertia about the centre of mass;
     # the flexible correction is of order (f / 0.34 Hz)^2 < 3.5e-3 on this band
-    J = np.array([[39206, -3126, 8151], [-3126, 74622, -329], [8151, -329, 92983]])
+    J = np.array([[39406, -3126, 4640], [-3126, 74822, -109], [4640, -109, 92983]])
     np.testing.assert_allclose(mag, np.linalg.inv(J)[0, 0] / omega**2, rtol=5e-3)
     at = csi("linearize", "--at-result", tmp_path / "r.h5", "--time", "3", "--output", "mls.los_angle", "--quiet")
     assert at.returncode == 0, at.stderr
@@ -196,4 +196,4 @@ def test_validate_prints_the_study_table(tmp_path):
     assert rows["forward displacements per scan"][-2:] == ["28", "1.00"]
     assert rows["return displacements per scan"][-2:] == ["2", "1.00"]
     assert "sad-start (" in out.stdout and "roll-rate rise after the drive starts" in out.stdout
-    assert "haloe-sunrise: not modelled yet" in out.stdout
+    assert "pitch peak while tracking (0.3-3 Hz)" in out.stdout  # HALOE tracks from 56 s

@@ -57,6 +57,18 @@ def test_peak_to_peak_of_sinusoid_closed_form(window):
 # --------------------------------------------------------------------------- window moments
 
 
+def test_peak_to_peak_about_trend_removes_a_drift_exactly():
+    """A ramp has no jitter about its trend; a parabola c t^2 has, in every window of length W
+    (an odd number of samples), the residual c (tau^2 - mean tau^2) of its line fit: c (W/2)^2."""
+    t = np.arange(0.0, 10.0 + 1e-9, 0.01)
+    assert jitter.peak_to_peak_about_trend(t, 3.0 * t + 1.0, 2.0) < 1e-12
+    c = 2e-5
+    assert jitter.peak_to_peak_about_trend(t, 3.0 * t + c * t**2, 2.0) == pytest.approx(c, rel=1e-9)
+    # with a step inside, at least the step's height less what the line absorbs, never more than it
+    y = 3.0 * t + 1e-4 * (t > 5.0)
+    assert 0.4e-4 < jitter.peak_to_peak_about_trend(t, y, 2.0) <= 1e-4 + 1e-12
+
+
 def test_window_metrics_match_brute_force_and_survive_bias():
     rng = np.random.default_rng(2)
     h, n = 0.01, 37

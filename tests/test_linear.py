@@ -282,7 +282,7 @@ def test_uars_sensitivities_equal_finite_differences(uars_plant):
     plant = uars_plant
     op = linear.OperatingPoint.nominal(plant)
     w = jitter.Weight("rpe", window=2.0)
-    s = sensitivity.sensitivities(plant, op, "sspp_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w)
+    s = sensitivity.sensitivities(plant, op, "hrdi_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w)
     assert len(s.labels) == plant.parameters.size
     for label in [lab for lab, _, _ in s.ranked()[:4]] + ["im.frequency[8]", "im.frequency[9]", "im.damping[8]"]:
         # σ(p) has a rounding noise of up to ~1e-10 relative on UARS (sim.sensitivity; ~1e-12 for this
@@ -290,8 +290,8 @@ def test_uars_sensitivities_equal_finite_differences(uars_plant):
         # im.damping[8], 3e-3); truncation ~1e-8
         fd, round_off = _central_chain(s, plant, op.p, label, noise=1e-10)
         assert s.derivative[s.labels.index(label)] == pytest.approx(fd, rel=1e-6, abs=round_off), label
-    sys = linear.flexible_part(linear.linearize(plant, op, ["sspp_gimbal.axis0.motor_rate"], ["sspp.los_angle"]))
-    assert s.value == pytest.approx(linear.jitter_rms(sys, "sspp_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w),
+    sys = linear.flexible_part(linear.linearize(plant, op, ["hrdi_gimbal.axis0.motor_rate"], ["sspp.los_angle"]))
+    assert s.value == pytest.approx(linear.jitter_rms(sys, "hrdi_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w),
                                   rel=1e-4)
 
 

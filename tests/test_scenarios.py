@@ -68,3 +68,68 @@ def test_line_of_sight_in_the_reference_frame_holds_while_the_inertial_one_turns
         # a small rotation θ of the bus turns a line of sight by at most |θ| (+ the structure's 1e-7 rad)
         theta = np.max(np.linalg.norm(res.signals["bus.attitude"] - res.signals["bus.attitude"][0], axis=1))
         assert np.max(np.arccos(np.clip(ref @ ref[0], -1, 1))) <= 1.01 * theta + 1e-6 < 1e-2 * turned
+
+
+ARCMIN = np.pi / 180 / 60
+
+
+def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, tmp_path):
+    """The sunrise sequence of haloe-sunrise (ACS on): pre-point, acquire at the geometric
+    sunrise, scan the solar disk, track 12 arcmin above its centre, stow."""
+    from modelgen.orbit import sun_direction
+
+    run_scenario(uars_plant, SCENARIOS["haloe-sunrise"], tmp_path / "h.h5", progress=False, log=lambda *_: None)
+    res = read_result(tmp_path / "h.h5")
+    t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
+    modes = next(b["modes"] for b in uars_plant.blocks if b["name"] == "haloe_control")
+    entered = np.flatnonzero(np.diff(mode)) + 1
+    assert [modes[m] for m in mode[entered]] == ["rise_prepoint", "rise_acquire", "rise_scan_up", "rise_scan_down",
+                                                 "rise_scan_back", "rise_track", "rise_stow"]
+    # acquisition at the first 0.128 s instant after the shadow depth crosses zero (sunrise)
+    sunrise = t[np.flatnonzero(res.signals["orbit.shadow"] < 0)[0]]
+    assert sunrise <= t[entered[1]] < sunrise + 0.128 + 1e-9
+    # the sensors' sun vector is the inertial sun seen along the head's line of sight (two frame paths)
+    epoch = 2448743.5  # uars.toml
+    sun_i = np.array([np.ravel(sun_direction(epoch + tk / 86400.0)) for tk in t[::50]])
+    np.testing.assert_allclose(np.sum(res.signals["haloe.los"][::50] * sun_i, axis=1),
+                               res.signals["haloe.sun"][::50, 0], atol=1e-12)
+    sun = res.signals["haloe.sun"]
+    # solar-scan calibration: the boresight crosses the whole disk (radius 16 arcmin)
+    scan = np.isin(mode, [modes.index(m) for m in ("rise_scan_up", "rise_scan_down", "rise_scan_back")])
+    offset = -sun[scan, 2] / ARCMIN  # sun elevation below (+) / above (-) the boresight
+    assert offset.min() < -16 and offset.max() > 16
+    # fine tracking, after 5 s of settling: published pointing needs 1 arcmin in elevation and
+    # 1.6 arcmin in azimuth about the track point (sun centre 12 arcmin below the boresight)
+    track = (mode == modes.index("rise_track")) & (t > t[entered[5]] + 5.0)
+    assert np.count_nonzero(track) > 1000
+    assert np.max(np.abs(-sun[track, 2] + 12 * ARCMIN)) < 1.0 * ARCMIN
+    assert np.max(np.abs(sun[track, 1])) < 1.6 * ARCMIN
+    # stow: the azimuth slews toward the park position facing the sunset (2.7353 rad) at the
+    # stepper's top rate, 100 pulses/s of 0.9 deg / 200 (5 %: the start from rest, the drive's ring)
+    stow = mode == modes.index("rise_stow")
+    az, ts = res.signals["haloe.azimuth"][stow], t[stow]
+    assert (az[-1] - az[0]) / (ts[-1] - ts[0]) == pytest.approx(100 * np.radians(0.9) / 200, rel=0.05)
+
+
+def test_sspp_points_at_the_sun_centre_with_the_lag_of_its_loop(uars_plant, tmp_path):
+    """all-payloads: the SSPP holds until the sun is 100 km above the limb, slews (1 deg/s at
+    most) and then follows the sun with the lag of a type-1 loop, sun rate / gain (2 /s)."""
+    run_scenario(uars_plant, SCENARIOS["all-payloads"], tmp_path / "a.h5", progress=False, log=lambda *_: None)
+    res = read_result(tmp_path / "a.h5")
+    t, mode = res.time, np.round(res.signals["sspp_control.mode"]).astype(int)
+    start = t[np.flatnonzero(mode)[0]]
+    risen = t[np.flatnonzero(res.signals["orbit.shadow"] < -1e5)[0]]
+    assert risen <= start < risen + 0.128 + 1e-9
+    # the elevation slew, away from the start and the end: 2.8 rad/s at the motors / 160 (the
+    # harmonic drive adds a decaying ring about it, and the median leaves that out)
+    off = np.arccos(np.clip(-res.signals["sspp.sun"][:, 2], -1, 1))
+    slew = (t > start + 5.0) & (off > np.radians(10.0)) & (mode > 0)
+    el_rate = np.abs(np.gradient(res.signals["sspp_gimbal.angle"][:, 1], t))
+    assert np.median(el_rate[slew]) == pytest.approx(2.8 / 160, rel=0.02)
+    settled = t > 260.0
+    error = np.arccos(np.clip(-res.signals["sspp.sun"][settled, 2], -1, 1))  # boresight -z
+    sun = res.signals["orbit.sun"]  # bus axes: its rate is the sun's motion the platform follows
+    sun_rate = np.linalg.norm(np.diff(sun, axis=0), axis=1) / np.diff(t)
+    lag = np.median(sun_rate[settled[1:]]) / 2.0
+    # the bus's own attitude motion and the stepper-free drive ripple add a few per cent
+    assert error.max() < 1.2 * lag and error.min() > 0.8 * lag

@@ -15,7 +15,7 @@ def uars(uars_plant):
 def test_mass_and_inertia_of_the_assembled_observatory(uars):
     """The rigid block of the mass matrix at rest is the observatory's mass, first moment and
     inertia about the bus origin; DATASHEET.md gives 5900.2 kg, centre of mass
-    (2.1486, -0.2284, 0.0457) m and the inertia about it (array at zero drive angle, undeformed),
+    (2.1486, -0.2284, -0.1174) m and the inertia about it (array at zero drive angle, undeformed),
     summed from the parts' own mass properties independently of the equations."""
     x = uars.states.nominal()
     M = uars.mass_matrix(0.0, x, uars.discrete.nominal(), uars.inputs.nominal(), uars.parameters.nominal())
@@ -28,8 +28,8 @@ def test_mass_and_inertia_of_the_assembled_observatory(uars):
     J_com = J_origin - mass * (com @ com * np.eye(3) - np.outer(com, com))
     # the data sheet rounds to 0.1 kg, 0.1 mm and 1 kg m^2 (the wheels it leaves out add < 0.3)
     assert mass == pytest.approx(5900.2, abs=0.1)
-    np.testing.assert_allclose(com, [2.1486, -0.2284, 0.0457], atol=1e-4)
-    np.testing.assert_allclose(J_com, [[39206, -3126, 8151], [-3126, 74622, -329], [8151, -329, 92983]], atol=1.0)
+    np.testing.assert_allclose(com, [2.1486, -0.2284, -0.1174], atol=1e-4)
+    np.testing.assert_allclose(J_com, [[39406, -3126, 4640], [-3126, 74822, -109], [4640, -109, 92983]], atol=1.0)
 
 
 def test_modal_content_as_in_the_study(uars):

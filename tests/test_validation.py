@@ -1,6 +1,7 @@
 """Reduction of results to the study's flight quantities."""
 
 import numpy as np
+import pytest
 
 from sim.validation import displacements
 
@@ -20,3 +21,22 @@ def test_dominant_frequency_finds_a_tone_in_its_band():
     y = np.sin(2 * np.pi * 0.25 * t) + 3 * np.sin(2 * np.pi * 4.0 * t)  # the stronger tone is out of band
     # Welch segments of 40 s resolve 0.025 Hz
     assert abs(dominant_frequency(t, y, (0.1, 2.0)) - 0.25) <= 0.025
+
+
+@pytest.mark.parametrize("case", ["mls-scan", "haloe-sunrise"])
+def test_flight_values_of_the_study_within_30_percent(uars_plant, tmp_path, case):
+    """Full-length runs of the study's MLS and HALOE cases against the flight values (the
+    issue's +-30 %). The two array-drive cases are not reached; DATASHEET.md says why."""
+    from modelgen.embedded import default_model
+    from sim.scenario import named_scenario
+    from sim.session import run_scenario
+    from sim.results import read_result
+    from sim.validation import CASES, NEEDS_BLOCKS
+
+    sc = named_scenario(default_model(), case)
+    run_scenario(uars_plant, sc, tmp_path / f"{case}.h5", progress=False, log=lambda *_: None)
+    extra = (uars_plant.blocks,) if case in NEEDS_BLOCKS else ()
+    checks = CASES[case](read_result(tmp_path / f"{case}.h5"), *extra)
+    assert len(checks) >= 1
+    for c in checks:
+        assert abs(c.ratio - 1) <= 0.3, f"{c.quantity}: {c.simulated:.3g} {c.unit} against {c.flight:g}"
