@@ -5,6 +5,8 @@
   A2   the same with fixed-step RK4, IntegratorSettings.rk_steps (checked for stability
        first: run only if h lambda lies in RK4's stability region for every eigenvalue
        lambda of the state Jacobian at the initial state)
+  A3   the same with the exponential integrator etd2 (sim.exponential): one ETD2RK step per
+       output substep, the Jacobian at the start integrated exactly, no error control
   B    the plain NumPy equations (sim.numpy_model) with scipy solve_ivp DOP853, straight
        through (no block drives the plant: the scenario switches the controller off)
   C    the CasADi expressions without C codegen: the synthesised System's SX Functions
@@ -45,6 +47,7 @@ TARGET_LINEAR = 1.0     # s: linearise + 1000-point Bode of every source -> line
 TARGET_GRADIENT = 1.0   # s: gradient of an RMS jitter with respect to 50 parameters (issue)
 BODE_POINTS = 1000
 LABELS = {"A": "A   generated C, Stepper, CVODES Adams", "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
+          "A3": "A3  generated C, Stepper, ETD2 (etd2)",
           "B": "B   NumPy + solve_ivp DOP853",
           "C": "C   CasADi SX VM (no codegen), CVODES Adams"}
 
@@ -146,6 +149,17 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
         if unstable:
             out["note"] += ": unstable, not run"
             return out
+    if name == "A3":
+        settings = replace(settings, method="etd2")
+        stepper = Stepper(plant, settings)
+        t0 = time.perf_counter()
+        stepper.run(tick, x0=x0, u=u, p=p)  # the step matrices for this start (kept for the timed runs)
+        per_tick = settings.log_substeps * settings.etd_steps_per_substep
+        out["per_tick"] = per_tick
+        out["note"] = (f"{name}: {per_tick} ETD2RK steps per tick (h = {tick / per_tick * 1e3:.0f} ms, two "
+                       f"right-hand sides each); Jacobian, step matrices and loop made in "
+                       f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's "
+                       f"integrator set-up")
     if name == "B":
         from scipy.integrate import solve_ivp
 
@@ -185,9 +199,9 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
     out["wall"] = time.perf_counter() - t0
     out["rss"] = _peak_rss_mb() - rss0
     out["duration"] = n_ticks * tick
-    if name == "A2":
+    if name in ("A2", "A3"):
         out["steps"] = n_ticks * out["per_tick"]
-        out["rhs"] = 4 * out["steps"]
+        out["rhs"] = (4 if name == "A2" else 2) * out["steps"]
     if name == "A" and count:
         x, out["steps"], out["rhs"] = _tick_loop(stepper.integrator, plant, x0, u, p, n_ticks)
         out["note"] = f"A: the counting pass reproduced A's final state to {np.max(np.abs(x - out['x_final'])):.1e}"
@@ -292,13 +306,13 @@ def main(argv=None) -> int:
     def run(name, duration, count=False):
         return _in_child(ctx, _variant, directory, name, duration, args.budget, count)
 
-    short = [run("A", args.duration, count=True)] + [run(n, args.duration) for n in ("A2", "B", "C")]
+    short = [run("A", args.duration, count=True)] + [run(n, args.duration) for n in ("A2", "A3", "B", "C")]
     references = {short[0]["duration"]: short[0]["x_final"]}
     orbits = []
     if not args.no_orbits:
         orbits = [run("A", ORBITS)]
-        # RK4 over A's span, so that A is its reference even when the budget cut A short
-        orbits += [dict(r, requested=ORBITS) for r in (run(n, orbits[0]["duration"]) for n in ("A2",))]
+        # RK4 and ETD2 over A's span, so that A is their reference even when the budget cut A short
+        orbits += [dict(r, requested=ORBITS) for r in (run(n, orbits[0]["duration"]) for n in ("A2", "A3"))]
         references.setdefault(orbits[0]["duration"], orbits[0]["x_final"])
     for r in short + orbits:
         if "wall" in r and r["duration"] not in references:
@@ -306,7 +320,7 @@ def main(argv=None) -> int:
 
     _print_table(f"{args.duration:.0f} s of {SCENARIO}:", short, references, groups, args.budget)
     if orbits:
-        _print_table(f"three orbits ({ORBITS:.0f} s), A and RK4 only:", orbits, references, groups, args.budget)
+        _print_table(f"three orbits ({ORBITS:.0f} s), A, RK4 and ETD2 only:", orbits, references, groups, args.budget)
 
     a, b = short[0], next(r for r in short if r["name"] == "B")
     a_rate = a["wall"] / a["duration"]
@@ -327,6 +341,12 @@ def main(argv=None) -> int:
         wall = orbits[0]["wall"] / orbits[0]["duration"] * ORBITS
         print(f"  A: three orbits in <= {TARGET_ORBITS} s wall: {wall:.1f} s{projected(orbits[0], ORBITS)}, "
               f"{verdict(wall <= TARGET_ORBITS)}")
+    for r in [r for r in short if r["name"] == "A3"] + [r for r in orbits if r["name"] == "A3"]:
+        span = ORBITS if r in orbits else args.duration
+        target = TARGET_ORBITS if r in orbits else TARGET_700
+        wall = r["wall"] / r["duration"] * span
+        print(f"  A3 (ETD2, no error control; its differences from A are in the table): {span:.0f} s in <= "
+              f"{target} s wall: {wall:.2f} s{projected(r, span)}, {verdict(wall <= target)}")
     lin = _in_child(ctx, _linear, directory)
     bode = lin["linearize"] + lin["response"]
     print(f"\nlinear analysis (fresh process, nominal point; {lin['states']} states):")

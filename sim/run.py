@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from . import exponential
 from .plant import Plant
 
 
@@ -25,10 +26,13 @@ class SimulationError(RuntimeError):
 @dataclass(frozen=True)
 class IntegratorSettings:
     """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
-    error control at ``reltol`` / ``abstol``, or "rk4": fixed-step Runge-Kutta without
-    error control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`).
-    ``max_step`` in s for CVODES (0: a quarter
-    of the shortest stepper pulse). ``log_substeps``: output samples per base tick."""
+    error control at ``reltol`` / ``abstol``; "rk4": fixed-step Runge-Kutta without error
+    control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`); or "etd2":
+    the exponential integrator of :mod:`sim.exponential` (fixed steps, one per output
+    substep, the linear dynamics at the start of the run exact, no error control; for smooth
+    forcing: stepper pulses shorter than a step are smeared).
+    ``max_step`` in s for CVODES (0: a quarter of the shortest stepper pulse).
+    ``log_substeps``: output samples per base tick."""
 
     method: str = "adams"
     reltol: float = 1e-8
@@ -36,6 +40,7 @@ class IntegratorSettings:
     max_step: float = 0.0
     rk_steps_per_tick: int = 0
     log_substeps: int = 1
+    etd_steps_per_substep: int = 1
     chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick)
     extra: dict = field(default_factory=dict)
 
@@ -94,18 +99,23 @@ class Stepper:
 
     def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(),
                  differentiable: bool = False):
+        if differentiable and settings.method == "etd2":
+            raise SimulationError("the etd2 integrator is not differentiable here: use rk4, adams or bdf")
         self.plant, self.settings = plant, settings
-        dt, m = plant.base_tick, settings.log_substeps
-        nx, nz, nu, npar = (plant.states.size, plant.discrete.size, plant.inputs.size, plant.parameters.size)
-        tau = ca.MX.sym("tau")
-        x = ca.MX.sym("x", nx)
-        pa = ca.MX.sym("p_aug", 1 + npar + nz + nu)  # [t_k, p, zd, u]
         # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
         # differentiate with the first derivatives that the generated C carries (fwd1_ode)
-        ode_fn = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
-        update, outputs = ((plant.graph("update"), plant.graph("outputs")) if differentiable
-                           else (plant.update_fn, plant.output_fn))
-        ode = ode_fn(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
+        self._ode = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
+        self._update, self._outputs = ((plant.graph("update"), plant.graph("outputs")) if differentiable
+                                       else (plant.update_fn, plant.output_fn))
+        self._etd_key: bytes | None = None  # the run start the etd2 step was made for
+        self._loops: dict[int, ca.Function] = {}
+        if settings.method == "etd2":
+            self.integrator = self.step = None  # made per run: the step matrices are constants of the loop
+            return
+        dt, m = plant.base_tick, settings.log_substeps
+        tau, x = ca.MX.sym("tau"), ca.MX.sym("x", plant.states.size)
+        pa = ca.MX.sym("p_aug", 1 + plant.parameters.size + plant.discrete.size + plant.inputs.size)  # [t_k, p, zd, u]
+        ode = self._ode(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
         dae = ca.Function("tick_ode", [tau, x, ca.MX(0, 1), pa, ca.MX(0, 1)],
                           [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)], ca.dyn_in(), ca.dyn_out())
         grid = [dt * (i + 1) / m for i in range(m)]
@@ -117,18 +127,48 @@ class Stepper:
         else:
             self.integrator = ca.integrator("tick", "cvodes", dae, 0.0, grid,
                                             {**settings.cvodes_options(plant), "error_on_fail": True})
+        self.step = self._tick(lambda xk, tk, pa: self.integrator(x0=xk, p=ca.vertcat(tk, pa))["xf"])
 
-        xk, zk = ca.MX.sym("x", nx), ca.MX.sym("zd", nz)
-        k, u, p = ca.MX.sym("k"), ca.MX.sym("u", nu), ca.MX.sym("p", npar)
+    def _tick(self, integrate) -> ca.Function:
+        """The step of one tick: update the discrete blocks, integrate the tick with
+        ``integrate(x_k, t_k, [p, zd, u])`` (the states at the m output substeps after t_k),
+        evaluate the outputs at the substeps."""
+        plant, dt, m = self.plant, self.plant.base_tick, self.settings.log_substeps
+        xk, zk = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
+        k, u, p = ca.MX.sym("k"), ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
         tk = k * dt
-        z_new = update(tk, k, xk, zk, u, p)
-        xf = self.integrator(x0=xk, p=ca.vertcat(tk, p, z_new, u))["xf"]
+        z_new = self._update(tk, k, xk, zk, u, p)
+        xf = integrate(xk, tk, ca.vertcat(p, z_new, u))
         x_log = ca.horzcat(xk, xf[:, :-1])
         t_log = tk + ca.DM([dt * i / m for i in range(m)]).T
-        y_log = outputs.map(m)(t_log, x_log, z_new, u, p)
-        self.step = ca.Function("step", [xk, zk, k, u, p], [xf[:, -1], z_new, y_log, x_log],
-                                ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y", "x_log"])
-        self._loops: dict[int, ca.Function] = {}
+        y_log = self._outputs.map(m)(t_log, x_log, z_new, u, p)
+        return ca.Function("step", [xk, zk, k, u, p], [xf[:, -1], z_new, y_log, x_log],
+                           ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y", "x_log"])
+
+    def _prepare(self, x, zd, u, p) -> None:
+        """For etd2: the step for a run starting at (x, zd, u, p), its matrices from the
+        Jacobian there (kept while the start repeats)."""
+        if self.settings.method != "etd2":
+            return
+        key = np.concatenate([x, zd, u, p]).tobytes()
+        if key == self._etd_key:
+            return
+        q, m = self.settings.etd_steps_per_substep, self.settings.log_substeps
+        h = self.plant.base_tick / (m * q)
+        E = ca.DM(exponential.step_matrices(self.plant.state_jacobian(0.0, x, zd, u, p), h))
+
+        def integrate(xk, tk, pa):
+            def f(t, x):
+                return self._ode(t, x, ca.MX(0, 1), pa, ca.MX(0, 1))[0]
+
+            xs, x_j = [], xk
+            for j in range(m * q):
+                x_j = exponential.step(f, tk + j * h, x_j, h, E)
+                if (j + 1) % q == 0:
+                    xs.append(x_j)
+            return ca.horzcat(*xs)
+
+        self.step, self._loops, self._etd_key = self._tick(integrate), {}, key
 
     def loop(self, n: int) -> ca.Function:
         if n not in self._loops:
@@ -145,6 +185,7 @@ class Stepper:
         zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, dtype=float)
         u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
         p = plant.parameters.nominal() if p is None else np.asarray(p, dtype=float)
+        self._prepare(x, zd, u, p)
         times, ys = [], []
         k0 = 0
         while k0 < n_ticks:

@@ -116,14 +116,15 @@ def _integrator(table: dict, where: str) -> IntegratorSettings:
         if key not in known and key != "extra":
             raise ScenarioError(f"{where}: unknown integrator setting {key!r} (known: {', '.join(sorted(known))})")
     method = table.get("method", "adams")
-    if method not in ("adams", "bdf", "rk4"):
-        raise ScenarioError(f"{where}: method must be 'adams', 'bdf' or 'rk4', got {method!r}")
+    if method not in ("adams", "bdf", "rk4", "etd2"):
+        raise ScenarioError(f"{where}: method must be 'adams', 'bdf', 'rk4' or 'etd2', got {method!r}")
     try:
         settings = IntegratorSettings(**table)
         if settings.reltol <= 0 or settings.abstol <= 0 or settings.max_step < 0:
             raise ValueError
-        if int(settings.log_substeps) != settings.log_substeps or settings.log_substeps < 1:
-            raise ValueError
+        for whole in (settings.log_substeps, settings.etd_steps_per_substep):
+            if int(whole) != whole or whole < 1:
+                raise ValueError
     except (TypeError, ValueError):
         raise ScenarioError(f"{where}: invalid integrator settings {table}") from None
     return settings

@@ -41,3 +41,86 @@ def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_pla
         stepper.run(200.0, x0=x0, sink=lambda t, *_: kept.append(t))
     assert "fastest states" in str(info.value)
     assert kept and np.all(np.isfinite(np.concatenate(kept)))
+
+
+def _etd_solve(A, g, x0, h, n):
+    """n ETD2RK steps of x' = A x + g(t, x), from the module's step in a CasADi Function."""
+    import casadi as ca
+
+    from sim import exponential
+
+    x, t = ca.MX.sym("x", len(x0)), ca.MX.sym("t")
+    E = ca.DM(exponential.step_matrices(A, h))
+    step = ca.Function("s", [t, x], [exponential.step(lambda tt, xx: ca.mtimes(ca.DM(A), xx) + g(tt, xx), t, x, h, E)])
+    xs = [np.asarray(x0, float)]
+    for k in range(n):
+        xs.append(np.array(step(k * h, xs[-1])).ravel())
+    return np.array(xs)
+
+
+def test_etd2_is_exact_on_stiff_linear_dynamics_with_constant_forcing():
+    """A 80 Hz mode (the UARS array-drive mode's speed) and a slow one, h w = 16: beyond any
+    explicit method's stability, and exact for ETD2RK, whose error is only in how the
+    nonlinear rest varies (here constant)."""
+    import scipy.linalg
+
+    w1, w2, zeta = 2 * np.pi * 80, 2 * np.pi * 0.8, 0.005
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    A[1, 0], A[1, 1], A[3, 2], A[3, 3] = -w1**2, -2 * zeta * w1, -w2**2, -2 * zeta * w2
+    c = np.array([0.0, 3.0, 0.0, -1.0])
+    x0, h, n = np.array([1e-3, 0.0, 0.02, 0.1]), 0.032, 200
+    xs = _etd_solve(A, lambda t, x: c, x0, h, n)
+    aug = np.zeros((5, 5))
+    aug[:4, :4], aug[:4, 4] = A, c
+    exact = [(scipy.linalg.expm(aug * k * h) @ np.r_[x0, 1.0])[:4] for k in range(n + 1)]
+    # round-off of the O(1) matrix products over 200 steps
+    np.testing.assert_allclose(xs, exact, rtol=0, atol=1e-10 * np.max(np.abs(exact)))
+
+
+def test_etd2_is_second_order_in_the_nonlinear_rest():
+    """x' = A x + N(t, x) with a time-varying, nonlinear N: halving h divides the error at
+    t = 2 s by about four (global order 2)."""
+    import casadi as ca
+    from scipy.integrate import solve_ivp
+
+    A = np.array([[0.0, 1.0], [-400.0, -0.4]])
+    def rest(t, x):
+        return ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2) if isinstance(x, ca.MX) else \
+            np.array([0.0, 50 * np.sin(3 * t) - 30 * x[0] ** 2])
+
+    x0 = np.array([0.05, 0.0])
+    ref = solve_ivp(lambda t, x: A @ x + rest(t, x), (0, 2.0), x0, rtol=1e-12, atol=1e-14).y[:, -1]
+    errors = [np.linalg.norm(_etd_solve(A, rest, x0, 2.0 / n, n)[-1] - ref) for n in (80, 160, 320)]
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all((ratios > 3.5) & (ratios < 4.6)), ratios
+
+
+def test_etd2_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(compile_plant):
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    reference = _run(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14, log_substeps=4))
+
+    def errors(q):
+        run = _run(plant, IntegratorSettings(method="etd2", log_substeps=4, etd_steps_per_substep=q))
+        return {label: np.max(np.abs(run.signal(label) - reference.signal(label))) / np.max(np.abs(
+            reference.signal(label))) for label in ("bus.attitude", "bus.rate", "boom.eta", "gimbal.torque")}
+
+    one, two = errors(1), errors(2)
+    # ETD2 at h = 0.032 s: the modes are exact; what is left is second order in the variation of the
+    # kinematic driver's forcing and the rigid body's nonlinear terms over a step: measured at most
+    # 4e-3 (boom.eta) over 20 s, and four times smaller at half the step
+    assert max(one.values()) < 1e-2, one
+    assert 3.0 < one["boom.eta"] / two["boom.eta"] < 5.0, (one, two)
+    # one step per tick, where RK4 diverges (test above): stable, and still within 12 % (measured)
+    # of the modal motion after 200 s, the second-order error of a 0.128 s step on the driver's forcing
+    x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
+    coarse = Stepper(plant, IntegratorSettings(method="etd2")).run(200.0, x0=x0)
+    fine = Stepper(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14)).run(200.0, x0=x0)
+    eta_ref = fine.signal("boom.eta")
+    assert np.max(np.abs(coarse.signal("boom.eta") - eta_ref)) < 0.15 * np.max(np.abs(eta_ref))
+
+
+def test_etd2_refuses_derivatives(compile_plant):
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    with pytest.raises(SimulationError, match="etd2 integrator is not differentiable"):
+        Stepper(plant, IntegratorSettings(method="etd2"), differentiable=True)

@@ -133,3 +133,23 @@ def test_sspp_points_at_the_sun_centre_with_the_lag_of_its_loop(uars_plant, tmp_
     lag = np.median(sun_rate[settled[1:]]) / 2.0
     # the bus's own attitude motion and the stepper-free drive ripple add a few per cent
     assert error.max() < 1.2 * lag and error.min() > 0.8 * lag
+
+
+def test_haloe_alternates_sunrise_and_sunset_sequences_over_an_orbit(uars_plant, tmp_path):
+    """4300 s of haloe-sunrise: sunrise sequence, the day, the sunset sequence from the
+    terminator plane until the sun sets, stow, night. The exponential integrator keeps this
+    to seconds; its steps smear HALOE's 10-ms stepper pulses (pointing to a few arcmin
+    instead of 0.3), which the mode logic's thresholds (1 mrad to acquire) tolerate."""
+    sc = SCENARIOS["haloe-sunrise"].with_overrides(["duration=4300", "integrator.method=etd2",
+                                                    "integrator.log_substeps=1"])
+    run_scenario(uars_plant, sc, tmp_path / "o.h5", progress=False, log=lambda *_: None)
+    res = read_result(tmp_path / "o.h5")
+    t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
+    modes = next(b["modes"] for b in uars_plant.blocks if b["name"] == "haloe_control")
+    entered = np.flatnonzero(np.diff(mode)) + 1
+    assert [modes[m] for m in mode[entered]] == modes[1:] + ["night"]
+    shadow = res.signals["orbit.shadow"]
+    sunset = t[np.flatnonzero((shadow[:-1] <= 0) & (shadow[1:] > 0))[-1] + 1]
+    stow = t[entered[modes.index("set_stow") - 1]]
+    assert sunset <= stow < sunset + 0.128 + 1e-9
+    assert 3700 < sunset < 3800  # one orbit (5783 s) has 3711 s of sunlight here
