@@ -123,7 +123,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from . import validation
+    from . import study_figures, validation
     from .results import read_result
     from .scenario import named_scenario
     from .session import run_scenario
@@ -133,8 +133,11 @@ def cmd_validate(args) -> int:
         sc = named_scenario(model, case, duration=args.duration)
         out = Path(args.out) / f"{case}.h5"
         run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
+        result = read_result(out)
         extra = (plant.blocks,) if case in validation.NEEDS_BLOCKS else ()
-        print(validation.format_checks(case, reduce(read_result(out), *extra), out))
+        print(validation.format_checks(case, reduce(result, *extra), out))
+        files = study_figures.FIGURES[case](result, *extra, Path(args.out))
+        _say(args)(f"{case}: {', '.join(f.name for f in files)} -> {args.out}")
     return 0
 
 

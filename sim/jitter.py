@@ -358,9 +358,11 @@ def peak_to_peak(t, y, window: float) -> float:
     return float(np.max(windowed_peak_to_peak(t, y, window)[1]))
 
 
-def peak_to_peak_about_trend(t, y, window: float) -> float:
-    """Jitter without drift: the largest peak-to-peak excursion of y about its least-squares
-    straight line within any closed window of length `window`, rad (a ramp gives 0)."""
+def windowed_peak_to_peak_about_trend(t, y, window: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jitter without drift: the peak-to-peak excursion of y about its least-squares straight
+    line within every closed window [s, s + window] (a ramp gives 0).
+
+    Returns (window centre times, s; peak-to-peak, rad), one value per window start sample."""
     g = _uniform(t, y, (window,))
     n = g.steps(window) + 1
     g.need(n, f"window {window!r} s")
@@ -368,7 +370,12 @@ def peak_to_peak_about_trend(t, y, window: float) -> float:
     tau = np.arange(n) - (n - 1) / 2
     slope = (w @ tau) / (tau @ tau)
     residual = w - slope[:, None] * tau  # the mean leaves peak-to-peak unchanged
-    return float(np.max(np.ptp(residual, axis=1)))
+    return g.t0 + g.h * (np.arange(w.shape[0]) + (n - 1) / 2), np.ptp(residual, axis=1)
+
+
+def peak_to_peak_about_trend(t, y, window: float) -> float:
+    """The largest of :func:`windowed_peak_to_peak_about_trend`, rad."""
+    return float(np.max(windowed_peak_to_peak_about_trend(t, y, window)[1]))
 
 
 def window_mean(t, y, window: float) -> tuple[np.ndarray, np.ndarray]:

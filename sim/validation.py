@@ -96,15 +96,21 @@ def sad_steady(result: Result) -> list[Check]:
             Check("dominant roll-rate frequency", "Hz", 0.25, dominant_frequency(t, rate, (0.1, 2.0)))]
 
 
+def tracking_samples(result: Result, blocks: list[dict]) -> np.ndarray:
+    """Where HALOE tracks the sun on its fine sensor: the modes of ``haloe_control`` named
+    *_track (``blocks``: the plant's block table, which lists them)."""
+    modes = next(b["modes"] for b in blocks if b["name"] == "haloe_control")
+    track = [i for i, m in enumerate(modes) if m.endswith("_track")]
+    return np.isin(np.round(result.signal("haloe_control.mode")), track)
+
+
 def haloe_sunrise(result: Result, blocks: list[dict]) -> list[Check]:
     """HALOE sun tracking (study: Figs. 7-8): the spectral peak of the pitch response while
     HALOE tracks the sun on its fine sensor (the modes of ``haloe_control`` named *_track*)."""
-    modes = next(b["modes"] for b in blocks if b["name"] == "haloe_control")
-    track = [i for i, m in enumerate(modes) if m.endswith("_track")]
     t, rate = result.time, result.signal("bus.rate.pitch")
-    tracking = np.isin(np.round(result.signal("haloe_control.mode")), track)
+    tracking = tracking_samples(result, blocks)
     quantity = "pitch peak while tracking (0.3-3 Hz)"
-    if np.count_nonzero(tracking) < 2:  # a run cut short before the fine tracking (56 s)
+    if np.count_nonzero(tracking) < 2:  # a run cut short before the fine tracking (from 95.5 s)
         return [Check(quantity + ": HALOE never tracked", "Hz", 1.0, float("nan"))]
     return [Check(quantity, "Hz", 1.0, dominant_frequency(t[tracking], rate[tracking], (0.3, 3.0)))]
 

@@ -196,4 +196,8 @@ def test_validate_prints_the_study_table(tmp_path):
     assert rows["forward displacements per scan"][-2:] == ["28", "1.00"]
     assert rows["return displacements per scan"][-2:] == ["2", "1.00"]
     assert "sad-start (" in out.stdout and "roll-rate rise after the drive starts" in out.stdout
-    assert "pitch peak while tracking (0.3-3 Hz)" in out.stdout  # HALOE tracks from 56 s
+    assert "pitch peak while tracking (0.3-3 Hz): HALOE never tracked" in out.stdout  # it tracks from 95.5 s
+    # the study's figures, redrawn
+    for fig in ("fig4_mls_antenna", "fig5_roll", "fig6_roll_jitter", "fig7_haloe_elevation", "fig8_pitch_spectrum",
+                "fig10_sad_start", "fig11_sad_steady"):
+        assert (tmp_path / f"{fig}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
