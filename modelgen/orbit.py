@@ -31,7 +31,7 @@ class Orbit:
     inclination: float = 57.0 * DEG
     raan: float = 0.0
     latitude_argument: float = 0.0
-    epoch_jd: float = 2448773.5  # 1992-05-01 0h, the study's first flight experiment
+    epoch_jd: float = 2448743.5  # 1992-05-01 0h, the study's first flight experiment
     gravity_gradient: bool = True
 
     @property

@@ -40,8 +40,9 @@ def step_matrices(A: np.ndarray, h: float) -> np.ndarray:
     return np.hstack([P1, P1 - P2 - P2 @ A @ P1, P2])
 
 
-def step(f, t, x: ca.MX, h: float, matrices: ca.MX) -> ca.MX:
-    """One ETD2RK step of x' = f(t, x) from t to t + h; ``matrices`` = step_matrices(A, h)."""
+def step(f, t, x: ca.MX, h: float, matrices: ca.DM) -> ca.MX:
+    """One ETD2RK step of x' = f(t, x) from t to t + h (CasADi expressions); ``matrices`` =
+    step_matrices(A, h), constants of the loop."""
     n = x.shape[0]
     P1, R, P2 = matrices[:, :n], matrices[:, n:2 * n], matrices[:, 2 * n:]
     f0 = f(t, x)
