@@ -273,10 +273,12 @@ def _check_mode_logic(source, path, block):
     if len(widths) != 1 or not all(_numeric(v) and np.ndim(v) <= 1 for v in out.values()):
         raise ModelError(source, f"{path}.mode_output", "expected a number or a list of numbers of the same length for each mode")
     gains = s.get("mode_gain", {})
-    if not isinstance(gains, dict) or not set(gains) <= set(modes):
+    if not isinstance(gains, dict):
         raise ModelError(source, f"{path}.mode_gain", "expected a table of gain matrices keyed by mode names")
     for m, g in gains.items():
-        if not _numeric(g) or np.ndim(g) > 2:
+        if m not in modes:
+            raise ModelError(source, f"{path}.mode_gain", f"unknown mode {m!r} (modes: {', '.join(modes)})")
+        if not _numeric(g) or np.ndim(g) > 2 or any(isinstance(v, bool) for v in np.ravel(np.array(g, dtype=object))):
             raise ModelError(source, f"{path}.mode_gain.{m}", "expected a matrix (a list of rows) of numbers")
     trans = s["transitions"]
     if not isinstance(trans, list):

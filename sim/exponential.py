@@ -25,8 +25,8 @@ import numpy as np
 import scipy.linalg
 
 
-def step_matrices(A: np.ndarray, h: float) -> np.ndarray:
-    """[P1, P1 - P2 - P2 A P1, P2] side by side (n x 3n) for the Jacobian A and the step h (s).
+def step_matrices(A: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P1, P1 - P2 - P2 A P1, P2) for the Jacobian A and the step h (s).
 
     phi_1 and phi_2 come from one matrix exponential: exp([[hA, I, 0], [0, 0, I], [0, 0, 0]])
     has the blocks e^(hA), phi_1(hA), phi_2(hA) in its first block row."""
@@ -37,13 +37,12 @@ def step_matrices(A: np.ndarray, h: float) -> np.ndarray:
     W[n:2 * n, 2 * n:] = np.eye(n)
     E = scipy.linalg.expm(W)
     P1, P2 = h * E[:n, n:2 * n], h * E[:n, 2 * n:]
-    return np.hstack([P1, P1 - P2 - P2 @ A @ P1, P2])
+    return P1, P1 - P2 - P2 @ A @ P1, P2
 
 
-def step(f, t, x: ca.MX, h: float, matrices: ca.DM) -> ca.MX:
-    """One ETD2RK step of x' = f(t, x) from t to t + h (CasADi expressions); ``matrices`` =
-    step_matrices(A, h), constants of the loop."""
-    n = x.shape[0]
-    P1, R, P2 = matrices[:, :n], matrices[:, n:2 * n], matrices[:, 2 * n:]
+def step(f, t, x: ca.MX, h: float, matrices) -> ca.MX:
+    """One ETD2RK step of x' = f(t, x) from t to t + h (CasADi expressions); ``matrices``:
+    step_matrices(A, h) as CasADi constants, made once for the loop."""
+    P1, R, P2 = matrices
     f0 = f(t, x)
     return x + ca.mtimes(R, f0) + ca.mtimes(P2, f(t + h, x + ca.mtimes(P1, f0)))

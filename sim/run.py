@@ -1,8 +1,9 @@
-"""Multirate simulation: CVODES between sampling instants, discrete updates at each instant.
+"""Multirate simulation: an integrator between sampling instants, discrete updates at each instant.
 
 Time is kept as integer ticks of the base period; tick k starts at t_k = k * base_tick.
 At each tick the discrete blocks due at k update (in dependency order, inside the
-generated ``update``), their outputs are held, and CVODES integrates to t_{k+1}. The
+generated ``update``), their outputs are held, and the integrator (CVODES, RK4 or the
+exponential etd2) integrates to t_{k+1}. The
 whole tick loop of a chunk runs inside CasADi (``Function.mapaccum``), so Python runs
 only between chunks (for streaming results and progress), never per tick.
 """
@@ -16,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from . import exponential
-from .plant import Plant
+from .plant import Plant, PlantError
 
 
 class SimulationError(RuntimeError):
@@ -28,9 +29,10 @@ class IntegratorSettings:
     """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
     error control at ``reltol`` / ``abstol``; "rk4": fixed-step Runge-Kutta without error
     control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`); or "etd2":
-    the exponential integrator of :mod:`sim.exponential` (fixed steps, one per output
-    substep, the linear dynamics at the start of the run exact, no error control; for smooth
-    forcing: stepper pulses shorter than a step are smeared).
+    the exponential integrator of :mod:`sim.exponential` (fixed steps, ``etd_steps_per_substep``
+    per output substep, the linear dynamics at the start of the run exact, no error control;
+    for smooth forcing: it refuses to run with a stepper block switched on, whose rectangular
+    rate pulses its steps would alias).
     ``max_step`` in s for CVODES (0: a quarter of the shortest stepper pulse).
     ``log_substeps``: output samples per base tick."""
 
@@ -100,7 +102,7 @@ class Stepper:
     def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(),
                  differentiable: bool = False):
         if differentiable and settings.method == "etd2":
-            raise SimulationError("the etd2 integrator is not differentiable here: use rk4, adams or bdf")
+            raise PlantError("integrator.method = 'etd2' has no derivatives here: use adams, bdf or rk4")
         self.plant, self.settings = plant, settings
         # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
         # differentiate with the first derivatives that the generated C carries (fwd1_ode)
@@ -145,17 +147,27 @@ class Stepper:
         return ca.Function("step", [xk, zk, k, u, p], [xf[:, -1], z_new, y_log, x_log],
                            ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y", "x_log"])
 
-    def _prepare(self, x, zd, u, p) -> None:
+    def prepare(self, x, zd, u, p) -> None:
         """For etd2: the step for a run starting at (x, zd, u, p), its matrices from the
-        Jacobian there (kept while the start repeats)."""
+        Jacobian there (kept while the start repeats); refuses, before any result file is
+        opened, a run it cannot integrate. Called by :meth:`run`."""
         if self.settings.method != "etd2":
             return
         key = np.concatenate([x, zd, u, p]).tobytes()
         if key == self._etd_key:
             return
+        params = self.plant.parameters
+        switches = set(params.scalar_labels())
+        for b in self.plant.blocks:
+            switch = f"{b['name']}.enabled"
+            if b["kind"] == "stepper" and switch in switches and p[params.scalar_index(switch)] != 0:
+                # its steps would integrate the rectangular rate pulses by their end points: whole
+                # motor steps gained or lost (measured: hundreds in 130 s of HALOE at 8 substeps)
+                raise PlantError(f"integrator.method = 'etd2' cannot follow the pulses of stepper block "
+                                 f"{b['name']!r}: switch it off ({switch}=false) or use adams, bdf or rk4")
         q, m = self.settings.etd_steps_per_substep, self.settings.log_substeps
         h = self.plant.base_tick / (m * q)
-        E = ca.DM(exponential.step_matrices(self.plant.state_jacobian(0.0, x, zd, u, p), h))
+        E = tuple(ca.DM(a) for a in exponential.step_matrices(self.plant.state_jacobian(0.0, x, zd, u, p), h))
 
         def integrate(xk, tk, pa):
             def f(t, x):
@@ -185,7 +197,7 @@ class Stepper:
         zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, dtype=float)
         u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
         p = plant.parameters.nominal() if p is None else np.asarray(p, dtype=float)
-        self._prepare(x, zd, u, p)
+        self.prepare(x, zd, u, p)
         times, ys = [], []
         k0 = 0
         while k0 < n_ticks:

@@ -27,6 +27,7 @@ def run_scenario(plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool
     meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
     n_ticks = round(scenario.duration / plant.base_tick)
     stepper = Stepper(plant, scenario.integrator)
+    stepper.prepare(x0, plant.discrete.nominal(), u, p)  # refusals before the result file exists
     states = {"x": plant.states.scalar_labels(), "zd": plant.discrete.scalar_labels()}
     vectors = {"u": (u, plant.inputs.scalar_labels()), "p": (p, plant.parameters.scalar_labels())}
     with ResultWriter(out, signals, meta, overwrite=overwrite, states=states, vectors=vectors) as writer, \

@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from . import jitter  # noqa: E402
 from .results import Result  # noqa: E402
-from .validation import ARCSEC, DEG, tracking_samples  # noqa: E402
+from .validation import ARCSEC, DEG, rate_psd, tracking_samples  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:
@@ -56,18 +56,13 @@ def mls_scan(result: Result, out: Path) -> list[Path]:
 
 
 def haloe_sunrise(result: Result, blocks: list[dict], out: Path) -> list[Path]:
-    from scipy.signal import welch
-
     t = result.time
     files = [_time_plot(out / "fig7_haloe_elevation.png", "Fig. 7: HALOE elevation, sunrise sequence", t,
                         [(result.signal("haloe.elevation") * DEG, "elevation [deg]")])]
     tracking = tracking_samples(result, blocks)
     fig, ax = plt.subplots(figsize=(9, 3.6))
     if np.count_nonzero(tracking) > 16:
-        rate = result.signal("bus.rate.pitch")[tracking] * ARCSEC
-        h = float(np.median(np.diff(t[tracking])))
-        f, psd = welch(rate - rate.mean(), fs=1 / h, nperseg=min(rate.size, int(round(40.0 / h))))
-        ax.semilogy(f, psd, lw=0.8)
+        ax.semilogy(*rate_psd(t[tracking], result.signal("bus.rate.pitch")[tracking] * ARCSEC), lw=0.8)
         for f_zeps in (0.8, 0.9):
             ax.axvline(f_zeps, color="0.5", ls=":", lw=0.8)
     ax.set_xlim(0, 5)

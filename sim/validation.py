@@ -70,14 +70,20 @@ def mls_scan(result: Result, scan_period: float = 65.536, baseline: float = 20.0
     ]
 
 
-def dominant_frequency(t: np.ndarray, y: np.ndarray, band: tuple[float, float]) -> float:
-    """Frequency (Hz) of the largest Welch PSD value of ``y`` inside ``band``."""
+def rate_psd(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of ``y`` less its mean, 40-s segments (0.025 Hz) or the whole record: (Hz, PSD)."""
     from scipy.signal import welch
 
     h = float(np.median(np.diff(t)))
-    f, psd = welch(y - np.mean(y), fs=1 / h, nperseg=min(len(y), int(round(40.0 / h))))
+    return welch(y - np.mean(y), fs=1 / h, nperseg=min(len(y), int(round(40.0 / h))))
+
+
+def dominant_frequency(t: np.ndarray, y: np.ndarray, band: tuple[float, float]) -> float:
+    """Frequency (Hz) of the largest Welch PSD value of ``y`` inside ``band``; NaN when the
+    record is too short to resolve any frequency there."""
+    f, psd = rate_psd(t, y)
     inside = (f >= band[0]) & (f <= band[1])
-    return float(f[inside][np.argmax(psd[inside])])
+    return float(f[inside][np.argmax(psd[inside])]) if inside.any() else float("nan")
 
 
 def sad_start(result: Result, start: float = 10.0) -> list[Check]:
@@ -97,11 +103,19 @@ def sad_steady(result: Result) -> list[Check]:
 
 
 def tracking_samples(result: Result, blocks: list[dict]) -> np.ndarray:
-    """Where HALOE tracks the sun on its fine sensor: the modes of ``haloe_control`` named
-    *_track (``blocks``: the plant's block table, which lists them)."""
+    """The longest stretch of samples in which HALOE tracks the sun on its fine sensor (the
+    modes of ``haloe_control`` named *_track; ``blocks``: the plant's block table, which
+    lists them), as a mask: one continuous record for a spectrum."""
     modes = next(b["modes"] for b in blocks if b["name"] == "haloe_control")
     track = [i for i, m in enumerate(modes) if m.endswith("_track")]
-    return np.isin(np.round(result.signal("haloe_control.mode")), track)
+    on = np.isin(np.round(result.signal("haloe_control.mode")), track)
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
+    starts, ends = edges[::2], edges[1::2]
+    mask = np.zeros_like(on)
+    if starts.size:
+        k = int(np.argmax(ends - starts))
+        mask[starts[k]:ends[k]] = True
+    return mask
 
 
 def haloe_sunrise(result: Result, blocks: list[dict]) -> list[Check]:
@@ -112,7 +126,7 @@ def haloe_sunrise(result: Result, blocks: list[dict]) -> list[Check]:
     quantity = "pitch peak while tracking (0.3-3 Hz)"
     if np.count_nonzero(tracking) < 2:  # a run cut short before the fine tracking (from 95.5 s)
         return [Check(quantity + ": HALOE never tracked", "Hz", 1.0, float("nan"))]
-    return [Check(quantity, "Hz", 1.0, dominant_frequency(t[tracking], rate[tracking], (0.3, 3.0)))]
+    return [Check(quantity, "Hz", 1.0, dominant_frequency(t[tracking], rate[tracking], (0.3, 3.0)))]  # NaN if too short
 
 
 CASES = {"mls-scan": mls_scan, "sad-start": sad_start, "sad-steady": sad_steady, "haloe-sunrise": haloe_sunrise}

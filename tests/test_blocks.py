@@ -271,7 +271,7 @@ BAD_BLOCKS = [
     (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_output": {"idle": 0.0}}),
      "block[0].mode_output", "one output per mode"),
     (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"busy": [1.0]}}),
-     "block[0].mode_gain", "keyed by mode names"),
+     "block[0].mode_gain", "unknown mode 'busy'"),
     (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"high": ["x"]}}),
      "block[0].mode_gain.high", "matrix"),
     (Block("b", "stepper", 0.128, (), (), {"step_angle": 0.01, "step_time": 1.0}), "block[0].pulse_rate", "either"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -50,7 +52,7 @@ def _etd_solve(A, g, x0, h, n):
     from sim import exponential
 
     x, t = ca.MX.sym("x", len(x0)), ca.MX.sym("t")
-    E = ca.DM(exponential.step_matrices(A, h))
+    E = tuple(ca.DM(a) for a in exponential.step_matrices(A, h))
     step = ca.Function("s", [t, x], [exponential.step(lambda tt, xx: ca.mtimes(ca.DM(A), xx) + g(tt, xx), t, x, h, E)])
     xs = [np.asarray(x0, float)]
     for k in range(n):
@@ -120,7 +122,34 @@ def test_etd2_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(com
     assert np.max(np.abs(coarse.signal("boom.eta") - eta_ref)) < 0.15 * np.max(np.abs(eta_ref))
 
 
-def test_etd2_refuses_derivatives(compile_plant):
+def test_etd2_remakes_its_matrices_for_another_run_start(compile_plant):
+    """One Stepper, two runs with other parameters: each equals a fresh Stepper's run."""
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
-    with pytest.raises(SimulationError, match="etd2 integrator is not differentiable"):
+    settings = IntegratorSettings(method="etd2", log_substeps=2)
+    shared = Stepper(plant, settings)
+    p = plant.parameters.nominal()
+    stiffer = p.copy()
+    stiffer[plant.parameters.scalar_index("boom.frequency[0]")] *= 1.5
+    x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
+    for params in (p, stiffer, p):
+        np.testing.assert_array_equal(shared.run(5.0, x0=x0, p=params).y, Stepper(plant, settings).run(5.0, x0=x0, p=params).y)
+    assert not np.allclose(shared.run(5.0, x0=x0, p=stiffer).y, shared.run(5.0, x0=x0, p=p).y)
+
+
+def test_etd2_refuses_derivatives_and_running_steppers(compile_plant):
+    from modelgen.spec import Block
+    from sim.plant import PlantError
+
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    with pytest.raises(PlantError, match="'etd2' has no derivatives"):
         Stepper(plant, IntegratorSettings(method="etd2"), differentiable=True)
+    craft = observatory(kinematic=False, damping=0.01)
+    drive = next(j for j in craft.joints if j.drives and j.drives[0].kind == "dynamic")
+    pulses = Block("pan_drive", "stepper", 0.128, (), (f"{drive.name}.axis0.motor_rate",),
+                   {"step_angle": 0.01, "step_time": 0.02, "pulse_rate": 5.0})
+    stepped = compile_plant(dataclasses.replace(craft, blocks=(pulses,)))
+    with pytest.raises(PlantError, match="cannot follow the pulses of stepper block 'pan_drive'"):
+        Stepper(stepped, IntegratorSettings(method="etd2")).run(1.0)
+    p = stepped.parameters.nominal()
+    p[stepped.parameters.scalar_index("pan_drive.enabled")] = 0.0
+    assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd2")).run(1.0, p=p).y).all()

@@ -135,21 +135,42 @@ def test_sspp_points_at_the_sun_centre_with_the_lag_of_its_loop(uars_plant, tmp_
     assert error.max() < 1.2 * lag and error.min() > 0.8 * lag
 
 
-def test_haloe_alternates_sunrise_and_sunset_sequences_over_an_orbit(uars_plant, tmp_path):
-    """4300 s of haloe-sunrise: sunrise sequence, the day, the sunset sequence from the
-    terminator plane until the sun sets, stow, night. The exponential integrator keeps this
-    to seconds; its steps smear HALOE's 10-ms stepper pulses (pointing to a few arcmin
-    instead of 0.3), which the mode logic's thresholds (1 mrad to acquire) tolerate."""
-    sc = SCENARIOS["haloe-sunrise"].with_overrides(["duration=4300", "integrator.method=etd2",
-                                                    "integrator.log_substeps=1"])
-    run_scenario(uars_plant, sc, tmp_path / "o.h5", progress=False, log=lambda *_: None)
-    res = read_result(tmp_path / "o.h5")
-    t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
-    modes = next(b["modes"] for b in uars_plant.blocks if b["name"] == "haloe_control")
+def _haloe_only():
+    """UARS reduced to its bus, wheels, attitude control and HALOE (head, gimbal, sensors,
+    logic, steppers) on the same orbit: the payload's loop without the structure, fast enough
+    for an orbit under CVODES."""
+    from dataclasses import replace
+
+    from modelgen import spec
+
+    craft = spec.load(default_model())
+    bus = replace(craft.bus, nodes={**craft.bus.nodes, "haloe_base": (6.16, -1.60, -1.20)})  # the IM node's position
+    gimbal = replace(next(j for j in craft.joints if j.name == "haloe_gimbal"), parent="bus", parent_node="haloe_base")
+    keep = {"acs", "haloe_fine_sensor", "haloe_control", "haloe_azimuth", "haloe_elevation"}
+    return replace(craft, name="haloe_only", bus=bus, flexible_bodies=(), joints=(gimbal,), thrusters=(), disturbances=(),
+                   rigid_bodies=tuple(b for b in craft.rigid_bodies if b.name == "haloe_head"),
+                   instruments=tuple(i for i in craft.instruments if i.name == "haloe"),
+                   blocks=tuple(b for b in craft.blocks if b.name in keep), aliases=())
+
+
+def test_haloe_alternates_sunrise_and_sunset_sequences_over_an_orbit(compile_plant):
+    """4300 s: the sunrise sequence, the day, the sunset sequence from the terminator plane
+    until the sun sets (tracking within the published needs there too), stow, night."""
+    from sim.run import Stepper
+
+    plant = compile_plant(_haloe_only())
+    res = Stepper(plant, SCENARIOS["haloe-sunrise"].integrator).run(4300.0)
+    t, mode = res.time, np.round(res.signal("haloe_control.mode")).astype(int)
+    modes = next(b["modes"] for b in plant.blocks if b["name"] == "haloe_control")
     entered = np.flatnonzero(np.diff(mode)) + 1
     assert [modes[m] for m in mode[entered]] == modes[1:] + ["night"]
-    shadow = res.signals["orbit.shadow"]
+    shadow = res.signal("orbit.shadow")
     sunset = t[np.flatnonzero((shadow[:-1] <= 0) & (shadow[1:] > 0))[-1] + 1]
-    stow = t[entered[modes.index("set_stow") - 1]]
-    assert sunset <= stow < sunset + 0.128 + 1e-9
+    assert sunset <= t[entered[modes.index("set_stow") - 1]] < sunset + 0.128 + 1e-9
     assert 3700 < sunset < 3800  # one orbit (5783 s) has 3711 s of sunlight here
+    sun = res.signal("haloe.sun")
+    for track in ("rise_track", "set_track"):
+        i = entered[modes.index(track) - 1]
+        on = (mode == modes.index(track)) & (t > t[i] + 5.0)
+        assert np.max(np.abs(-sun[on, 2] + 12 * ARCMIN)) < 1.0 * ARCMIN, track
+        assert np.max(np.abs(sun[on, 1])) < 1.6 * ARCMIN, track
