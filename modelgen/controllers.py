@@ -485,7 +485,6 @@ def make_block(source: str, path: str, block: Block, n_in: int, x: SymbolTable, 
     return BlockModel(block, n_in, n_out, p, z, xc, sym)
 
 
-# ---- linear blocks ----------------------------------------------------------------------
 def _mode_gain(source, key, value, n_out, n_in) -> np.ndarray:
     """One mode's gain matrix (n_out x n_in); zero for a mode without one."""
     if value is None:
@@ -499,6 +498,7 @@ def _mode_gain(source, key, value, n_out, n_in) -> np.ndarray:
     return g
 
 
+# ---- linear blocks ----------------------------------------------------------------------
 def _linear_realisation(source, path, block, params, n_in):
     """(A, B, C, D) of a state_space, transfer_function or lead_lag block, in parameters."""
     s, name = block.settings, block.name

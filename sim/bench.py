@@ -153,7 +153,7 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
         settings = replace(settings, method="etd2")
         stepper = Stepper(plant, settings)
         t0 = time.perf_counter()
-        stepper.run(tick, x0=x0, u=u, p=p)  # the step matrices for this start (kept for the timed runs)
+        stepper.prepare(x0, zd0, u, p)  # the step matrices for this start (kept for the timed runs)
         per_tick = settings.log_substeps * settings.etd_steps_per_substep
         out["per_tick"] = per_tick
         out["note"] = (f"{name}: {per_tick} ETD2RK steps per tick (h = {tick / per_tick * 1e3:.0f} ms, two "

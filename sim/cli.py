@@ -133,10 +133,9 @@ def cmd_validate(args) -> int:
         sc = named_scenario(model, case, duration=args.duration)
         out = Path(args.out) / f"{case}.h5"
         run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
-        result = read_result(out)
-        extra = (plant.blocks,) if case in validation.NEEDS_BLOCKS else ()
-        print(validation.format_checks(case, reduce(result, *extra), out))
-        files = study_figures.FIGURES[case](result, *extra, Path(args.out))
+        arguments = validation.case_arguments(case, read_result(out), plant.blocks)
+        print(validation.format_checks(case, reduce(*arguments), out))
+        files = study_figures.FIGURES[case](*arguments, Path(args.out))
         _say(args)(f"{case}: {', '.join(f.name for f in files)} -> {args.out}")
     return 0
 

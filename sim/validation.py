@@ -102,12 +102,17 @@ def sad_steady(result: Result) -> list[Check]:
             Check("dominant roll-rate frequency", "Hz", 0.25, dominant_frequency(t, rate, (0.1, 2.0)))]
 
 
+def mode_names(blocks: list[dict], block: str) -> list[str]:
+    """The modes of the mode_logic block ``block``, in the order of its ``.mode`` index
+    (``blocks``: the plant's block table)."""
+    return next(b["modes"] for b in blocks if b["name"] == block)
+
+
 def tracking_samples(result: Result, blocks: list[dict]) -> np.ndarray:
     """The longest stretch of samples in which HALOE tracks the sun on its fine sensor (the
     modes of ``haloe_control`` named *_track; ``blocks``: the plant's block table, which
     lists them), as a mask: one continuous record for a spectrum."""
-    modes = next(b["modes"] for b in blocks if b["name"] == "haloe_control")
-    track = [i for i, m in enumerate(modes) if m.endswith("_track")]
+    track = [i for i, m in enumerate(mode_names(blocks, "haloe_control")) if m.endswith("_track")]
     on = np.isin(np.round(result.signal("haloe_control.mode")), track)
     edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
     starts, ends = edges[::2], edges[1::2]
@@ -130,7 +135,13 @@ def haloe_sunrise(result: Result, blocks: list[dict]) -> list[Check]:
 
 
 CASES = {"mls-scan": mls_scan, "sad-start": sad_start, "sad-steady": sad_steady, "haloe-sunrise": haloe_sunrise}
-NEEDS_BLOCKS = {"haloe-sunrise"}  # reductions that read the model's block table (plant.blocks)
+NEEDS_BLOCKS = {"haloe-sunrise"}  # cases that read the model's block table (plant.blocks)
+
+
+def case_arguments(case: str, result: Result, blocks: list[dict]) -> tuple:
+    """The arguments of a case's reduction (and of its figures): the result, and the block
+    table for the cases that read it."""
+    return (result, blocks) if case in NEEDS_BLOCKS else (result,)
 
 
 def format_checks(case: str, checks: list[Check], result_path: Path) -> str:

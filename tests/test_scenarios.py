@@ -9,6 +9,7 @@ from modelgen.embedded import default_model
 from sim.results import read_result
 from sim.scenario import load_scenarios
 from sim.session import run_scenario
+from sim.validation import mode_names
 
 SCENARIOS = load_scenarios(default_model().with_name("uars.scenarios.toml"))
 STABLE = {"bus.attitude.roll": "rad", "bus.attitude.pitch": "rad", "bus.attitude.yaw": "rad",
@@ -81,7 +82,7 @@ def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, tmp_path
     run_scenario(uars_plant, SCENARIOS["haloe-sunrise"], tmp_path / "h.h5", progress=False, log=lambda *_: None)
     res = read_result(tmp_path / "h.h5")
     t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
-    modes = next(b["modes"] for b in uars_plant.blocks if b["name"] == "haloe_control")
+    modes = mode_names(uars_plant.blocks, "haloe_control")
     entered = np.flatnonzero(np.diff(mode)) + 1
     assert [modes[m] for m in mode[entered]] == ["rise_prepoint", "rise_acquire", "rise_scan_up", "rise_scan_down",
                                                  "rise_scan_back", "rise_track", "rise_stow"]
@@ -161,7 +162,7 @@ def test_haloe_alternates_sunrise_and_sunset_sequences_over_an_orbit(compile_pla
     plant = compile_plant(_haloe_only())
     res = Stepper(plant, SCENARIOS["haloe-sunrise"].integrator).run(4300.0)
     t, mode = res.time, np.round(res.signal("haloe_control.mode")).astype(int)
-    modes = next(b["modes"] for b in plant.blocks if b["name"] == "haloe_control")
+    modes = mode_names(plant.blocks, "haloe_control")
     entered = np.flatnonzero(np.diff(mode)) + 1
     assert [modes[m] for m in mode[entered]] == modes[1:] + ["night"]
     shadow = res.signal("orbit.shadow")

@@ -31,12 +31,11 @@ def test_flight_values_of_the_study_within_30_percent(uars_plant, tmp_path, case
     from sim.scenario import named_scenario
     from sim.session import run_scenario
     from sim.results import read_result
-    from sim.validation import CASES, NEEDS_BLOCKS
+    from sim.validation import CASES, case_arguments
 
     sc = named_scenario(default_model(), case)
     run_scenario(uars_plant, sc, tmp_path / f"{case}.h5", progress=False, log=lambda *_: None)
-    extra = (uars_plant.blocks,) if case in NEEDS_BLOCKS else ()
-    checks = CASES[case](read_result(tmp_path / f"{case}.h5"), *extra)
+    checks = CASES[case](*case_arguments(case, read_result(tmp_path / f"{case}.h5"), uars_plant.blocks))
     assert len(checks) >= 1
     for c in checks:
         assert abs(c.ratio - 1) <= 0.3, f"{c.quantity}: {c.simulated:.3g} {c.unit} against {c.flight:g}"
