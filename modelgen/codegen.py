@@ -15,6 +15,7 @@ Generated functions (fixed names):
   outputs(t, x, zd, u, p) -> y
   update(t, tick, x, zd, u, p) -> zd+  (all blocks, each gated by its sampling instants)
   mass_matrix(t, x, zd, u, p) -> M     (free speeds; for checks and linear analysis)
+  csisynth_etd2_chunk                  the etd2 tick loop over these (tickloop.c, not generated)
 
 The same Functions are also saved as serialised CasADi graphs (``<name>.casadi``) so that
 ``sim`` can differentiate them to any order (linearisation, sensitivities) without the
@@ -44,6 +45,10 @@ MANIFEST_VERSION = 1
 # -O1: as fast at run time as -O2 for this straight-line code (measured 9.2 vs 9.7 us per
 # right-hand side) and about 2.7x faster to compile
 CFLAGS = ("-O1", "-fPIC")
+# the etd2 tick loop, a fixed source linked into every library; its matrix-vector loops
+# need -O3 to vectorise (2.1 against 9 us for 110 x 110, measured)
+TICK_LOOP = Path(__file__).with_name("tickloop.c")
+TICK_LOOP_CFLAGS = ("-O3", "-fPIC")
 
 
 def fingerprint(craft: Spacecraft) -> str:
@@ -88,7 +93,7 @@ def fingerprint(craft: Spacecraft) -> str:
             for path in (data, data.with_suffix(".op4")) if data.suffix.lower() in (".op2", ".pch") else (data,):
                 if path.is_file():
                     h.update(path.read_bytes())
-    for src in sorted(Path(__file__).parent.glob("*.py")):
+    for src in sorted([*Path(__file__).parent.glob("*.py"), TICK_LOOP]):
         h.update(src.read_bytes())
     h.update(ca.__version__.encode())
     h.update(" ".join(CFLAGS).encode())
@@ -163,18 +168,13 @@ def _generate(craft: Spacecraft, cc: str, target: Path, log) -> Path:
     t0 = time.perf_counter()
     system = synthesise(craft)
     t_synth = time.perf_counter() - t0
-    sources = []
-    for f in functions(system):
-        # one translation unit per Function, compiled in parallel, linked into one library
-        cg = ca.CodeGenerator(f"{stem}_{f.name()}.c", {"with_header": False})
-        cg.add(f)
-        cg.generate(str(target) + os.sep)
-        sources.append(target / f"{stem}_{f.name()}.c")
+    fns = functions(system)
+    sources = write_sources(fns, target, stem)
+    for f in fns:
         if not f.name().startswith("fwd"):
             f.save(str(target / f"{f.name()}.casadi"))
     t_gen = time.perf_counter() - t0 - t_synth
-    lib = target / f"{stem}.so"
-    _compile(cc, sources, lib)
+    lib = compile_library(cc, sources, target / f"{stem}.so")
     t_cc = time.perf_counter() - t0 - t_synth - t_gen
     c_bytes = sum(src.stat().st_size for src in sources)
     manifest = _manifest(craft, system, digest, lib.name, c_bytes,
@@ -187,24 +187,42 @@ def _generate(craft: Spacecraft, cc: str, target: Path, log) -> Path:
     return target
 
 
-def _compile(cc: str, sources: list[Path], lib: Path) -> None:
-    """Compile the sources to objects in parallel (one job per core), then link ``lib``."""
-    objects = [src.with_suffix(".o") for src in sources]
+def write_sources(fns: list[ca.Function], target: Path, stem: str) -> list[Path]:
+    """One C file ``<stem>_<function>.c`` per Function in ``target``."""
+    sources = []
+    for f in fns:
+        cg = ca.CodeGenerator(f"{stem}_{f.name()}.c", {"with_header": False})
+        cg.add(f)
+        cg.generate(str(target) + os.sep)
+        sources.append(target / f"{stem}_{f.name()}.c")
+    return sources
+
+
+def compile_library(cc: str, sources: list[Path], lib: Path) -> Path:
+    """Compile the generated sources and the tick loop to objects in parallel (one job per
+    core), then link ``lib``. The sources must define ode, update and outputs."""
+    units = [(src, src.with_suffix(".o"), CFLAGS) for src in sources]
+    units.append((TICK_LOOP, lib.with_name(f"{lib.stem}_tickloop.o"), TICK_LOOP_CFLAGS))
+    objects = [obj for _, obj, _ in units]
     jobs = max(1, os.cpu_count() or 1)
-    pending = list(zip(sources, objects))
+    pending = list(units)
     running: list[tuple[Path, subprocess.Popen]] = []
     while pending or running:
         while pending and len(running) < jobs:
-            src, obj = pending.pop(0)
-            cmd = [cc, *CFLAGS, "-c", str(src), "-o", str(obj)]
+            src, obj, flags = pending.pop(0)
+            cmd = [cc, *flags, "-c", str(src), "-o", str(obj)]
             running.append((src, subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)))
         src, proc = running.pop(0)
         _, stderr = proc.communicate()
         _check(cc, src, proc.returncode, stderr)
-    proc = subprocess.run([cc, "-shared", *map(str, objects), "-o", str(lib), "-lm"], capture_output=True, text=True)
+    # -Bsymbolic: the tick loop calls this library's ode, update and outputs, never those of
+    # another plant's library loaded earlier into the same process
+    proc = subprocess.run([cc, "-shared", "-Wl,-Bsymbolic", *map(str, objects), "-o", str(lib), "-lm"],
+                          capture_output=True, text=True)
     _check(cc, lib, proc.returncode, proc.stderr)
     for obj in objects:
         obj.unlink()
+    return lib
 
 
 def _check(cc: str, what: Path, returncode: int, stderr: str) -> None:

@@ -5,8 +5,9 @@
   A2   the same with fixed-step RK4, IntegratorSettings.rk_steps (checked for stability
        first: run only if h lambda lies in RK4's stability region for every eigenvalue
        lambda of the state Jacobian at the initial state)
-  A3   the same with the exponential integrator etd2 (sim.exponential): one ETD2RK step per
-       output substep, the Jacobian at the start integrated exactly, no error control
+  A3   the exponential integrator etd2 (sim.exponential): one ETD2RK step per output
+       substep, the Jacobian at the start integrated exactly, no error control; its tick loop
+       is compiled C (modelgen/tickloop.c) instead of a CasADi map over ticks
   B    the plain NumPy equations (sim.numpy_model) with scipy solve_ivp DOP853, straight
        through (no block drives the plant: the scenario switches the controller off)
   C    the CasADi expressions without C codegen: the synthesised System's SX Functions
@@ -47,7 +48,7 @@ TARGET_LINEAR = 1.0     # s: linearise + 1000-point Bode of every source -> line
 TARGET_GRADIENT = 1.0   # s: gradient of an RMS jitter with respect to 50 parameters (issue)
 BODE_POINTS = 1000
 LABELS = {"A": "A   generated C, Stepper, CVODES Adams", "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
-          "A3": "A3  generated C, Stepper, ETD2 (etd2)",
+          "A3": "A3  generated C, C tick loop, ETD2 (etd2)",
           "B": "B   NumPy + solve_ivp DOP853",
           "C": "C   CasADi SX VM (no codegen), CVODES Adams"}
 
@@ -157,7 +158,7 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
         per_tick = settings.log_substeps * settings.etd_steps_per_substep
         out["per_tick"] = per_tick
         out["note"] = (f"{name}: {per_tick} ETD2RK steps per tick (h = {tick / per_tick * 1e3:.0f} ms, two "
-                       f"right-hand sides each); Jacobian, step matrices and loop made in "
+                       f"right-hand sides each); Jacobian and step matrices made in "
                        f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's "
                        f"integrator set-up")
     if name == "B":

@@ -16,13 +16,20 @@ N varies over a step: the kinematic drivers' forcing, the rigid body's nonlinear
 the drift of A along the run. There is no error control: `make bench` measures the error
 against CVODES. The matrices depend on the run's parameters and initial state (a Monte
 Carlo dispersion of a modal frequency changes A), so they are computed per run.
+
+The steps run in compiled code: the tick loop of modelgen/tickloop.c, linked into every
+generated library, called here once per chunk of ticks (:class:`TickLoop`).
 """
 
 from __future__ import annotations
 
-import casadi as ca
+import ctypes
+from pathlib import Path
+
 import numpy as np
 import scipy.linalg
+
+from .plant import PlantError
 
 
 def step_matrices(A: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -40,9 +47,53 @@ def step_matrices(A: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.n
     return P1, P1 - P2 - P2 @ A @ P1, P2
 
 
-def step(f, t, x: ca.MX, h: float, matrices) -> ca.MX:
-    """One ETD2RK step of x' = f(t, x) from t to t + h (CasADi expressions); ``matrices``:
-    step_matrices(A, h) as CasADi constants, made once for the loop."""
-    P1, R, P2 = matrices
-    f0 = f(t, x)
-    return x + ca.mtimes(R, f0) + ca.mtimes(P2, f(t + h, x + ca.mtimes(P1, f0)))
+class TickLoop:
+    """The compiled etd2 tick loop of one generated library (``csisynth_etd2_chunk``).
+
+    ``sizes``: (n_x, n_zd, n_u, n_p, n_y) of the manifest, checked against the library's
+    functions. :meth:`run` integrates whole ticks with step matrices set by :meth:`set_step`."""
+
+    def __init__(self, library: Path, sizes: tuple[int, int, int, int, int], base_tick: float):
+        lib = ctypes.CDLL(str(library))
+        built = (ctypes.c_long * 5)()
+        try:
+            lib.csisynth_sizes(built)
+            self._chunk = lib.csisynth_etd2_chunk
+        except AttributeError:
+            raise PlantError(f"{library}: no etd2 tick loop in this library (made by an older csisynth); "
+                             f"regenerate") from None
+        if tuple(built) != tuple(sizes):
+            raise PlantError(f"{library}: vector sizes {tuple(built)} differ from the manifest's {tuple(sizes)}; "
+                             f"regenerate")
+        vec = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
+        self._chunk.argtypes = [vec, vec, vec, ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long,
+                                ctypes.c_int, vec, vec, vec, vec, vec, vec, vec]
+        self._chunk.restype = ctypes.c_int
+        self.sizes, self.base_tick = sizes, base_tick
+        self._matrices: tuple[np.ndarray, ...] | None = None
+        self._substeps = self._steps = 0
+
+    def set_step(self, A: np.ndarray, substeps: int, steps: int) -> None:
+        """Step matrices for the Jacobian A: ``steps`` ETD2RK steps per output substep,
+        ``substeps`` output samples per tick."""
+        h = self.base_tick / (substeps * steps)
+        # column-major, as the loop's matrix-vector products read them
+        self._matrices = tuple(np.ascontiguousarray(m.T) for m in step_matrices(A, h))
+        self._substeps, self._steps = substeps, steps
+
+    def run(self, x, zd, k0: int, n: int, u, p):
+        """Ticks k0 .. k0 + n - 1 from (x, zd): (x at the end, zd held in each tick (n, n_zd),
+        states (n m, n_x) and outputs (n m, n_y) at the start of each output substep).
+        Raises RuntimeError if a generated function fails."""
+        nx, nz, nu, n_p, ny = self.sizes
+        m = self._substeps
+        x, zd = np.array(x, dtype=float), np.array(zd, dtype=float)
+        u, p = np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(p, dtype=float)
+        if (x.size, zd.size, u.size, p.size) != (nx, nz, nu, n_p):
+            raise ValueError(f"sizes of x, zd, u, p {(x.size, zd.size, u.size, p.size)}, expected {(nx, nz, nu, n_p)}")
+        x_log, y_log, zd_log = np.empty((n * m, nx)), np.empty((n * m, ny)), np.empty((n, nz))
+        status = self._chunk(*self._matrices, self.base_tick, m, self._steps, k0, n, x, zd, u, p,
+                             x_log, y_log, zd_log)
+        if status:
+            raise RuntimeError("out of memory" if status < 0 else f"a generated function failed in tick {k0 + status - 1}")
+        return x, zd_log, x_log, y_log

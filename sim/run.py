@@ -109,10 +109,12 @@ class Stepper:
         self._ode = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
         self._update, self._outputs = ((plant.graph("update"), plant.graph("outputs")) if differentiable
                                        else (plant.update_fn, plant.output_fn))
-        self._etd_key: bytes | None = None  # the run start the etd2 step was made for
+        self._etd_key: bytes | None = None  # the run start the etd2 step matrices were made for
         self._loops: dict[int, ca.Function] = {}
         if settings.method == "etd2":
-            self.integrator = self.step = None  # made per run: the step matrices are constants of the loop
+            self.integrator = self.step = None  # the compiled loop of tickloop.c instead
+            self._etd = exponential.TickLoop(plant.library, (plant.states.size, plant.discrete.size, plant.inputs.size,
+                                                             plant.parameters.size, plant.outputs.size), plant.base_tick)
             return
         dt, m = plant.base_tick, settings.log_substeps
         tau, x = ca.MX.sym("tau"), ca.MX.sym("x", plant.states.size)
@@ -129,18 +131,17 @@ class Stepper:
         else:
             self.integrator = ca.integrator("tick", "cvodes", dae, 0.0, grid,
                                             {**settings.cvodes_options(plant), "error_on_fail": True})
-        self.step = self._tick(lambda xk, tk, pa: self.integrator(x0=xk, p=ca.vertcat(tk, pa))["xf"])
+        self.step = self._tick()
 
-    def _tick(self, integrate) -> ca.Function:
-        """The step of one tick: update the discrete blocks, integrate the tick with
-        ``integrate(x_k, t_k, [p, zd, u])`` (the states at the m output substeps after t_k),
-        evaluate the outputs at the substeps."""
+    def _tick(self) -> ca.Function:
+        """The step of one tick: update the discrete blocks, integrate the tick (the states at
+        the m output substeps after t_k), evaluate the outputs at the substeps."""
         plant, dt, m = self.plant, self.plant.base_tick, self.settings.log_substeps
         xk, zk = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
         k, u, p = ca.MX.sym("k"), ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
         tk = k * dt
         z_new = self._update(tk, k, xk, zk, u, p)
-        xf = integrate(xk, tk, ca.vertcat(p, z_new, u))
+        xf = self.integrator(x0=xk, p=ca.vertcat(tk, p, z_new, u))["xf"]
         x_log = ca.horzcat(xk, xf[:, :-1])
         t_log = tk + ca.DM([dt * i / m for i in range(m)]).T
         y_log = self._outputs.map(m)(t_log, x_log, z_new, u, p)
@@ -165,22 +166,9 @@ class Stepper:
                 # motor steps gained or lost (measured: hundreds in 130 s of HALOE at 8 substeps)
                 raise PlantError(f"integrator.method = 'etd2' cannot follow the pulses of stepper block "
                                  f"{b['name']!r}: switch it off ({switch}=false) or use adams, bdf or rk4")
-        q, m = self.settings.etd_steps_per_substep, self.settings.log_substeps
-        h = self.plant.base_tick / (m * q)
-        E = tuple(ca.DM(a) for a in exponential.step_matrices(self.plant.state_jacobian(0.0, x, zd, u, p), h))
-
-        def integrate(xk, tk, pa):
-            def f(t, x):
-                return self._ode(t, x, ca.MX(0, 1), pa, ca.MX(0, 1))[0]
-
-            xs, x_j = [], xk
-            for j in range(m * q):
-                x_j = exponential.step(f, tk + j * h, x_j, h, E)
-                if (j + 1) % q == 0:
-                    xs.append(x_j)
-            return ca.horzcat(*xs)
-
-        self.step, self._loops, self._etd_key = self._tick(integrate), {}, key
+        self._etd.set_step(self.plant.state_jacobian(0.0, x, zd, u, p), self.settings.log_substeps,
+                           self.settings.etd_steps_per_substep)
+        self._etd_key = key
 
     def loop(self, n: int) -> ca.Function:
         if n not in self._loops:
@@ -202,20 +190,18 @@ class Stepper:
         k0 = 0
         while k0 < n_ticks:
             n = min(s.chunk_ticks, n_ticks - k0)
-            ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
             try:
-                X, Z, Y, XL = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
+                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p)
             except RuntimeError as exc:
                 self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
-            if not (np.isfinite(X).all() and np.isfinite(Y).all()):
+            if not (np.isfinite(x_end).all() and np.isfinite(y).all()):
                 self._locate_failure(x, zd, k0, n, u, p, sink, "non-finite state")
-            t = (np.repeat(ticks.ravel(), s.log_substeps) + np.tile(np.arange(s.log_substeps) / s.log_substeps, n)) * plant.base_tick
-            y = Y.T
-            x, zd = X[:, -1], Z[:, -1]
+            t = (np.repeat(np.arange(k0, k0 + n), s.log_substeps) + np.tile(np.arange(s.log_substeps) / s.log_substeps, n)) * plant.base_tick
+            x, zd = x_end, Z[-1]
             times.append(t)
             ys.append(y)
             if sink is not None:
-                sink(t, y, XL.T, np.repeat(Z, s.log_substeps, axis=1).T)
+                sink(t, y, XL, np.repeat(Z, s.log_substeps, axis=0))
             if progress is not None:
                 progress(n)
             k0 += n
@@ -227,13 +213,22 @@ class Stepper:
         ys.append(y_end)
         return Trajectory(np.concatenate(times), np.vstack(ys), x, zd, plant)
 
+    def _chunk(self, x, zd, k0: int, n: int, u, p):
+        """Ticks k0 .. k0 + n - 1 in compiled code: (x at the end, held zd per tick (n, n_zd),
+        states (n m, n_x) and outputs (n m, n_y) at the output substeps)."""
+        if self.settings.method == "etd2":
+            return self._etd.run(x, zd, k0, n, u, p)
+        ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
+        X, Z, Y, XL = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
+        return X[:, -1], Z.T, XL.T, Y.T
+
     def _locate_failure(self, x, zd, k0, n, u, p, sink, reason: str):
         """Re-run a failed chunk tick by tick, keep the good ticks, and say where it failed."""
         plant = self.plant
         for k in range(k0, k0 + n):
             try:
-                x_next, z_next, Y, XL = (np.array(a) for a in self.step(x, zd, k, u, p))
-                good = np.isfinite(x_next).all() and np.isfinite(Y).all()
+                x_next, Z, XL, y = self._chunk(x, zd, k, 1, u, p)
+                good = np.isfinite(x_next).all() and np.isfinite(y).all()
             except RuntimeError:
                 good = False
             if not good:
@@ -246,6 +241,6 @@ class Stepper:
                     f"(results kept up to t = {t:.6g} s); fastest states: {names}") from None
             if sink is not None:
                 m = self.settings.log_substeps
-                sink((k + np.arange(m) / m) * plant.base_tick, Y.T, XL.T, np.repeat(z_next.T, m, axis=0))
-            x, zd = x_next.ravel(), z_next.ravel()
+                sink((k + np.arange(m) / m) * plant.base_tick, y, XL, np.repeat(Z, m, axis=0))
+            x, zd = x_next, Z[-1]
         raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({reason}) but not when rerun tick by tick")

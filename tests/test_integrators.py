@@ -45,22 +45,32 @@ def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_pla
     assert kept and np.all(np.isfinite(np.concatenate(kept)))
 
 
-def _etd_solve(A, g, x0, h, n):
-    """n ETD2RK steps of x' = A x + g(t, x), from the module's step in a CasADi Function."""
+def _etd_library(A, g, folder):
+    """A library of the ode x' = A x + g(t, x) with the compiled tick loop of every generated
+    library (modelgen/tickloop.c): no discrete states, inputs or parameters; outputs x."""
     import casadi as ca
 
+    from modelgen import codegen
+
+    folder.mkdir(exist_ok=True)
+    t, tick, x, none = ca.SX.sym("t"), ca.SX.sym("tick"), ca.SX.sym("x", A.shape[0]), ca.SX(0, 1)
+    fns = [ca.Function("ode", [t, x, none, none, none], [ca.mtimes(ca.DM(A), x) + g(t, x), none, none, none]),
+           ca.Function("update", [t, tick, x, none, none, none], [none]),
+           ca.Function("outputs", [t, x, none, none, none], [x])]
+    return codegen.compile_library(codegen.find_compiler(), codegen.write_sources(fns, folder, "etd"), folder / "etd.so")
+
+
+def _etd_solve(A, g, x0, h, n, folder):
+    """n ETD2RK steps of h (one per tick) of x' = A x + g(t, x) in the compiled tick loop."""
     from sim import exponential
 
-    x, t = ca.MX.sym("x", len(x0)), ca.MX.sym("t")
-    E = tuple(ca.DM(a) for a in exponential.step_matrices(A, h))
-    step = ca.Function("s", [t, x], [exponential.step(lambda tt, xx: ca.mtimes(ca.DM(A), xx) + g(tt, xx), t, x, h, E)])
-    xs = [np.asarray(x0, float)]
-    for k in range(n):
-        xs.append(np.array(step(k * h, xs[-1])).ravel())
-    return np.array(xs)
+    loop = exponential.TickLoop(_etd_library(A, g, folder), (len(x0), 0, 0, 0, len(x0)), h)
+    loop.set_step(A, 1, 1)
+    x_end, _, x_log, _ = loop.run(x0, [], 0, n, [], [])
+    return np.vstack([x_log, x_end])
 
 
-def test_etd2_is_exact_on_stiff_linear_dynamics_with_constant_forcing():
+def test_etd2_is_exact_on_stiff_linear_dynamics_with_constant_forcing(tmp_path):
     """A 80 Hz mode (the UARS array-drive mode's speed) and a slow one, h w = 16: beyond any
     explicit method's stability, and exact for ETD2RK, whose error is only in how the
     nonlinear rest varies (here constant)."""
@@ -72,7 +82,7 @@ def test_etd2_is_exact_on_stiff_linear_dynamics_with_constant_forcing():
     A[1, 0], A[1, 1], A[3, 2], A[3, 3] = -w1**2, -2 * zeta * w1, -w2**2, -2 * zeta * w2
     c = np.array([0.0, 3.0, 0.0, -1.0])
     x0, h, n = np.array([1e-3, 0.0, 0.02, 0.1]), 0.032, 200
-    xs = _etd_solve(A, lambda t, x: c, x0, h, n)
+    xs = _etd_solve(A, lambda t, x: c, x0, h, n, tmp_path)
     aug = np.zeros((5, 5))
     aug[:4, :4], aug[:4, 4] = A, c
     exact = [(scipy.linalg.expm(aug * k * h) @ np.r_[x0, 1.0])[:4] for k in range(n + 1)]
@@ -80,7 +90,7 @@ def test_etd2_is_exact_on_stiff_linear_dynamics_with_constant_forcing():
     np.testing.assert_allclose(xs, exact, rtol=0, atol=1e-10 * np.max(np.abs(exact)))
 
 
-def test_etd2_is_second_order_in_the_nonlinear_rest():
+def test_etd2_is_second_order_in_the_nonlinear_rest(tmp_path):
     """x' = A x + N(t, x) with a time-varying, nonlinear N: halving h divides the error at
     t = 2 s by about four (global order 2)."""
     import casadi as ca
@@ -88,12 +98,12 @@ def test_etd2_is_second_order_in_the_nonlinear_rest():
 
     A = np.array([[0.0, 1.0], [-400.0, -0.4]])
     def rest(t, x):
-        return ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2) if isinstance(x, ca.MX) else \
+        return ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2) if isinstance(x, ca.SX) else \
             np.array([0.0, 50 * np.sin(3 * t) - 30 * x[0] ** 2])
 
     x0 = np.array([0.05, 0.0])
     ref = solve_ivp(lambda t, x: A @ x + rest(t, x), (0, 2.0), x0, rtol=1e-12, atol=1e-14).y[:, -1]
-    errors = [np.linalg.norm(_etd_solve(A, rest, x0, 2.0 / n, n)[-1] - ref) for n in (80, 160, 320)]
+    errors = [np.linalg.norm(_etd_solve(A, rest, x0, 2.0 / n, n, tmp_path / str(n))[-1] - ref) for n in (80, 160, 320)]
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all((ratios > 3.5) & (ratios < 4.6)), ratios
 
@@ -153,3 +163,12 @@ def test_etd2_refuses_derivatives_and_running_steppers(compile_plant):
     p = stepped.parameters.nominal()
     p[stepped.parameters.scalar_index("pan_drive.enabled")] = 0.0
     assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd2")).run(1.0, p=p).y).all()
+
+
+def test_etd2_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
+    from sim import exponential
+    from sim.plant import PlantError
+
+    lib = _etd_library(np.eye(2), lambda t, x: 0 * x, tmp_path)
+    with pytest.raises(PlantError, match=r"vector sizes \(2, 0, 0, 0, 2\) differ from the manifest's"):
+        exponential.TickLoop(lib, (3, 0, 0, 0, 3), 0.1)
