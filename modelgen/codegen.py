@@ -12,7 +12,10 @@ Generated functions (fixed names):
   fwd1_ode                             its forward derivative; casadi.external finds it and
                                        builds Jacobians from it (a dense symbolic Jacobian
                                        in all parameters would be several times the code)
-  outputs(t, x, zd, u, p) -> y
+  outputs(t, x, zd, u, p) -> (y, xdot) xdot beside y: the etd2 tick loop needs both at each
+                                       output sample, and with shared subexpressions they
+                                       cost about what y costs alone (UARS: 36 k operations
+                                       against 35 k + 34 k apart)
   update(t, tick, x, zd, u, p) -> zd+  (all blocks, each gated by its sampling instants)
   mass_matrix(t, x, zd, u, p) -> M     (free speeds; for checks and linear analysis)
   csisynth_etd2_chunk                  the etd2 tick loop over these (tickloop.c, not generated)
@@ -105,11 +108,13 @@ def functions(system: System) -> list[ca.Function]:
     t, x, z, u, p = system.args()
     p_int = ca.vertcat(p, z, u)
     cse = {"cse": True}
+    # dense results: the tick loop (tickloop.c) reads them as plain arrays
+    xdot, y, z_next = ca.densify(system.xdot), ca.densify(system.y), ca.densify(system.z_next)
     ode = ca.Function("ode", [t, x, ca.SX(0, 1), p_int, ca.SX(0, 1)],
-                      [system.xdot, ca.SX(0, 1), ca.SX(0, 1), ca.SX(0, 1)], ca.dyn_in(), ca.dyn_out(), cse)
+                      [xdot, ca.SX(0, 1), ca.SX(0, 1), ca.SX(0, 1)], ca.dyn_in(), ca.dyn_out(), cse)
     names = ["t", "x", "zd", "u", "p"]
-    outputs = ca.Function("outputs", [t, x, z, u, p], [system.y], names, ["y"], cse)
-    update = ca.Function("update", [t, system.tick, x, z, u, p], [system.z_next],
+    outputs = ca.Function("outputs", [t, x, z, u, p], [y, xdot], names, ["y", "xdot"], cse)
+    update = ca.Function("update", [t, system.tick, x, z, u, p], [z_next],
                          ["t", "tick", "x", "zd", "u", "p"], ["zd_next"], cse)
     mass = ca.Function("mass_matrix", [t, x, z, u, p], [system.mass_matrix], names, ["M"], cse)
     return [ode, ode.forward(1), outputs, update, mass]

@@ -4,12 +4,12 @@
  * functions by their fixed names, with CasADi's calling convention:
  *   ode(t, x, z[0], pa = [p; zd; u], u[0]) -> xdot
  *   update(t, tick, x, zd, u, p) -> zd_next
- *   outputs(t, x, zd, u, p) -> y
+ *   outputs(t, x, zd, u, p) -> (y, xdot)
  * and reads the vector sizes from their sparsity patterns (csisynth_sizes).
  *
  * One tick k (t_k = k base_tick): the discrete blocks update, then `substeps` output samples,
- * each the outputs at the start of the substep followed by `steps` ETD2RK steps of
- * h = base_tick / (substeps steps):
+ * each the outputs at the start of the substep (with xdot there, the first step's f0)
+ * followed by `steps` ETD2RK steps of h = base_tick / (substeps steps):
  *   f0 = f(t, x);  a = x + P1 f0;  x <- x + R f0 + P2 f(t + h, a)
  * The step matrices P1, R, P2 (n_x x n_x, column-major) come from sim.exponential.step_matrices.
  */
@@ -29,14 +29,17 @@ int outputs_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
 const casadi_int *ode_sparsity_in(casadi_int);
 const casadi_int *update_sparsity_in(casadi_int);
 const casadi_int *outputs_sparsity_out(casadi_int);
+casadi_int outputs_n_out(void);
 
-/* n_x, n_zd, n_u, n_p, n_y: the caller checks them against the manifest's tables */
+/* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
+ * them against the manifest's tables */
 void csisynth_sizes(long *out) {
     out[0] = (long)ode_sparsity_in(1)[0];
     out[1] = (long)update_sparsity_in(3)[0];
     out[2] = (long)update_sparsity_in(4)[0];
     out[3] = (long)update_sparsity_in(5)[0];
     out[4] = (long)outputs_sparsity_out(0)[0];
+    out[5] = (long)outputs_n_out();
 }
 
 /* y += A v for a dense column-major n x n matrix: unit-stride columns, vectorised; on x86-64
@@ -83,14 +86,17 @@ static void workspace_free(workspace *ws) {
     free(ws->w);
 }
 
-static int call(casadi_fn f, workspace *ws, const double *const *arg, int n_arg, double *out) {
+/* f(arg) -> (out, out2): out2 NULL for a function of one output, or to skip the second */
+static int call(casadi_fn f, workspace *ws, const double *const *arg, int n_arg, double *out, double *out2) {
     for (int i = 0; i < n_arg; ++i) ws->arg[i] = arg[i];
     ws->res[0] = out;
-    for (int i = 1; i < 4; ++i) ws->res[i] = NULL;
+    ws->res[1] = out2;
+    for (int i = 2; i < 4; ++i) ws->res[i] = NULL;
     return f(ws->arg, ws->res, ws->iw, ws->w, 0);
 }
 
-/* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd), which it leaves at the end of the last tick.
+/* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd), which it leaves at the end of the last tick
+ * (undefined after a failure).
  * Writes, per tick, the held discrete state to zd_log (n_ticks x n_zd, row-major) and per
  * output sample the states and outputs at its start to x_log and y_log (n_ticks substeps
  * rows). Returns 0, -1 if out of memory, or 1 + the index of the tick in which a generated
@@ -98,7 +104,7 @@ static int call(casadi_fn f, workspace *ws, const double *const *arg, int n_arg,
 int csisynth_etd2_chunk(const double *P1, const double *R, const double *P2, double base_tick, int substeps,
                         int steps, long k0, int n_ticks, double *x, double *zd, const double *u,
                         const double *p, double *x_log, double *y_log, double *zd_log) {
-    long n[5];
+    long n[6];
     csisynth_sizes(n);
     const int nx = (int)n[0], nz = (int)n[1], nu = (int)n[2], np = (int)n[3], ny = (int)n[4];
     const double h = base_tick / (substeps * steps);
@@ -113,7 +119,7 @@ int csisynth_etd2_chunk(const double *P1, const double *R, const double *P2, dou
     for (int i = 0; i < n_ticks && !status; ++i) {
         const double tick = (double)(k0 + i), tk = tick * base_tick;
         const double *up_arg[6] = {&tk, &tick, x, zd, u, p};
-        if (call(update, &ws, up_arg, 6, znew)) { status = 1 + i; break; }
+        if (call(update, &ws, up_arg, 6, znew, NULL)) { status = 1 + i; break; }
         memcpy(zd, znew, nz * sizeof(double));
         memcpy(pa + np, zd, nz * sizeof(double));
         memcpy(zd_log + (size_t)i * nz, zd, nz * sizeof(double));
@@ -123,14 +129,14 @@ int csisynth_etd2_chunk(const double *P1, const double *R, const double *P2, dou
             const double *out_arg[5] = {&t, x, zd, u, p};
             const double *f0_arg[5] = {&t, x, NULL, pa, NULL}, *f1_arg[5] = {&t1, a, NULL, pa, NULL};
             memcpy(x_log + row * nx, x, nx * sizeof(double));
-            if (call(outputs, &ws, out_arg, 5, y_log + row * ny)) { status = 1 + i; break; }
+            if (call(outputs, &ws, out_arg, 5, y_log + row * ny, f0)) { status = 1 + i; break; }
             for (int j = 0; j < steps; ++j) {
                 t = tk + (s * steps + j) * h;
                 t1 = t + h;
-                if (call(ode, &ws, f0_arg, 5, f0)) { status = 1 + i; break; }
+                if (j > 0 && call(ode, &ws, f0_arg, 5, f0, NULL)) { status = 1 + i; break; }
                 memcpy(a, x, nx * sizeof(double));
                 add_matvec(nx, P1, f0, a);
-                if (call(ode, &ws, f1_arg, 5, f1)) { status = 1 + i; break; }
+                if (call(ode, &ws, f1_arg, 5, f1, NULL)) { status = 1 + i; break; }
                 add_matvec(nx, R, f0, x);
                 add_matvec(nx, P2, f1, x);
             }

@@ -158,7 +158,7 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
         per_tick = settings.log_substeps * settings.etd_steps_per_substep
         out["per_tick"] = per_tick
         out["note"] = (f"{name}: {per_tick} ETD2RK steps per tick (h = {tick / per_tick * 1e3:.0f} ms, two "
-                       f"right-hand sides each); Jacobian and step matrices made in "
+                       f"right-hand sides each, the first with the outputs); Jacobian and step matrices made in "
                        f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's "
                        f"integrator set-up")
     if name == "B":

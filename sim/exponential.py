@@ -55,16 +55,16 @@ class TickLoop:
 
     def __init__(self, library: Path, sizes: tuple[int, int, int, int, int], base_tick: float):
         lib = ctypes.CDLL(str(library))
-        built = (ctypes.c_long * 5)()
+        built = (ctypes.c_long * 6)()
         try:
             lib.csisynth_sizes(built)
             self._chunk = lib.csisynth_etd2_chunk
         except AttributeError:
             raise PlantError(f"{library}: no etd2 tick loop in this library (made by an older csisynth); "
                              f"regenerate") from None
-        if tuple(built) != tuple(sizes):
-            raise PlantError(f"{library}: vector sizes {tuple(built)} differ from the manifest's {tuple(sizes)}; "
-                             f"regenerate")
+        if tuple(built) != (*sizes, 2):  # outputs gives (y, xdot)
+            raise PlantError(f"{library}: vector sizes {tuple(built)[:5]} (outputs: {built[5]}) differ from the "
+                             f"manifest's {tuple(sizes)} (outputs: 2); regenerate")
         vec = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
         self._chunk.argtypes = [vec, vec, vec, ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long,
                                 ctypes.c_int, vec, vec, vec, vec, vec, vec, vec]
@@ -76,6 +76,8 @@ class TickLoop:
     def set_step(self, A: np.ndarray, substeps: int, steps: int) -> None:
         """Step matrices for the Jacobian A: ``steps`` ETD2RK steps per output substep,
         ``substeps`` output samples per tick."""
+        if A.shape != (self.sizes[0],) * 2:
+            raise ValueError(f"Jacobian of shape {A.shape}, expected {(self.sizes[0],) * 2}")
         h = self.base_tick / (substeps * steps)
         # column-major, as the loop's matrix-vector products read them
         self._matrices = tuple(np.ascontiguousarray(m.T) for m in step_matrices(A, h))
@@ -85,15 +87,19 @@ class TickLoop:
         """Ticks k0 .. k0 + n - 1 from (x, zd): (x at the end, zd held in each tick (n, n_zd),
         states (n m, n_x) and outputs (n m, n_y) at the start of each output substep).
         Raises RuntimeError if a generated function fails."""
+        if self._matrices is None:
+            raise RuntimeError("TickLoop.run before set_step")
         nx, nz, nu, n_p, ny = self.sizes
         m = self._substeps
-        x, zd = np.array(x, dtype=float), np.array(zd, dtype=float)
+        x, zd = np.array(x, dtype=float).reshape(-1), np.array(zd, dtype=float).reshape(-1)
         u, p = np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(p, dtype=float)
         if (x.size, zd.size, u.size, p.size) != (nx, nz, nu, n_p):
             raise ValueError(f"sizes of x, zd, u, p {(x.size, zd.size, u.size, p.size)}, expected {(nx, nz, nu, n_p)}")
         x_log, y_log, zd_log = np.empty((n * m, nx)), np.empty((n * m, ny)), np.empty((n, nz))
         status = self._chunk(*self._matrices, self.base_tick, m, self._steps, k0, n, x, zd, u, p,
                              x_log, y_log, zd_log)
+        if status < 0:
+            raise MemoryError("etd2 tick loop: out of memory for its work arrays")
         if status:
-            raise RuntimeError("out of memory" if status < 0 else f"a generated function failed in tick {k0 + status - 1}")
+            raise RuntimeError(f"a generated function failed in tick {k0 + status - 1}")
         return x, zd_log, x_log, y_log

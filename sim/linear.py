@@ -179,7 +179,7 @@ def _output_jacobian(plant: Plant, rows: tuple[int, ...]) -> ca.Function:
     """(t, x, zd, u, p) -> (Cx, Dz, Du) of the output components ``rows``, from the outputs graph as SX
     (for the rows asked only: for UARS's 21 line-of-sight rows 7 ms to build, for all 170 0.7 s)."""
     ts, xs, zs, us, ps = sx_args(plant, "t")
-    y = plant.graph("outputs")(ts, xs, zs, us, ps)[list(rows)]
+    y = plant.output_graph(ts, xs, zs, us, ps)[list(rows)]
     return ca.Function("linear_outputs", [ts, xs, zs, us, ps], [ca.jacobian(y, v) for v in (xs, zs, us)])
 
 

@@ -153,7 +153,13 @@ class Plant:
 
     @cached_property
     def output_fn(self) -> ca.Function:
-        return self.function("outputs")
+        """outputs(t, x, zd, u, p) -> y (the library's outputs also give xdot, for the tick loop)."""
+        return self.function("outputs").slice("y", list(range(5)), [0])
+
+    @cached_property
+    def output_graph(self) -> ca.Function:
+        """:attr:`output_fn` as a CasADi graph, differentiable to any order."""
+        return self.graph("outputs").slice("y", list(range(5)), [0])
 
     @cached_property
     def update_fn(self) -> ca.Function:

@@ -4,8 +4,10 @@ Time is kept as integer ticks of the base period; tick k starts at t_k = k * bas
 At each tick the discrete blocks due at k update (in dependency order, inside the
 generated ``update``), their outputs are held, and the integrator (CVODES, RK4 or the
 exponential etd2) integrates to t_{k+1}. The
-whole tick loop of a chunk runs inside CasADi (``Function.mapaccum``), so Python runs
-only between chunks (for streaming results and progress), never per tick.
+whole tick loop of a chunk runs outside Python (CVODES and RK4: a ``Function.mapaccum``
+over ticks in CasADi's virtual machine, calling the generated C; etd2: the C loop of
+modelgen/tickloop.c), so Python runs only between chunks (for streaming results and
+progress), never per tick.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ class IntegratorSettings:
     rk_steps_per_tick: int = 0
     log_substeps: int = 1
     etd_steps_per_substep: int = 1
-    chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick)
+    chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick in a mapaccum)
     extra: dict = field(default_factory=dict)
 
     def rk_steps(self, plant: Plant) -> int:
@@ -107,7 +109,7 @@ class Stepper:
         # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
         # differentiate with the first derivatives that the generated C carries (fwd1_ode)
         self._ode = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
-        self._update, self._outputs = ((plant.graph("update"), plant.graph("outputs")) if differentiable
+        self._update, self._outputs = ((plant.graph("update"), plant.output_graph) if differentiable
                                        else (plant.update_fn, plant.output_fn))
         self._etd_key: bytes | None = None  # the run start the etd2 step matrices were made for
         self._loops: dict[int, ca.Function] = {}
@@ -194,7 +196,7 @@ class Stepper:
                 x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p)
             except RuntimeError as exc:
                 self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
-            if not (np.isfinite(x_end).all() and np.isfinite(y).all()):
+            if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
                 self._locate_failure(x, zd, k0, n, u, p, sink, "non-finite state")
             t = (np.repeat(np.arange(k0, k0 + n), s.log_substeps) + np.tile(np.arange(s.log_substeps) / s.log_substeps, n)) * plant.base_tick
             x, zd = x_end, Z[-1]

@@ -210,7 +210,7 @@ def _graphs(plant: Plant) -> _Graphs:
     f = ode(t, x, ca.SX(0, 1), ca.vertcat(p, zd, u), ca.SX(0, 1))[0]
     column = ca.Function("column", [t, x, zd, u, p, lam, v, v_w],
                          [ca.jtimes(ca.gradient(ca.dot(lam, f), p), ca.vertcat(x, zd, u), ca.vertcat(v, v_w))])
-    return _Graphs(plant, ab, column, plant.graph("outputs"))
+    return _Graphs(plant, ab, column, plant.output_graph)
 
 
 # --------------------------------------------------------------------------- numerics

@@ -96,7 +96,7 @@ def signal_sensitivity(plant: Plant, signal: str, parameters, duration: float, x
             progress(n)
         k0 += n
     t_end = n_ticks * h
-    out = plant.graph("outputs")
+    out = plant.output_graph
     y_end = out(t_end, x, zd, u, p)
     dy_end = np.array(out.forward(nf)(t_end, x, zd, u, p, y_end, np.zeros((1, nf)), dx, dz, np.zeros((u.size, nf)),
                                       dp))

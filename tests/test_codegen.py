@@ -27,7 +27,8 @@ def test_compiled_equals_symbolic(craft, compile_plant):
     sym_ode = ca.Function("s_ode", args, [system.xdot])
     sym_y = ca.Function("s_y", args, [system.y])
     sym_M = ca.Function("s_M", args, [system.mass_matrix])
-    saved_y = plant.graph("outputs")  # the serialised graph that sim differentiates
+    saved_y = plant.output_graph  # the serialised graph that sim differentiates
+    sampled_xdot = plant.function("outputs").slice("xdot", list(range(5)), [1])  # the etd2 loop's f0
     rng = np.random.default_rng(7)
     for _ in range(20):
         t = rng.uniform(0, 100)
@@ -40,7 +41,8 @@ def test_compiled_equals_symbolic(craft, compile_plant):
         for compiled, symbolic in ((plant.xdot(t, x, zd, u, p), sym_ode(t, x, zd, u, p)),
                                    (plant.y(t, x, zd, u, p), sym_y(t, x, zd, u, p)),
                                    (plant.mass_matrix(t, x, zd, u, p), sym_M(t, x, zd, u, p)),
-                                   (plant.y(t, x, zd, u, p), saved_y(t, x, zd, u, p))):
+                                   (plant.y(t, x, zd, u, p), saved_y(t, x, zd, u, p)),
+                                   (np.array(sampled_xdot(t, x, zd, u, p)).ravel(), sym_ode(t, x, zd, u, p))):
             symbolic = np.array(symbolic).reshape(np.shape(compiled))
             # the C code and CasADi's virtual machine run the same operations in the same
             # order; 1e-12 relative leaves room only for libm differences in sin/cos

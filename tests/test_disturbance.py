@@ -27,7 +27,7 @@ def momentum_rates(plant, t, x, u):
     origin) along the motion, by the exact chain rule dy/dt + dy/dx xdot (AD on the output graph)."""
     zd, p = plant.discrete.nominal(), plant.parameters.nominal()
     ts, xs = ca.MX.sym("t"), ca.MX.sym("x", plant.states.size)
-    y = plant.graph("outputs")(ts, xs, zd, u, p)
+    y = plant.output_graph(ts, xs, zd, u, p)
     seed = ca.DM(np.r_[1.0, plant.xdot(t, x, zd, u, p)])
     ydot = np.array(ca.Function("ydot", [ts, xs], [ca.jtimes(y, ca.vertcat(ts, xs), seed)])(t, x)).ravel()
     return ydot[plant.outputs.index("system.linear_momentum")], ydot[plant.outputs.index("system.angular_momentum")]

@@ -47,16 +47,18 @@ def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_pla
 
 def _etd_library(A, g, folder):
     """A library of the ode x' = A x + g(t, x) with the compiled tick loop of every generated
-    library (modelgen/tickloop.c): no discrete states, inputs or parameters; outputs x."""
+    library (modelgen/tickloop.c): no discrete states, inputs or parameters; outputs x (and,
+    as every library's outputs, xdot)."""
     import casadi as ca
 
     from modelgen import codegen
 
     folder.mkdir(exist_ok=True)
     t, tick, x, none = ca.SX.sym("t"), ca.SX.sym("tick"), ca.SX.sym("x", A.shape[0]), ca.SX(0, 1)
-    fns = [ca.Function("ode", [t, x, none, none, none], [ca.mtimes(ca.DM(A), x) + g(t, x), none, none, none]),
+    xdot = ca.mtimes(ca.DM(A), x) + g(t, x)
+    fns = [ca.Function("ode", [t, x, none, none, none], [xdot, none, none, none]),
            ca.Function("update", [t, tick, x, none, none, none], [none]),
-           ca.Function("outputs", [t, x, none, none, none], [x])]
+           ca.Function("outputs", [t, x, none, none, none], [x, xdot])]
     return codegen.compile_library(codegen.find_compiler(), codegen.write_sources(fns, folder, "etd"), folder / "etd.so")
 
 
@@ -165,10 +167,31 @@ def test_etd2_refuses_derivatives_and_running_steppers(compile_plant):
     assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd2")).run(1.0, p=p).y).all()
 
 
+def test_etd2_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
+    """Two output substeps of two steps each per tick make the same ETD2RK steps as one step
+    per tick of a quarter of the period: equal states at the common instants (round-off)."""
+    import casadi as ca
+
+    A = np.array([[0.0, 1.0], [-400.0, -0.4]])
+    lib = _etd_library(A, lambda t, x: ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2), tmp_path)
+    from sim import exponential
+
+    x0, h, n = np.array([0.05, 0.0]), 0.01, 50
+    fine, grouped = exponential.TickLoop(lib, (2, 0, 0, 0, 2), h), exponential.TickLoop(lib, (2, 0, 0, 0, 2), 4 * h)
+    fine.set_step(A, 1, 1)
+    grouped.set_step(A, 2, 2)
+    x_fine, _, log_fine, y_fine = fine.run(x0, [], 0, 4 * n, [], [])
+    x_grouped, _, log_grouped, y_grouped = grouped.run(x0, [], 0, n, [], [])
+    scale = np.max(np.abs(log_fine))
+    np.testing.assert_allclose(x_grouped, x_fine, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(log_grouped, log_fine[::2], rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(y_grouped, log_grouped, rtol=0, atol=0)  # outputs: x at the substeps
+
+
 def test_etd2_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
     from sim import exponential
     from sim.plant import PlantError
 
     lib = _etd_library(np.eye(2), lambda t, x: 0 * x, tmp_path)
-    with pytest.raises(PlantError, match=r"vector sizes \(2, 0, 0, 0, 2\) differ from the manifest's"):
+    with pytest.raises(PlantError, match=r"vector sizes \(2, 0, 0, 0, 2\) \(outputs: 2\) differ from the manifest's"):
         exponential.TickLoop(lib, (3, 0, 0, 0, 3), 0.1)
