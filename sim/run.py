@@ -106,11 +106,6 @@ class Stepper:
         if differentiable and settings.method == "etd2":
             raise PlantError("integrator.method = 'etd2' has no derivatives here: use adams, bdf or rk4")
         self.plant, self.settings = plant, settings
-        # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
-        # differentiate with the first derivatives that the generated C carries (fwd1_ode)
-        self._ode = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
-        self._update, self._outputs = ((plant.graph("update"), plant.output_graph) if differentiable
-                                       else (plant.update_fn, plant.output_fn))
         self._etd_key: bytes | None = None  # the run start the etd2 step matrices were made for
         self._loops: dict[int, ca.Function] = {}
         if settings.method == "etd2":
@@ -118,6 +113,11 @@ class Stepper:
             self._etd = exponential.TickLoop(plant.library, (plant.states.size, plant.discrete.size, plant.inputs.size,
                                                              plant.parameters.size, plant.outputs.size), plant.base_tick)
             return
+        # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
+        # differentiate with the first derivatives that the generated C carries (fwd1_ode)
+        self._ode = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
+        self._update, self._outputs = ((plant.graph("update"), plant.output_graph) if differentiable
+                                       else (plant.update_fn, plant.output_fn))
         dt, m = plant.base_tick, settings.log_substeps
         tau, x = ca.MX.sym("tau"), ca.MX.sym("x", plant.states.size)
         pa = ca.MX.sym("p_aug", 1 + plant.parameters.size + plant.discrete.size + plant.inputs.size)  # [t_k, p, zd, u]
@@ -173,6 +173,9 @@ class Stepper:
         self._etd_key = key
 
     def loop(self, n: int) -> ca.Function:
+        """The CasADi loop over n ticks (CVODES and RK4; etd2 has its C loop)."""
+        if self.step is None:
+            raise PlantError("integrator.method = 'etd2' has no CasADi tick loop: use adams, bdf or rk4")
         if n not in self._loops:
             self._loops[n] = self.step.mapaccum("loop", n, [0, 1], [0, 1])
         return self._loops[n]
