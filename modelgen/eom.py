@@ -444,15 +444,17 @@ def build(craft: Spacecraft, t: ca.SX, x: SymbolTable, u: SymbolTable, p: Symbol
     for wh in craft.wheels:
         out.append((f"{wh.name}.speed", b.wheel_speed[wh.name], "rad/s"))
     frames_true = b.frames(deformed=True)
+    if craft.orbit is not None:
+        C_li = craft.orbit.lvlh_to_inertial(t).T
+        sun_b = C_ib.T @ environment.sun_direction(craft.orbit.epoch_jd + t / 86400.0)  # orbit.sun
     for ins in craft.instruments:
         C = b.node_frame(frames_true, ins.body, ins.node, deformed=True).C if ins.node else frames_true[ins.body].C
         los = C_ib @ C @ ca.DM(ins.boresight)
         out.append((f"{ins.name}.los", los, "1"))
         if craft.orbit is not None:  # in the Earth-pointing reference frame: what pointing error is about
-            out.append((f"{ins.name}.los_reference", craft.orbit.lvlh_to_inertial(t).T @ los, "1"))
+            out.append((f"{ins.name}.los_reference", C_li @ los, "1"))
             # what a sun sensor on the instrument sees: the sun direction in the instrument's axes
-            sun = environment.sun_direction(craft.orbit.epoch_jd + t / 86400.0)
-            out.append((f"{ins.name}.sun", C.T @ (C_ib.T @ sun), "1"))
+            out.append((f"{ins.name}.sun", C.T @ sun_b, "1"))
     return Mechanics(xdot=xdot, outputs=out, plant_inputs=plant_inputs, mass_matrix=Mff, breakpoints=b.breakpoints)
 
 

@@ -342,9 +342,8 @@ def main(argv=None) -> int:
         wall = orbits[0]["wall"] / orbits[0]["duration"] * ORBITS
         print(f"  A: three orbits in <= {TARGET_ORBITS} s wall: {wall:.1f} s{projected(orbits[0], ORBITS)}, "
               f"{verdict(wall <= TARGET_ORBITS)}")
-    for r in [r for r in short if r["name"] == "A3"] + [r for r in orbits if r["name"] == "A3"]:
-        span = ORBITS if r in orbits else args.duration
-        target = TARGET_ORBITS if r in orbits else TARGET_700
+    a3 = [(r, args.duration, TARGET_700) for r in short if r["name"] == "A3"]
+    for r, span, target in a3 + [(r, ORBITS, TARGET_ORBITS) for r in orbits if r["name"] == "A3"]:
         wall = r["wall"] / r["duration"] * span
         print(f"  A3 (ETD2, no error control; its differences from A are in the table): {span:.0f} s in <= "
               f"{target} s wall: {wall:.2f} s{projected(r, span)}, {verdict(wall <= target)}")

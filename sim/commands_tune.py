@@ -7,8 +7,6 @@ scalar signal; user errors raise the classes ``cli.main`` catches.
 
 from __future__ import annotations
 
-import math
-
 from tqdm import tqdm
 
 from .commands import add_command
@@ -40,6 +38,7 @@ def _scenario_run(args):
 
 def time_domain_sensitivity(args):
     """dσ/dp of a scenario's time-domain metric, by forward sensitivities (csi sensitivity --scenario)."""
+    from .run import tick_count
     from .sensitivity import Sensitivity
     from .trajectory_sensitivity import metric_gradient, signal_sensitivity
 
@@ -49,7 +48,7 @@ def time_domain_sensitivity(args):
     if not args.signal:
         raise PlantError("--scenario needs --signal (the scalar signal whose jitter to differentiate)")
     plant, sc, x0, u, p = _scenario_run(args)
-    with tqdm(total=math.ceil(sc.duration / plant.base_tick - 1e-9), desc=sc.name, unit="tick",
+    with tqdm(total=tick_count(sc.duration, plant.base_tick), desc=sc.name, unit="tick",
               disable=args.quiet) as bar:
         run = signal_sensitivity(plant, args.signal, args.parameter, sc.duration, x0=x0, u=u, p=p,
                                  settings=sc.integrator, progress=bar.update)

@@ -95,16 +95,22 @@ def scalar_index(table: Table, label: str, where: str) -> int:
         raise ScenarioError(f"{where}: {exc}") from None
 
 
+def _locate(d: Dispersion, plant: Plant, scenario: Scenario):
+    """(table, scenario vector, label in the table, index) of the scalar that ``d`` sets."""
+    table, vector, key = _target(plant, scenario, d.label)
+    return table, vector, key, scalar_index(table, key, f"--vary {d.label}")
+
+
 def scalar_target(d: Dispersion, plant: Plant, scenario: Scenario) -> tuple[str, int]:
     """The vector (its kind) and the index of the scalar that ``d`` sets."""
-    table, _, key = _target(plant, scenario, d.label)
-    return table.kind, scalar_index(table, key, f"--vary {d.label}")
+    table, _, _, i = _locate(d, plant, scenario)
+    return table.kind, i
 
 
 def resolve_dispersion(d: Dispersion, plant: Plant, scenario: Scenario) -> tuple[Dispersion, str]:
     """``d`` with its nominal value, and its unit; unknown labels are one-line errors."""
-    table, vector, key = _target(plant, scenario, d.label)
-    nominal = float(vector[scalar_index(table, key, f"--vary {d.label}")])
+    table, vector, key, i = _locate(d, plant, scenario)
+    nominal = float(vector[i])
     if d.relative and nominal == 0.0:
         raise ScenarioError(f"--vary {d.text!r}: the nominal value is 0; give an absolute spread")
     return Dispersion(d.label, d.kind, d.spread, d.relative, d.text, nominal), entry(table, key).unit

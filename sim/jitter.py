@@ -47,6 +47,7 @@ __all__ = [
     "mpe",
     "pde",
     "peak_to_peak",
+    "peak_to_peak_about_trend",
     "report",
     "rms_from_frequency_response",
     "rms_from_psd",
@@ -57,6 +58,7 @@ __all__ = [
     "stability",
     "window_mean",
     "windowed_peak_to_peak",
+    "windowed_peak_to_peak_about_trend",
 ]
 
 ARCSEC_PER_RAD = 206264.806
@@ -317,6 +319,16 @@ def _pp(g: _Grid, window: float) -> tuple[np.ndarray, np.ndarray]:
     return g.t0 + g.h * (np.arange(hi.size) + n / 2), hi - lo
 
 
+def _pp_about_trend(g: _Grid, window: float) -> tuple[np.ndarray, np.ndarray]:
+    n = g.steps(window)
+    g.need(n + 1, f"window {window!r} s")
+    w = sliding_window_view(g.y, n + 1)
+    tau = np.arange(n + 1) - n / 2
+    slope = (w @ tau) / (tau @ tau)
+    residual = w - slope[:, None] * tau  # the mean leaves peak-to-peak unchanged
+    return g.t0 + g.h * (np.arange(w.shape[0]) + n / 2), np.ptp(residual, axis=1)
+
+
 def _means(g: _Grid, window: float) -> tuple[int, np.ndarray, np.ndarray]:
     n = g.steps(window)
     g.need(n, f"window {window!r} s")
@@ -363,14 +375,7 @@ def windowed_peak_to_peak_about_trend(t, y, window: float) -> tuple[np.ndarray, 
     line within every closed window [s, s + window] (a ramp gives 0).
 
     Returns (window centre times, s; peak-to-peak, rad), one value per window start sample."""
-    g = _uniform(t, y, (window,))
-    n = g.steps(window) + 1
-    g.need(n, f"window {window!r} s")
-    w = np.lib.stride_tricks.sliding_window_view(g.y, n)
-    tau = np.arange(n) - (n - 1) / 2
-    slope = (w @ tau) / (tau @ tau)
-    residual = w - slope[:, None] * tau  # the mean leaves peak-to-peak unchanged
-    return g.t0 + g.h * (np.arange(w.shape[0]) + (n - 1) / 2), np.ptp(residual, axis=1)
+    return _pp_about_trend(_uniform(t, y, (window,)), window)
 
 
 def peak_to_peak_about_trend(t, y, window: float) -> float:

@@ -81,7 +81,7 @@ class OperatingPoint:
         if not result.time.size or not result.time[0] - tol <= t <= result.time[-1] + tol:
             raise PlantError(f"t = {t:g} s is outside the result "
                              f"({result.time[0]:g} .. {result.time[-1]:g} s)" if result.time.size else "empty result")
-        i = max(0, int(np.searchsorted(result.time, t + tol, side="right")) - 1)
+        i = int(np.searchsorted(result.time, t + tol, side="right")) - 1  # >= 0: t >= time[0] - tol
         ti = float(result.time[i])
         zd = result.states["zd"][i] if "zd" in result.states else plant.discrete.nominal()
         return cls(ti, result.states["x"][i].copy(), zd.copy(), result.vectors["u"].copy(),
@@ -440,12 +440,12 @@ def _shaped(sys, input, output, shaping):
     return A, b, c, d
 
 
-def frequency_grid(sys: control.StateSpace, per_bandwidth: int = 16, per_decade: int = 50,
+def frequency_grid(lam: np.ndarray, per_bandwidth: int = 16, per_decade: int = 50,
                    below: float = 1e-3, above: float = 1e3) -> np.ndarray:
-    """ω grid (rad/s) for |H|² integrals: 0, then log-spaced from ``below`` x the lowest to ``above`` x the
-    highest mode |λ|, refined to ``per_bandwidth`` log-spaced points per half-power bandwidth 2ζω_n
-    within ±20 bandwidths of each mode (ζ floored at 1e-4)."""
-    lam = np.linalg.eigvals(sys.A)
+    """ω grid (rad/s) for |H|² integrals of a system with the eigenvalues ``lam``: 0, then log-spaced from
+    ``below`` x the lowest to ``above`` x the highest mode |λ|, refined to ``per_bandwidth`` log-spaced
+    points per half-power bandwidth 2ζω_n within ±20 bandwidths of each mode (ζ floored at 1e-4)."""
+    lam = np.asarray(lam)
     mag = np.abs(lam[np.abs(lam) > 0])
     lo, hi = np.log10(below * mag.min()), np.log10(above * mag.max())
     parts = [np.logspace(lo, hi, int((hi - lo) * per_decade) + 1)]
@@ -471,7 +471,7 @@ def jitter_rms(sys: control.StateSpace, input: str, output: str, weight: jitter.
     if method != "frequency":
         raise ValueError(f"method must be 'lyapunov' or 'frequency', got {method!r}")
     siso = control.ss(A, b, c, d, inputs=["w"], outputs=["y"])
-    w = frequency_grid(siso) if omega is None else np.asarray(omega, float)
+    w = frequency_grid(np.linalg.eigvals(A)) if omega is None else np.asarray(omega, float)
     return jitter.rms_from_frequency_response(w, bode(siso, "w", "y", w), q, weight)
 
 

@@ -22,6 +22,16 @@ from . import exponential
 from .plant import Plant, PlantError
 
 
+def tick_count(duration: float, base_tick: float) -> int:
+    """The whole ticks of a run of ``duration`` s: to the first tick boundary at or after it, one at least."""
+    return max(1, math.ceil(duration / base_tick - 1e-9))
+
+
+def sample_times(k0: int, n: int, substeps: int, base_tick: float) -> np.ndarray:
+    """The times (s) of the output samples of ticks k0 .. k0 + n - 1, ``substeps`` per tick."""
+    return (np.repeat(np.arange(k0, k0 + n), substeps) + np.tile(np.arange(substeps) / substeps, n)) * base_tick
+
+
 class SimulationError(RuntimeError):
     """The integrator failed; the message names the simulated time and the worst states."""
 
@@ -115,13 +125,13 @@ class Stepper:
             return
         # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
         # differentiate with the first derivatives that the generated C carries (fwd1_ode)
-        self._ode = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
+        ode_fn = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
         self._update, self._outputs = ((plant.graph("update"), plant.output_graph) if differentiable
                                        else (plant.update_fn, plant.output_fn))
         dt, m = plant.base_tick, settings.log_substeps
         tau, x = ca.MX.sym("tau"), ca.MX.sym("x", plant.states.size)
         pa = ca.MX.sym("p_aug", 1 + plant.parameters.size + plant.discrete.size + plant.inputs.size)  # [t_k, p, zd, u]
-        ode = self._ode(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
+        ode = ode_fn(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
         dae = ca.Function("tick_ode", [tau, x, ca.MX(0, 1), pa, ca.MX(0, 1)],
                           [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)], ca.dyn_in(), ca.dyn_out())
         grid = [dt * (i + 1) / m for i in range(m)]
@@ -185,7 +195,7 @@ class Stepper:
         ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
         discrete state, i.e. after the update of the tick); the last row is the final state."""
         plant, s = self.plant, self.settings
-        n_ticks = max(1, math.ceil(duration / plant.base_tick - 1e-9))
+        n_ticks = tick_count(duration, plant.base_tick)
         x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
         zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, dtype=float)
         u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
@@ -201,7 +211,7 @@ class Stepper:
                 self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
             if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
                 self._locate_failure(x, zd, k0, n, u, p, sink, "non-finite state")
-            t = (np.repeat(np.arange(k0, k0 + n), s.log_substeps) + np.tile(np.arange(s.log_substeps) / s.log_substeps, n)) * plant.base_tick
+            t = sample_times(k0, n, s.log_substeps, plant.base_tick)
             x, zd = x_end, Z[-1]
             times.append(t)
             ys.append(y)
@@ -246,6 +256,6 @@ class Stepper:
                     f"(results kept up to t = {t:.6g} s); fastest states: {names}") from None
             if sink is not None:
                 m = self.settings.log_substeps
-                sink((k + np.arange(m) / m) * plant.base_tick, y, XL, np.repeat(Z, m, axis=0))
+                sink(sample_times(k, 1, m, plant.base_tick), y, XL, np.repeat(Z, m, axis=0))
             x, zd = x_next, Z[-1]
         raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({reason}) but not when rerun tick by tick")

@@ -51,11 +51,10 @@ that (another input, output or weight).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 
 import casadi as ca
-import control
 import numpy as np
 from scipy import linalg, special
 
@@ -71,9 +70,9 @@ _CLOSE = 0.05  # modes closer than this (relative to |λ|) get M_kl by the direc
 # --------------------------------------------------------------------------- hat weights
 
 
-def _weight_terms(weight: jitter.Weight) -> tuple[list[tuple[float, float]], list[tuple[float, float]]] | None:
-    """W(ω) = Σ c cos(τω) + Σ d cos(τω)/ω²: ([(τ, c)], [(τ, d)]) (the formulas of `jitter.Weight`), None
-    for a metric not known here."""
+def _weight_terms(weight: jitter.Weight) -> tuple[list[tuple[float, float]], list[tuple[float, float]]]:
+    """W(ω) = Σ c cos(τω) + Σ d cos(τω)/ω²: ([(τ, c)], [(τ, d)]) (the formulas of `jitter.Weight`, which
+    knows no other metric; test_hat_weights_are_the_integrals_of_the_weight holds the two together)."""
     dt, ts = weight.window, weight.ts
     if weight.metric == "ape":
         return [(0.0, 1.0)], []
@@ -84,9 +83,8 @@ def _weight_terms(weight: jitter.Weight) -> tuple[list[tuple[float, float]], lis
         return [], [(0.0, k), (dt, -k)]
     if weight.metric == "rpe":
         return [(0.0, 1.0)], [(0.0, -k), (dt, k)]
-    if weight.metric == "pde":  # (2 - 2 cos ωTs) k (1 - cos ωΔt) / ω²
-        return [], [(0.0, 2 * k), (dt, -2 * k), (ts, -2 * k), (abs(ts - dt), k), (ts + dt, k)]
-    return None
+    # pde: (2 - 2 cos ωTs) k (1 - cos ωΔt) / ω²
+    return [], [(0.0, 2 * k), (dt, -2 * k), (ts, -2 * k), (abs(ts - dt), k), (ts + dt, k)]
 
 
 def _moments(a: np.ndarray, b: np.ndarray, tau: float, over_square: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -140,16 +138,11 @@ def hat_weights(omega: np.ndarray, weight: jitter.Weight) -> np.ndarray:
     short = turns < 3
     left[short], right[short] = _gauss(a[short], b[short], weight)
     long_ = np.flatnonzero(~short)
-    terms = _weight_terms(weight)
-    if long_.size and terms is not None:
-        x = np.linspace(1.0, 1.01, 5) * a[long_[a[long_] > 0]].min(initial=1.0)
-        w_x = sum(c * np.cos(t * x) for t, c in terms[0]) + sum(d * np.cos(t * x) / x**2 for t, d in terms[1])
-        if not np.allclose(w_x, weight(x), rtol=1e-9, atol=1e-12):
-            terms = None  # _weight_terms is no longer jitter.Weight
-    # panels of Gauss-Legendre without the closed forms, and from ω = 0 (cos(τω)/ω² is singular there)
-    panels = long_[(a[long_] <= 0) | (terms is None)]
+    # panels of Gauss-Legendre from ω = 0 (cos(τω)/ω² is singular there)
+    panels = long_[a[long_] <= 0]
     left[panels], right[panels] = _gauss(a[panels], b[panels], weight, np.ceil(turns[panels] / 3).astype(np.int64))
     long_ = np.setdiff1d(long_, panels)
+    terms = _weight_terms(weight)
     for group, over_square in ((terms[0], False), (terms[1], True)) if long_.size else ():
         for tau, coef in group:
             i0, i1 = _moments(a[long_], b[long_], tau, over_square)
@@ -164,23 +157,14 @@ def hat_weights(omega: np.ndarray, weight: jitter.Weight) -> np.ndarray:
 @dataclass
 class _Graphs:
     """Per plant: A and b from the compiled ode; the mapped column contraction on its graph; the
-    outputs graph (per set of output rows: `outputs`)."""
+    output derivatives (per set of output rows: `outputs`)."""
 
     plant: Plant
     ab: ca.Function  # (t, x, [p; zd; u], e_w) -> (∂f/∂x, (∂f/∂w) e_w), w = [zd; u]
-    column: ca.Function  # (t, x, zd, u, p, λ, v, v_w) -> ∇_p λᵀ (∂f/∂x v + ∂f/∂w v_w)
-    out_graph: ca.Function
-    maps: dict = field(default_factory=dict)
+    # (t, x, zd, u, p, λ, v, v_w) -> Σ_j ∇_p λ_jᵀ (∂f/∂x v_j + ∂f/∂w v_w,j) over the n + 1 columns j
+    # of `sensitivities`
+    columns: ca.Function
     by_rows: dict = field(default_factory=dict)
-
-    def columns(self, count: int) -> ca.Function:
-        """``column`` over ``count`` (λ, v, v_w), summed."""
-        if count not in self.maps:
-            # casadi 3.8: the "thread" map on one thread evaluates this in 0.055 s on UARS, the "serial"
-            # one in 0.096 s; two threads gain nothing
-            self.maps[count] = self.column.map("columns", "thread", count, [0, 1, 2, 3, 4], [0],
-                                               {"max_num_threads": 1})
-        return self.maps[count]
 
     def outputs(self, rows: tuple[int, ...]) -> tuple[ca.Function, ca.Function]:
         """For s on the outputs ``rows``: (t, x, zd, u, p, s, e_w) -> (c = sᵀ ∂y/∂x, sᵀ (∂y/∂w) e_w) and
@@ -188,7 +172,7 @@ class _Graphs:
         if rows not in self.by_rows:
             t, x, zd, u, p = linear.sx_args(self.plant, "t")
             s, e_w, g = ca.SX.sym("s", len(rows)), ca.SX.sym("e_w", zd.numel() + u.numel()), ca.SX.sym("g", x.numel())
-            sy = ca.dot(s, self.out_graph(t, x, zd, u, p)[list(rows)])
+            sy = ca.dot(s, self.plant.output_graph(t, x, zd, u, p)[list(rows)])
             value = ca.Function("c", [t, x, zd, u, p, s, e_w],
                                 [ca.gradient(sy, x), ca.jtimes(sy, ca.vertcat(zd, u), e_w)])
             grad = ca.Function("dc", [t, x, zd, u, p, s, g], [ca.jtimes(ca.gradient(sy, p), x, g)])
@@ -210,7 +194,10 @@ def _graphs(plant: Plant) -> _Graphs:
     f = ode(t, x, ca.SX(0, 1), ca.vertcat(p, zd, u), ca.SX(0, 1))[0]
     column = ca.Function("column", [t, x, zd, u, p, lam, v, v_w],
                          [ca.jtimes(ca.gradient(ca.dot(lam, f), p), ca.vertcat(x, zd, u), ca.vertcat(v, v_w))])
-    return _Graphs(plant, ab, column, plant.output_graph)
+    # casadi 3.8: the "thread" map on one thread evaluates this in 0.055 s on UARS, the "serial" one in
+    # 0.096 s; two threads gain nothing
+    columns = column.map("columns", "thread", n + 1, [0, 1, 2, 3, 4], [0], {"max_num_threads": 1})
+    return _Graphs(plant, ab, columns)
 
 
 # --------------------------------------------------------------------------- numerics
@@ -329,14 +316,9 @@ class Chain:
         return self.modal(p).sums(self.omega, self.wq, adjoint=False)
 
 
-def jitter_chain(plant: Plant, op: linear.OperatingPoint, input: str, output: str, weight: jitter.Weight,
-                 q: float = 1.0, rigid_tol: float = linear.RIGID_TOL) -> Chain:
-    """σ(p) for ``input`` (an external input or a held discrete state) and one scalar ``output``
-    (an output component or ``<inst>.los_angle[i]``) at ``op`` (module doc)."""
-    return _chain(plant, op, input, output, weight, q, rigid_tol)[0]
-
-
 def _chain(plant, op, input, output, weight, q, rigid_tol) -> tuple[Chain, _Modal]:
+    """σ(p) for ``input`` (an external input or a held discrete state) and one scalar ``output``
+    (an output component or ``<inst>.los_angle[i]``) at ``op`` (module doc), and its modal form at op.p."""
     (_,), ((kind, col),) = _one(linear.input_columns(plant, [input]), input)
     names, S = linear.output_rows(plant, op, [output.partition("[")[0]])
     if output not in names:
@@ -345,15 +327,14 @@ def _chain(plant, op, input, output, weight, q, rigid_tol) -> tuple[Chain, _Moda
     rows = tuple(int(i) for i in np.flatnonzero(row))
     e_w = np.zeros(plant.discrete.size + plant.inputs.size)
     e_w[col if kind == "zd" else plant.discrete.size + col] = 1.0
-    chain = Chain(plant, op, e_w, rows, row[list(rows)], np.zeros(0), np.zeros(0), rigid_tol)
+    chain = Chain(plant, op, e_w, rows, row[list(rows)], np.zeros(0), np.zeros(0), rigid_tol)  # grid below
     try:
         modal = chain.modal(op.p)
     except PlantError as exc:
         raise PlantError(f"{input} -> {output}: {exc}") from None
-    nf = modal.lam.size
-    omega = linear.frequency_grid(control.ss(modal.Af, np.zeros((nf, 1)), np.zeros((1, nf)), 0))[1:]
+    omega = linear.frequency_grid(modal.lam)[1:]
     wq = hat_weights(omega, weight) * q / math.pi
-    return Chain(plant, op, e_w, rows, chain.s, omega, wq, rigid_tol), modal
+    return replace(chain, omega=omega, wq=wq), modal
 
 
 def _one(pair, label):
@@ -411,5 +392,5 @@ def sensitivities(plant: Plant, op: linear.OperatingPoint, input: str, output: s
     v_w = np.zeros((nw, n + 1))
     v_w[:, n] = chain.e_w
     args = (op.t, op.x, op.zd, op.u, op.p)
-    dp = graphs.columns(n + 1)(*args, lam, v, v_w) + graphs.outputs(chain.rows)[1](*args, chain.s, g_c)
+    dp = graphs.columns(*args, lam, v, v_w) + graphs.outputs(chain.rows)[1](*args, chain.s, g_c)
     return Sensitivity.of(sigma, labels, np.array(dp).ravel()[cols], op.p[cols], chain)

@@ -9,7 +9,7 @@ from tqdm import tqdm
 
 from .plant import Plant
 from .results import ResultWriter, RunMetadata
-from .run import Stepper, Trajectory
+from .run import Stepper, Trajectory, tick_count
 from .scenario import Scenario
 
 PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar
@@ -25,7 +25,7 @@ def run_scenario(plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool
     settings = {"duration": scenario.duration, "integrator": dataclasses.asdict(scenario.integrator),
                 "initial": scenario.initial, "inputs": scenario.inputs, "parameters": scenario.parameters}
     meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
-    n_ticks = round(scenario.duration / plant.base_tick)
+    n_ticks = tick_count(scenario.duration, plant.base_tick)
     stepper = Stepper(plant, scenario.integrator)
     stepper.prepare(x0, plant.discrete.nominal(), u, p)  # refusals before the result file exists
     states = {"x": plant.states.scalar_labels(), "zd": plant.discrete.scalar_labels()}

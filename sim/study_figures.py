@@ -73,14 +73,16 @@ def haloe_sunrise(result: Result, blocks: list[dict], out: Path) -> list[Path]:
     return files + [_save(fig, out / "fig8_pitch_spectrum.png")]
 
 
-def sad_start(result: Result, out: Path) -> list[Path]:
-    return [_time_plot(out / "fig10_sad_start.png", "Fig. 10: roll rate as the solar-array drive starts",
-                       result.time, [(result.signal("bus.rate.roll") * ARCSEC, "roll rate [arcsec/s]")])]
+def _roll_rate_figure(name: str, title: str):
+    """The figure of an array-drive case: the roll rate over the run."""
+    def figure(result: Result, out: Path) -> list[Path]:
+        return [_time_plot(out / name, title, result.time,
+                           [(result.signal("bus.rate.roll") * ARCSEC, "roll rate [arcsec/s]")])]
+    return figure
 
 
-def sad_steady(result: Result, out: Path) -> list[Path]:
-    return [_time_plot(out / "fig11_sad_steady.png", "Fig. 11: roll rate, the array drive the only disturbance",
-                       result.time, [(result.signal("bus.rate.roll") * ARCSEC, "roll rate [arcsec/s]")])]
+sad_start = _roll_rate_figure("fig10_sad_start.png", "Fig. 10: roll rate as the solar-array drive starts")
+sad_steady = _roll_rate_figure("fig11_sad_steady.png", "Fig. 11: roll rate, the array drive the only disturbance")
 
 
 FIGURES = {"mls-scan": mls_scan, "haloe-sunrise": haloe_sunrise, "sad-start": sad_start, "sad-steady": sad_steady}

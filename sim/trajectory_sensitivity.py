@@ -17,14 +17,13 @@ with a step of 1e-7 of the signal's range, exact while the maximising samples do
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import jitter
+from . import jitter, run
 from .plant import Plant, PlantError
-from .run import IntegratorSettings, Stepper
+from .run import IntegratorSettings, Stepper, tick_count
 
 METRICS = jitter.REPORT_METRICS
 _PEAK_STEP = 1e-7  # of the signal's range: piecewise-linear metrics keep their active samples
@@ -69,7 +68,7 @@ def signal_sensitivity(plant: Plant, signal: str, parameters, duration: float, x
     dp = np.zeros((p.size, nf))
     dp[cols, range(nf)] = 1.0
     dx, dz = np.zeros((x.size, nf)), np.zeros((zd.size, nf))
-    n_ticks = max(1, math.ceil(duration / h - 1e-9))
+    n_ticks = tick_count(duration, h)
     times, ys, dys = [], [], []
     k0 = 0
     while k0 < n_ticks:
@@ -87,7 +86,7 @@ def signal_sensitivity(plant: Plant, signal: str, parameters, duration: float, x
             raise PlantError(f"the sensitivity run failed in t = {k0 * h:g} .. {(k0 + n) * h:g} s: "
                              f"{str(exc).splitlines()[-1]}") from None
         X, Z, Y = np.array(X), np.array(Z), np.array(Y)
-        times.append((np.repeat(ticks.ravel(), m) + np.tile(np.arange(m) / m, n)) * h)
+        times.append(run.sample_times(k0, n, m, h))
         ys.append(Y.T @ row)
         dys.append(np.einsum("i,ijk->kj", row, dY.reshape(Y.shape[0], nf, n * m)))
         x, zd = X[:, -1], Z[:, -1]
@@ -109,9 +108,8 @@ def signal_sensitivity(plant: Plant, signal: str, parameters, duration: float, x
 
 def sample_times(plant: Plant, settings: IntegratorSettings, duration: float) -> np.ndarray:
     """The sample times (s) of a run of ``duration`` s (as `sim.run.Stepper.run` logs them)."""
-    n, m = max(1, math.ceil(duration / plant.base_tick - 1e-9)), settings.log_substeps
-    ticks = np.repeat(np.arange(n, dtype=float), m) + np.tile(np.arange(m) / m, n)
-    return np.append(ticks, n) * plant.base_tick
+    n = tick_count(duration, plant.base_tick)
+    return np.append(run.sample_times(0, n, settings.log_substeps, plant.base_tick), n * plant.base_tick)
 
 
 def check_metric(t, metric: str, window: float, ts: float | None) -> None:

@@ -59,8 +59,9 @@ def tune(plant: Plant, bounds: list[Bound], signal: str, metric: str, duration: 
         raise PlantError("give at least one parameter to tune")
     p = plant.parameters.nominal() if p is None else np.asarray(p, float)
     cols = [plant.parameters.scalar_index(b.label) for b in bounds]
-    if len(set(cols)) < len(cols):
-        raise PlantError("a parameter is given twice: " + ", ".join(b.label for b in bounds))
+    twice = next((b.label for i, b in enumerate(bounds) if cols[i] in cols[:i]), None)
+    if twice is not None:
+        raise PlantError(f"{twice}: given twice (one parameter, one bound)")
     lo, hi = np.array([b.lower for b in bounds]), np.array([b.upper for b in bounds])
     p0 = p[cols].copy()
     for b, v in zip(bounds, p0):

@@ -28,3 +28,22 @@ def compile_plant(tmp_path_factory):
 def uars_plant():
     """The embedded UARS model from generated/ (what `make generate` built; rebuilt if stale)."""
     return Plant(codegen.generate(spec.load(default_model()), GENERATED, log=lambda *_: None))
+
+
+@pytest.fixture(scope="session")
+def uars_result(uars_plant, tmp_path_factory):
+    """uars_result(name) -> the result file of the embedded UARS scenario ``name`` at full length,
+    simulated once per test session (several tests read the long runs)."""
+    from sim.scenario import named_scenario
+    from sim.session import run_scenario
+
+    folder, done = tmp_path_factory.mktemp("uars_runs"), {}
+
+    def result(name: str) -> Path:
+        if name not in done:
+            path = folder / f"{name}.h5"
+            run_scenario(uars_plant, named_scenario(default_model(), name), path, progress=False, log=lambda *_: None)
+            done[name] = path
+        return done[name]
+
+    return result

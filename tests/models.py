@@ -10,6 +10,8 @@ from modelgen.modal import from_lumped_masses
 from modelgen.spec import Disturbance, Drive, Driver, FlexibleBody, Instrument, Joint, RigidBody, Spacecraft, Wheel
 
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+# the embedded UARS's inertia about its centre of mass, kg m^2, as its DATASHEET.md gives it (to 1 kg m^2)
+UARS_INERTIA_ABOUT_COM = ((39406, -3126, 4640), (-3126, 74822, -109), (4640, -109, 92983))
 
 
 def lumped_appendage(name: str, n_masses: int, n_modes: int, seed: int, damping: float = 0.0) -> FlexibleBody:

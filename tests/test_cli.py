@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from models import UARS_INERTIA_ABOUT_COM
 from sim.results import read_result
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,7 +88,7 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     # far below the first flexible mode (0.34 Hz coupled) the observatory is a free rigid body:
     # |roll/torque_x| = (J^-1)_xx / w^2 with the data sheet's inertia about the centre of mass;
     # the flexible correction is of order (f / 0.34 Hz)^2 < 3.5e-3 on this band
-    J = np.array([[39406, -3126, 4640], [-3126, 74822, -109], [4640, -109, 92983]])
+    J = np.array(UARS_INERTIA_ABOUT_COM)
     np.testing.assert_allclose(mag, np.linalg.inv(J)[0, 0] / omega**2, rtol=5e-3)
     at = csi("linearize", "--at-result", tmp_path / "r.h5", "--time", "3", "--output", "mls.los_angle", "--quiet")
     assert at.returncode == 0, at.stderr

@@ -220,7 +220,7 @@ def test_shaped_disturbance_equals_the_series_system(plant, op):
     lowpass = control.ss([[-3.0]], [[3.0]], [[1.0]], [[0.0]])
     w = jitter.Weight("rpe", window=2.0)
     shaped = linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[1]", w, shaping=lowpass)
-    omega = linear.frequency_grid(sys)
+    omega = linear.frequency_grid(np.linalg.eigvals(sys.A))
     h = linear.bode(sys, "gimbal.axis1.torque", "antenna_los.los_angle[1]", omega) * 3 / (1j * omega + 3)
     assert shaped == pytest.approx(jitter.rms_from_frequency_response(omega, h, 1.0, w), rel=2e-5)
     assert shaped < linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[1]", w)

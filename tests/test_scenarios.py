@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from modelgen import spec
 from modelgen.embedded import default_model
 from sim.results import read_result
 from sim.scenario import load_scenarios
@@ -74,13 +75,12 @@ def test_line_of_sight_in_the_reference_frame_holds_while_the_inertial_one_turns
 ARCMIN = np.pi / 180 / 60
 
 
-def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, tmp_path):
+def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, uars_result):
     """The sunrise sequence of haloe-sunrise (ACS on): pre-point, acquire at the geometric
     sunrise, scan the solar disk, track 12 arcmin above its centre, stow."""
     from modelgen.orbit import sun_direction
 
-    run_scenario(uars_plant, SCENARIOS["haloe-sunrise"], tmp_path / "h.h5", progress=False, log=lambda *_: None)
-    res = read_result(tmp_path / "h.h5")
+    res = read_result(uars_result("haloe-sunrise"))
     t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
     modes = mode_names(uars_plant.blocks, "haloe_control")
     entered = np.flatnonzero(np.diff(mode)) + 1
@@ -90,7 +90,7 @@ def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, tmp_path
     sunrise = t[np.flatnonzero(res.signals["orbit.shadow"] < 0)[0]]
     assert sunrise <= t[entered[1]] < sunrise + 0.128 + 1e-9
     # the sensors' sun vector is the inertial sun seen along the head's line of sight (two frame paths)
-    epoch = 2448743.5  # uars.toml
+    epoch = spec.load(default_model()).orbit.epoch_jd
     sun_i = np.array([np.ravel(sun_direction(epoch + tk / 86400.0)) for tk in t[::50]])
     np.testing.assert_allclose(np.sum(res.signals["haloe.los"][::50] * sun_i, axis=1),
                                res.signals["haloe.sun"][::50, 0], atol=1e-12)
@@ -141,8 +141,6 @@ def _haloe_only():
     logic, steppers) on the same orbit: the payload's loop without the structure, fast enough
     for an orbit under CVODES."""
     from dataclasses import replace
-
-    from modelgen import spec
 
     craft = spec.load(default_model())
     bus = replace(craft.bus, nodes={**craft.bus.nodes, "haloe_base": (6.16, -1.60, -1.20)})  # the IM node's position

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from models import UARS_INERTIA_ABOUT_COM
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def test_mass_and_inertia_of_the_assembled_observatory(uars):
     # the data sheet rounds to 0.1 kg, 0.1 mm and 1 kg m^2 (the wheels it leaves out add < 0.3)
     assert mass == pytest.approx(5900.2, abs=0.1)
     np.testing.assert_allclose(com, [2.1486, -0.2284, -0.1174], atol=1e-4)
-    np.testing.assert_allclose(J_com, [[39406, -3126, 4640], [-3126, 74822, -109], [4640, -109, 92983]], atol=1.0)
+    np.testing.assert_allclose(J_com, UARS_INERTIA_ABOUT_COM, atol=1.0)
 
 
 def test_modal_content_as_in_the_study(uars):

@@ -24,18 +24,13 @@ def test_dominant_frequency_finds_a_tone_in_its_band():
 
 
 @pytest.mark.parametrize("case", ["mls-scan", "haloe-sunrise"])
-def test_flight_values_of_the_study_within_30_percent(uars_plant, tmp_path, case):
+def test_flight_values_of_the_study_within_30_percent(uars_plant, uars_result, case):
     """Full-length runs of the study's MLS and HALOE cases against the flight values (the
     issue's +-30 %). The two array-drive cases are not reached; DATASHEET.md says why."""
-    from modelgen.embedded import default_model
-    from sim.scenario import named_scenario
-    from sim.session import run_scenario
     from sim.results import read_result
     from sim.validation import CASES, case_arguments
 
-    sc = named_scenario(default_model(), case)
-    run_scenario(uars_plant, sc, tmp_path / f"{case}.h5", progress=False, log=lambda *_: None)
-    checks = CASES[case](*case_arguments(case, read_result(tmp_path / f"{case}.h5"), uars_plant.blocks))
+    checks = CASES[case](*case_arguments(case, read_result(uars_result(case)), uars_plant.blocks))
     assert len(checks) >= 1
     for c in checks:
         assert abs(c.ratio - 1) <= 0.3, f"{c.quantity}: {c.simulated:.3g} {c.unit} against {c.flight:g}"
