@@ -12,13 +12,13 @@ Generated functions (fixed names):
   fwd1_ode                             its forward derivative; casadi.external finds it and
                                        builds Jacobians from it (a dense symbolic Jacobian
                                        in all parameters would be several times the code)
-  outputs(t, x, zd, u, p) -> (y, xdot) xdot beside y: the etd2 tick loop needs both at each
+  outputs(t, x, zd, u, p) -> (y, xdot) xdot beside y: the etd tick loop needs both at each
                                        output sample, and with shared subexpressions they
                                        cost about what y costs alone (UARS: 36 k operations
                                        against 35 k + 34 k apart)
   update(t, tick, x, zd, u, p) -> zd+  (all blocks, each gated by its sampling instants)
   mass_matrix(t, x, zd, u, p) -> M     (free speeds; for checks and linear analysis)
-  csisynth_etd2_chunk                  the etd2 tick loop over these (tickloop.c, not generated)
+  csisynth_etd_chunk                  the etd tick loop over these (tickloop.c, not generated)
 
 The same Functions are also saved as serialised CasADi graphs (``<name>.casadi``) so that
 ``sim`` can differentiate them to any order (linearisation, sensitivities) without the
@@ -45,10 +45,28 @@ from .spec import Spacecraft
 from .synthesis import System, synthesise
 
 MANIFEST_VERSION = 1
-# -O1: as fast at run time as -O2 for this straight-line code (measured 9.2 vs 9.7 us per
-# right-hand side) and about 2.7x faster to compile
-CFLAGS = ("-O1", "-fPIC")
-# the etd2 tick loop, a fixed source linked into every library; its matrix-vector loops
+
+
+def _fma() -> tuple[str, ...]:
+    """-mfma on an x86-64 processor that has fused multiply-add (Linux /proc/cpuinfo): the
+    generated sums of products then take one instruction per term (measured 20 % off the
+    UARS outputs at -O2). Part of the model hash, so a library is never loaded on a
+    processor without it (other architectures fuse by default or lack the flag)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return ()
+    return ("-mfma",) if os.uname().machine == "x86_64" and "fma" in flags else ()
+
+
+# -O1 for most generated code: about as fast at run time as -O2 for this straight-line code
+# and about 4x faster to compile; -O2 for the functions every integrator step calls (with
+# fused multiply-add: 10.3 against 12.9 us for the UARS outputs at -O1, measured)
+CFLAGS = ("-O1", "-fPIC", *_fma())
+HOT_CFLAGS = ("-O2", "-fPIC", *_fma())
+HOT_FUNCTIONS = ("ode", "outputs")
+# the etd tick loop, a fixed source linked into every library; its matrix-vector loops
 # need -O3 to vectorise (2.1 against 9 us for 110 x 110, measured)
 TICK_LOOP = Path(__file__).with_name("tickloop.c")
 TICK_LOOP_CFLAGS = ("-O3", "-fPIC")
@@ -99,7 +117,7 @@ def fingerprint(craft: Spacecraft) -> str:
     for src in sorted([*Path(__file__).parent.glob("*.py"), TICK_LOOP]):
         h.update(src.read_bytes())
     h.update(ca.__version__.encode())
-    h.update(" ".join(CFLAGS).encode())
+    h.update(" ".join((*CFLAGS, *HOT_CFLAGS, *HOT_FUNCTIONS)).encode())
     return h.hexdigest()
 
 
@@ -181,7 +199,7 @@ def _generate(craft: Spacecraft, cc: str, target: Path, log) -> Path:
     t_gen = time.perf_counter() - t0 - t_synth
     lib = compile_library(cc, sources, target / f"{stem}.so")
     t_cc = time.perf_counter() - t0 - t_synth - t_gen
-    c_bytes = sum(src.stat().st_size for src in sources)
+    c_bytes = sum(src.stat().st_size for src in sources.values())
     manifest = _manifest(craft, system, digest, lib.name, c_bytes,
                          {"synthesis_s": t_synth, "codegen_s": t_gen, "compile_s": t_cc})
     tmp = target / "manifest.json.tmp"
@@ -192,21 +210,24 @@ def _generate(craft: Spacecraft, cc: str, target: Path, log) -> Path:
     return target
 
 
-def write_sources(fns: list[ca.Function], target: Path, stem: str) -> list[Path]:
-    """One C file ``<stem>_<function>.c`` per Function in ``target``."""
-    sources = []
+def write_sources(fns: list[ca.Function], target: Path, stem: str) -> dict[str, Path]:
+    """One C file ``<stem>_<function>.c`` per Function in ``target``, by function name."""
+    sources = {}
     for f in fns:
         cg = ca.CodeGenerator(f"{stem}_{f.name()}.c", {"with_header": False})
         cg.add(f)
         cg.generate(str(target) + os.sep)
-        sources.append(target / f"{stem}_{f.name()}.c")
+        sources[f.name()] = target / f"{stem}_{f.name()}.c"
     return sources
 
 
-def compile_library(cc: str, sources: list[Path], lib: Path) -> Path:
-    """Compile the generated sources and the tick loop to objects in parallel (one job per
-    core), then link ``lib``. The sources must define ode, update and outputs."""
-    units = [(src, src.with_suffix(".o"), CFLAGS) for src in sources]
+def compile_library(cc: str, sources: dict[str, Path], lib: Path) -> Path:
+    """Compile the generated sources (by function name) and the tick loop to objects in
+    parallel (one job per core), then link ``lib``. The sources must define ode, update and
+    outputs."""
+    units = [(src, src.with_suffix(".o"), HOT_CFLAGS if name in HOT_FUNCTIONS else CFLAGS)
+             for name, src in sources.items()]
+    units.sort(key=lambda unit: unit[2] != HOT_CFLAGS)  # the slow compiles first
     units.append((TICK_LOOP, lib.with_name(f"{lib.stem}_tickloop.o"), TICK_LOOP_CFLAGS))
     objects = [obj for _, obj, _ in units]
     jobs = max(1, os.cpu_count() or 1)

@@ -2,7 +2,11 @@
 
 A stepper pulse is a cycloidal rise of its increment over the step time T:
 h(s) = s - sin(2 pi s) / (2 pi) for s = (t - t_pulse) / T in [0, 1], which starts and ends
-with zero rate and zero acceleration, so the enforcing torque has no impulse.
+with zero rate and zero acceleration, so the enforcing torque has no impulse. The pulses of
+a schedule do not overlap (modelgen.spec), so at any time one pulse at most is running: the
+profile is the increments of the pulses done plus one cycloid, that of the running pulse,
+whose start and increment are picked by comparisons (one sine and one cosine per
+evaluation, whatever the number of pulses).
 """
 
 from __future__ import annotations
@@ -15,12 +19,19 @@ from .spec import Driver
 from .symbols import SymbolTable
 
 
-def _cycloid(s):
-    inside = ca.logic_and(s > 0, s < 1)
-    angle = ca.if_else(s <= 0, 0, ca.if_else(s >= 1, 1, s - ca.sin(2 * math.pi * s) / (2 * math.pi)))
-    rate = ca.if_else(inside, 1 - ca.cos(2 * math.pi * s), 0)
-    accel = ca.if_else(inside, 2 * math.pi * ca.sin(2 * math.pi * s), 0)
-    return angle, rate, accel
+def _pulses(local, times, increments, T):
+    """(angle, rate, acceleration) at ``local`` of non-overlapping cycloidal pulses."""
+    done = start = rise = 0
+    for t_i, d_i in zip(times, increments):
+        ended = local >= t_i + T
+        running = (local >= t_i) - ended  # 1 in [t_i, t_i + T), else 0
+        done += d_i * ended
+        start += t_i * running
+        rise += d_i * running
+    s = (local - start) / T  # in [0, 1) while a pulse runs; rise = 0 otherwise
+    phase = 2 * math.pi * s
+    return done + rise * (s - ca.sin(phase) / (2 * math.pi)), rise / T * (1 - ca.cos(phase)), \
+        rise / T**2 * 2 * math.pi * ca.sin(phase)
 
 
 def profile(driver: Driver, t, label: str, params: SymbolTable):
@@ -39,11 +50,5 @@ def profile(driver: Driver, t, label: str, params: SymbolTable):
         base = ca.if_else(tau < 0, 0, cycles * sum(driver.increments))
     else:
         local, base = tau, 0
-    angle, rate, accel = base, 0, 0
-    T = driver.step_time
-    for t_i, d_i in zip(driver.times, driver.increments):
-        a, r, c = _cycloid((local - t_i) / T)
-        angle += d_i * a
-        rate += d_i / T * r
-        accel += d_i / T**2 * c
-    return scale * angle, scale * rate, scale * accel
+    angle, rate, accel = _pulses(local, driver.times, driver.increments, driver.step_time)
+    return scale * (base + angle), scale * rate, scale * accel

@@ -64,7 +64,8 @@ class Driver:
 
     kind "sine": angle = amplitude sin(2 pi frequency t + phase) (rad, Hz, rad).
     kind "steps": pulses at ``times`` (s, from t0) each adding ``increments`` (rad) with a
-    cycloidal profile lasting ``step_time`` (s); with ``period`` > 0 the schedule repeats.
+    cycloidal profile lasting ``step_time`` (s), one at a time (each starts at least
+    step_time after the one before); with ``period`` > 0 the schedule repeats.
     """
 
     kind: str
@@ -417,10 +418,11 @@ def _driver(t: _Table) -> Driver:
         increments = t.get("increments", kind="floats")
         if len(times) != len(increments) or not times:
             raise ModelError(t.source, t.key("increments"), "expected one increment per pulse time (at least one)")
-        if any(b < a for a, b in zip(times, times[1:])):
-            raise ModelError(t.source, t.key("times"), "pulse times must be non-decreasing")
         period = t.get("period", 0.0, kind="nonnegative")
         step_time = t.get("step_time", kind="positive")
+        if any(b < a + step_time for a, b in zip(times, times[1:])):
+            raise ModelError(t.source, t.key("times"), "each pulse must start at least step_time after the one "
+                             "before (one stepper step at a time)")
         if period and times[-1] + step_time > period:
             raise ModelError(t.source, t.key("period"), "the last pulse must end within the period")
         d = Driver(kind, times=times, increments=increments, step_time=step_time, period=period,

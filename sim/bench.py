@@ -5,9 +5,10 @@
   A2   the same with fixed-step RK4, IntegratorSettings.rk_steps (checked for stability
        first: run only if h lambda lies in RK4's stability region for every eigenvalue
        lambda of the state Jacobian at the initial state)
-  A3   the exponential integrator etd2 (sim.exponential): one ETD2RK step per output
-       substep, the Jacobian at the start integrated exactly, no error control; its tick loop
-       is compiled C (modelgen/tickloop.c) instead of a CasADi map over ticks
+  A3   the exponential integrator etd (sim.exponential): one step per output substep
+       (ETD3 multistep, ETD2RK where the forcing breaks), the Jacobian at the start
+       integrated exactly, no error control; its tick loop is compiled C
+       (modelgen/tickloop.c) instead of a CasADi map over ticks
   B    the plain NumPy equations (sim.numpy_model) with scipy solve_ivp DOP853, straight
        through (no block drives the plant: the scenario switches the controller off)
   C    the CasADi expressions without C codegen: the synthesised System's SX Functions
@@ -48,7 +49,7 @@ TARGET_LINEAR = 1.0     # s: linearise + 1000-point Bode of every source -> line
 TARGET_GRADIENT = 1.0   # s: gradient of an RMS jitter with respect to 50 parameters (issue)
 BODE_POINTS = 1000
 LABELS = {"A": "A   generated C, Stepper, CVODES Adams", "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
-          "A3": "A3  generated C, C tick loop, ETD2 (etd2)",
+          "A3": "A3  generated C, C tick loop, ETD (etd)",
           "B": "B   NumPy + solve_ivp DOP853",
           "C": "C   CasADi SX VM (no codegen), CVODES Adams"}
 
@@ -151,16 +152,16 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
             out["note"] += ": unstable, not run"
             return out
     if name == "A3":
-        settings = replace(settings, method="etd2")
+        settings = replace(settings, method="etd")
         stepper = Stepper(plant, settings)
         t0 = time.perf_counter()
         stepper.prepare(x0, zd0, u, p)  # the step matrices for this start (kept for the timed runs)
         per_tick = settings.log_substeps * settings.etd_steps_per_substep
         out["per_tick"] = per_tick
-        out["note"] = (f"{name}: {per_tick} ETD2RK steps per tick (h = {tick / per_tick * 1e3:.0f} ms, two "
-                       f"right-hand sides each, the first with the outputs); Jacobian and step matrices made in "
-                       f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's "
-                       f"integrator set-up")
+        out["note"] = (f"{name}: {per_tick} steps per tick (h = {tick / per_tick * 1e3:.0f} ms; one right-hand "
+                       f"side each, the outputs', two at the restarts of the multistep history); Jacobian and "
+                       f"step matrices made in {time.perf_counter() - t0:.2f} s per run start, outside the wall "
+                       f"time as A's integrator set-up")
     if name == "B":
         from scipy.integrate import solve_ivp
 
@@ -312,7 +313,7 @@ def main(argv=None) -> int:
     orbits = []
     if not args.no_orbits:
         orbits = [run("A", ORBITS)]
-        # RK4 and ETD2 over A's span, so that A is their reference even when the budget cut A short
+        # RK4 and etd over A's span, so that A is their reference even when the budget cut A short
         orbits += [dict(r, requested=ORBITS) for r in (run(n, orbits[0]["duration"]) for n in ("A2", "A3"))]
         references.setdefault(orbits[0]["duration"], orbits[0]["x_final"])
     for r in short + orbits:
@@ -321,7 +322,7 @@ def main(argv=None) -> int:
 
     _print_table(f"{args.duration:.0f} s of {SCENARIO}:", short, references, groups, args.budget)
     if orbits:
-        _print_table(f"three orbits ({ORBITS:.0f} s), A, RK4 and ETD2 only:", orbits, references, groups, args.budget)
+        _print_table(f"three orbits ({ORBITS:.0f} s), A, RK4 and etd only:", orbits, references, groups, args.budget)
 
     a, b = short[0], next(r for r in short if r["name"] == "B")
     a_rate = a["wall"] / a["duration"]
@@ -345,7 +346,7 @@ def main(argv=None) -> int:
     a3 = [(r, args.duration, TARGET_700) for r in short if r["name"] == "A3"]
     for r, span, target in a3 + [(r, ORBITS, TARGET_ORBITS) for r in orbits if r["name"] == "A3"]:
         wall = r["wall"] / r["duration"] * span
-        print(f"  A3 (ETD2, no error control; its differences from A are in the table): {span:.0f} s in <= "
+        print(f"  A3 (etd, no error control; its differences from A are in the table): {span:.0f} s in <= "
               f"{target} s wall: {wall:.2f} s{projected(r, span)}, {verdict(wall <= target)}")
     lin = _in_child(ctx, _linear, directory)
     bode = lin["linearize"] + lin["response"]

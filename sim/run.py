@@ -3,9 +3,9 @@
 Time is kept as integer ticks of the base period; tick k starts at t_k = k * base_tick.
 At each tick the discrete blocks due at k update (in dependency order, inside the
 generated ``update``), their outputs are held, and the integrator (CVODES, RK4 or the
-exponential etd2) integrates to t_{k+1}. The
+exponential etd) integrates to t_{k+1}. The
 whole tick loop of a chunk runs outside Python (CVODES and RK4: a ``Function.mapaccum``
-over ticks in CasADi's virtual machine, calling the generated C; etd2: the C loop of
+over ticks in CasADi's virtual machine, calling the generated C; etd: the C loop of
 modelgen/tickloop.c), so Python runs only between chunks (for streaming results and
 progress), never per tick.
 """
@@ -32,6 +32,38 @@ def sample_times(k0: int, n: int, substeps: int, base_tick: float) -> np.ndarray
     return (np.repeat(np.arange(k0, k0 + n), substeps) + np.tile(np.arange(substeps) / substeps, n)) * base_tick
 
 
+def pulse_kinks(plant: Plant, p, t_a: float, t_b: float) -> np.ndarray:
+    """The times in [t_a, t_b) (s) where a kinematic stepper pulse starts or ends (its cycloid's
+    acceleration breaks its slope there), for the drivers whose schedule is switched on in p."""
+    out = []
+    for d in plant.drivers:
+        scale = f"{d['label']}.scale"
+        if d["kind"] != "steps" or p[plant.parameters.scalar_index(scale)] == 0:
+            continue
+        starts = np.asarray(d["times"], dtype=float)
+        ends = starts + d["step_time"]
+        if d["period"] > 0:  # every cycle that can reach into the window (modelgen.drivers)
+            first = math.floor((t_a - d["t0"] - ends.max()) / d["period"])
+            cycles = np.arange(first, math.ceil((t_b - d["t0"]) / d["period"]) + 1) * d["period"]
+        else:
+            cycles = np.zeros(1)
+        t = d["t0"] + (cycles[:, None] + np.concatenate([starts, ends])[None, :]).ravel()
+        out.append(t[(t >= t_a) & (t < t_b)])
+    return np.sort(np.concatenate(out)) if out else np.zeros(0)
+
+
+def _held_by_ode(plant: Plant, u, p) -> np.ndarray:
+    """Which entries of the discrete state the ode reads with the inputs u and parameters p
+    (structurally, in the graph with their values folded in: a switched-off block's held
+    outputs drop out): those whose change at an update breaks the forcing."""
+    t, x, zd = ca.SX.sym("t"), ca.SX.sym("x", plant.states.size), ca.SX.sym("zd", plant.discrete.size)
+    xdot = plant.graph("ode")(t, x, ca.SX(0, 1), ca.vertcat(ca.DM(p), zd, ca.DM(u)), ca.SX(0, 1))[0]
+    reads = ca.Function("reads", [t, x, zd], [xdot]).jac_sparsity(0, 2)
+    held = np.zeros(plant.discrete.size, dtype=bool)
+    held[np.unique(np.array(reads.get_col(), dtype=int))] = True
+    return held
+
+
 class SimulationError(RuntimeError):
     """The integrator failed; the message names the simulated time and the worst states."""
 
@@ -40,11 +72,12 @@ class SimulationError(RuntimeError):
 class IntegratorSettings:
     """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
     error control at ``reltol`` / ``abstol``; "rk4": fixed-step Runge-Kutta without error
-    control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`); or "etd2":
+    control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`); or "etd":
     the exponential integrator of :mod:`sim.exponential` (fixed steps, ``etd_steps_per_substep``
-    per output substep, the linear dynamics at the start of the run exact, no error control;
-    for smooth forcing: it refuses to run with a stepper block switched on, whose rectangular
-    rate pulses its steps would alias).
+    per output substep, the linear dynamics at the start of the run exact, third order in the
+    rest, no error control; for forcing that is smooth between known breaks, the kinematic
+    pulses' ends and the updates: it refuses to run with a stepper block switched on, whose
+    rectangular rate pulses its steps would alias).
     ``max_step`` in s for CVODES (0: a quarter of the shortest stepper pulse).
     ``log_substeps``: output samples per base tick."""
 
@@ -113,15 +146,16 @@ class Stepper:
 
     def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(),
                  differentiable: bool = False):
-        if differentiable and settings.method == "etd2":
-            raise PlantError("integrator.method = 'etd2' has no derivatives here: use adams, bdf or rk4")
+        if differentiable and settings.method == "etd":
+            raise PlantError("integrator.method = 'etd' has no derivatives here: use adams, bdf or rk4")
         self.plant, self.settings = plant, settings
-        self._etd_key: bytes | None = None  # the run start the etd2 step matrices were made for
+        self._etd_key: bytes | None = None  # the run start the etd step matrices were made for
         self._loops: dict[int, ca.Function] = {}
-        if settings.method == "etd2":
+        if settings.method == "etd":
             self.integrator = self.step = None  # the compiled loop of tickloop.c instead
-            self._etd = exponential.TickLoop(plant.library, (plant.states.size, plant.discrete.size, plant.inputs.size,
-                                                             plant.parameters.size, plant.outputs.size), plant.base_tick)
+            sizes = (plant.states.size, plant.discrete.size, plant.inputs.size, plant.parameters.size,
+                     plant.outputs.size)
+            self._etd = exponential.TickLoop(plant.library, sizes, plant.base_tick)
             return
         # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
         # differentiate with the first derivatives that the generated C carries (fwd1_ode)
@@ -161,10 +195,10 @@ class Stepper:
                            ["x", "zd", "k", "u", "p"], ["x_next", "zd_next", "y", "x_log"])
 
     def prepare(self, x, zd, u, p) -> None:
-        """For etd2: the step for a run starting at (x, zd, u, p), its matrices from the
+        """For etd: the step for a run starting at (x, zd, u, p), its matrices from the
         Jacobian there (kept while the start repeats); refuses, before any result file is
         opened, a run it cannot integrate. Called by :meth:`run`."""
-        if self.settings.method != "etd2":
+        if self.settings.method != "etd":
             return
         key = np.concatenate([x, zd, u, p]).tobytes()
         if key == self._etd_key:
@@ -176,16 +210,16 @@ class Stepper:
             if b["kind"] == "stepper" and switch in switches and p[params.scalar_index(switch)] != 0:
                 # its steps would integrate the rectangular rate pulses by their end points: whole
                 # motor steps gained or lost (measured: hundreds in 130 s of HALOE at 8 substeps)
-                raise PlantError(f"integrator.method = 'etd2' cannot follow the pulses of stepper block "
+                raise PlantError(f"integrator.method = 'etd' cannot follow the pulses of stepper block "
                                  f"{b['name']!r}: switch it off ({switch}=false) or use adams, bdf or rk4")
-        self._etd.set_step(self.plant.state_jacobian(0.0, x, zd, u, p), self.settings.log_substeps,
-                           self.settings.etd_steps_per_substep)
+        self._etd.set_step(self.plant.state_jacobian(0.0, x, zd, u, p), _held_by_ode(self.plant, u, p),
+                           self.settings.log_substeps, self.settings.etd_steps_per_substep)
         self._etd_key = key
 
     def loop(self, n: int) -> ca.Function:
-        """The CasADi loop over n ticks (CVODES and RK4; etd2 has its C loop)."""
+        """The CasADi loop over n ticks (CVODES and RK4; etd has its C loop)."""
         if self.step is None:
-            raise PlantError("integrator.method = 'etd2' has no CasADi tick loop: use adams, bdf or rk4")
+            raise PlantError("integrator.method = 'etd' has no CasADi tick loop: use adams, bdf or rk4")
         if n not in self._loops:
             self._loops[n] = self.step.mapaccum("loop", n, [0, 1], [0, 1])
         return self._loops[n]
@@ -201,41 +235,43 @@ class Stepper:
         u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
         p = plant.parameters.nominal() if p is None else np.asarray(p, dtype=float)
         self.prepare(x, zd, u, p)
-        times, ys = [], []
+        m = s.log_substeps
+        times = np.append(sample_times(0, n_ticks, m, plant.base_tick), n_ticks * plant.base_tick)
+        ys = np.empty((times.size, plant.outputs.size))  # filled chunk by chunk
         k0 = 0
         while k0 < n_ticks:
             n = min(s.chunk_ticks, n_ticks - k0)
+            rows = slice(k0 * m, (k0 + n) * m)
             try:
-                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p)
+                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, ys[rows])
             except RuntimeError as exc:
                 self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
             if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
                 self._locate_failure(x, zd, k0, n, u, p, sink, "non-finite state")
-            t = sample_times(k0, n, s.log_substeps, plant.base_tick)
             x, zd = x_end, Z[-1]
-            times.append(t)
-            ys.append(y)
             if sink is not None:
-                sink(t, y, XL, np.repeat(Z, s.log_substeps, axis=0))
+                sink(times[rows], y, XL, np.repeat(Z, m, axis=0))
             if progress is not None:
                 progress(n)
             k0 += n
-        t_end = n_ticks * plant.base_tick
-        y_end = plant.y(t_end, x, zd, u, p)[None, :]
+        ys[-1] = plant.y(times[-1], x, zd, u, p)
         if sink is not None:
-            sink(np.array([t_end]), y_end, x[None, :], zd[None, :])
-        times.append([t_end])
-        ys.append(y_end)
-        return Trajectory(np.concatenate(times), np.vstack(ys), x, zd, plant)
+            sink(times[-1:], ys[-1:], x[None, :], zd[None, :])
+        return Trajectory(times, ys, x, zd, plant)
 
-    def _chunk(self, x, zd, k0: int, n: int, u, p):
+    def _chunk(self, x, zd, k0: int, n: int, u, p, y_out=None):
         """Ticks k0 .. k0 + n - 1 in compiled code: (x at the end, held zd per tick (n, n_zd),
-        states (n m, n_x) and outputs (n m, n_y) at the output substeps)."""
-        if self.settings.method == "etd2":
-            return self._etd.run(x, zd, k0, n, u, p)
+        states (n m, n_x) and outputs (n m, n_y) at the output substeps; the outputs in
+        ``y_out`` if given)."""
+        if self.settings.method == "etd":
+            dt = self.plant.base_tick
+            return self._etd.run(x, zd, k0, n, u, p, pulse_kinks(self.plant, p, k0 * dt, (k0 + n) * dt), y_out)
         ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
         X, Z, Y, XL = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
-        return X[:, -1], Z.T, XL.T, Y.T
+        if y_out is None:
+            return X[:, -1], Z.T, XL.T, Y.T
+        y_out[:] = Y.T
+        return X[:, -1], Z.T, XL.T, y_out
 
     def _locate_failure(self, x, zd, k0, n, u, p, sink, reason: str):
         """Re-run a failed chunk tick by tick, keep the good ticks, and say where it failed."""

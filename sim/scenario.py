@@ -116,8 +116,8 @@ def _integrator(table: dict, where: str) -> IntegratorSettings:
         if key not in known and key != "extra":
             raise ScenarioError(f"{where}: unknown integrator setting {key!r} (known: {', '.join(sorted(known))})")
     method = table.get("method", "adams")
-    if method not in ("adams", "bdf", "rk4", "etd2"):
-        raise ScenarioError(f"{where}: method must be 'adams', 'bdf', 'rk4' or 'etd2', got {method!r}")
+    if method not in ("adams", "bdf", "rk4", "etd"):
+        raise ScenarioError(f"{where}: method must be 'adams', 'bdf', 'rk4' or 'etd', got {method!r}")
     try:
         settings = IntegratorSettings(**table)
         if settings.reltol <= 0 or settings.abstol <= 0 or settings.max_step < 0:

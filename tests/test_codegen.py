@@ -28,7 +28,7 @@ def test_compiled_equals_symbolic(craft, compile_plant):
     sym_y = ca.Function("s_y", args, [system.y])
     sym_M = ca.Function("s_M", args, [system.mass_matrix])
     saved_y = plant.output_graph  # the serialised graph that sim differentiates
-    sampled_xdot = plant.function("outputs").slice("xdot", list(range(5)), [1])  # the etd2 loop's f0
+    sampled_xdot = plant.function("outputs").slice("xdot", list(range(5)), [1])  # the etd loop's f0
     rng = np.random.default_rng(7)
     for _ in range(20):
         t = rng.uniform(0, 100)

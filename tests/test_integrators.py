@@ -45,99 +45,165 @@ def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_pla
     assert kept and np.all(np.isfinite(np.concatenate(kept)))
 
 
-def _etd_library(A, g, folder):
-    """A library of the ode x' = A x + g(t, x) with the compiled tick loop of every generated
-    library (modelgen/tickloop.c): no discrete states, inputs or parameters; outputs x (and,
-    as every library's outputs, xdot)."""
+def _etd_library(A, g, folder, update=None):
+    """A library of the ode x' = A x + g(t, x, zd) with the compiled tick loop of every
+    generated library (modelgen/tickloop.c): no inputs or parameters; the discrete state zd
+    (one entry) follows ``update(tick, zd)`` if given, else there is none; outputs x (and, as
+    every library's outputs, xdot)."""
     import casadi as ca
 
     from modelgen import codegen
 
     folder.mkdir(exist_ok=True)
     t, tick, x, none = ca.SX.sym("t"), ca.SX.sym("tick"), ca.SX.sym("x", A.shape[0]), ca.SX(0, 1)
-    xdot = ca.mtimes(ca.DM(A), x) + g(t, x)
-    fns = [ca.Function("ode", [t, x, none, none, none], [xdot, none, none, none]),
-           ca.Function("update", [t, tick, x, none, none, none], [none]),
-           ca.Function("outputs", [t, x, none, none, none], [x, xdot])]
+    zd = ca.SX.sym("zd", 1 if update else 0)
+    xdot = ca.mtimes(ca.DM(A), x) + g(t, x, zd)
+    zd_next = update(tick, zd) if update else none
+    fns = [ca.Function("ode", [t, x, none, zd, none], [xdot, none, none, none]),
+           ca.Function("update", [t, tick, x, zd, none, none], [zd_next]),
+           ca.Function("outputs", [t, x, zd, none, none], [x, xdot])]
     return codegen.compile_library(codegen.find_compiler(), codegen.write_sources(fns, folder, "etd"), folder / "etd.so")
 
 
-def _etd_solve(A, g, x0, h, n, folder):
-    """n ETD2RK steps of h (one per tick) of x' = A x + g(t, x) in the compiled tick loop."""
+def _etd_loop(A, g, h, folder, held=(), update=None):
     from sim import exponential
 
-    loop = exponential.TickLoop(_etd_library(A, g, folder), (len(x0), 0, 0, 0, len(x0)), h)
-    loop.set_step(A, 1, 1)
-    x_end, _, x_log, _ = loop.run(x0, [], 0, n, [], [])
+    loop = exponential.TickLoop(_etd_library(A, g, folder, update), (A.shape[0], len(held), 0, 0, A.shape[0]), h)
+    loop.set_step(A, np.asarray(held, dtype=bool), 1, 1)
+    return loop
+
+
+def _etd_solve(A, g, x0, h, n, folder, kinks=(), held=(), update=None, zd0=()):
+    """n steps of h (one per tick) of x' = A x + g(t, x, zd) in the compiled tick loop."""
+    x_end, _, x_log, _ = _etd_loop(A, g, h, folder, held, update).run(x0, zd0, 0, n, [], [], kinks)
     return np.vstack([x_log, x_end])
 
 
-def test_etd2_is_exact_on_stiff_linear_dynamics_with_constant_forcing(tmp_path):
-    """A 80 Hz mode (the UARS array-drive mode's speed) and a slow one, h w = 16: beyond any
-    explicit method's stability, and exact for ETD2RK, whose error is only in how the
-    nonlinear rest varies (here constant)."""
+def _modes(*frequencies_hz, zeta=0.005):
+    """x' = A x for decoupled damped modes (position, rate pairs)."""
+    A = np.zeros((2 * len(frequencies_hz),) * 2)
+    for k, f in enumerate(frequencies_hz):
+        w = 2 * np.pi * f
+        A[2 * k, 2 * k + 1], A[2 * k + 1, 2 * k], A[2 * k + 1, 2 * k + 1] = 1.0, -w**2, -2 * zeta * w
+    return A
+
+
+def _forced(A, x0, t, constant=0.0, slope=0.0):
+    """x(t) of x' = A x + constant + slope t from x(0) = x0 (closed form: one matrix exponential)."""
     import scipy.linalg
 
-    w1, w2, zeta = 2 * np.pi * 80, 2 * np.pi * 0.8, 0.005
-    A = np.zeros((4, 4))
-    A[0, 1] = A[2, 3] = 1.0
-    A[1, 0], A[1, 1], A[3, 2], A[3, 3] = -w1**2, -2 * zeta * w1, -w2**2, -2 * zeta * w2
+    n = A.shape[0]
+    aug = np.zeros((n + 2, n + 2))
+    aug[:n, :n], aug[:n, n], aug[:n, n + 1], aug[n, n + 1] = A, slope, constant, 1.0
+    return (scipy.linalg.expm(aug * t) @ np.r_[x0, 0.0, 1.0])[:n]
+
+
+def test_etd_is_exact_on_stiff_linear_dynamics_with_constant_forcing(tmp_path):
+    """A 80 Hz mode (the UARS array-drive mode's speed) and a slow one, h w = 16: beyond any
+    explicit method's stability, and exact for every step of the loop (ETD2RK, ETD2, ETD3),
+    whose error is only in how the nonlinear rest varies (here constant)."""
+    A = _modes(80.0, 0.8)
     c = np.array([0.0, 3.0, 0.0, -1.0])
     x0, h, n = np.array([1e-3, 0.0, 0.02, 0.1]), 0.032, 200
-    xs = _etd_solve(A, lambda t, x: c, x0, h, n, tmp_path)
-    aug = np.zeros((5, 5))
-    aug[:4, :4], aug[:4, 4] = A, c
-    exact = [(scipy.linalg.expm(aug * k * h) @ np.r_[x0, 1.0])[:4] for k in range(n + 1)]
+    xs = _etd_solve(A, lambda t, x, zd: c, x0, h, n, tmp_path)
+    exact = [_forced(A, x0, k * h, constant=c) for k in range(n + 1)]
     # round-off of the O(1) matrix products over 200 steps
     np.testing.assert_allclose(xs, exact, rtol=0, atol=1e-10 * np.max(np.abs(exact)))
 
 
-def test_etd2_is_second_order_in_the_nonlinear_rest(tmp_path):
-    """x' = A x + N(t, x) with a time-varying, nonlinear N: halving h divides the error at
-    t = 2 s by about four (global order 2)."""
+def test_etd_is_third_order_in_a_smooth_forcing(tmp_path):
+    """x' = A x + N(t) with a smooth time-varying N: halving h divides the error at t = 2 s by
+    about eight (ETD3 steps after an ETD2RK and an ETD2 start: global order 3; measured 8.3 to
+    9.3). With a nonlinear N the error's components change sign with h and the ratios scatter
+    (measured 4.8 to 34 for -30 x^2 here), so the order is read off a forcing in t."""
     import casadi as ca
     from scipy.integrate import solve_ivp
 
     A = np.array([[0.0, 1.0], [-400.0, -0.4]])
-    def rest(t, x):
-        return ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2) if isinstance(x, ca.SX) else \
-            np.array([0.0, 50 * np.sin(3 * t) - 30 * x[0] ** 2])
+    def rest(t, x, zd=None):
+        return ca.vertcat(0, 50 * ca.sin(3 * t)) if isinstance(x, ca.SX) else np.array([0.0, 50 * np.sin(3 * t)])
 
     x0 = np.array([0.05, 0.0])
-    ref = solve_ivp(lambda t, x: A @ x + rest(t, x), (0, 2.0), x0, rtol=1e-12, atol=1e-14).y[:, -1]
+    ref = solve_ivp(lambda t, x: A @ x + rest(t, x), (0, 2.0), x0, method="DOP853", rtol=2.5e-14,
+                    atol=1e-16).y[:, -1]
     errors = [np.linalg.norm(_etd_solve(A, rest, x0, 2.0 / n, n, tmp_path / str(n))[-1] - ref) for n in (80, 160, 320)]
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
-    assert np.all((ratios > 3.5) & (ratios < 4.6)), ratios
+    assert np.all((ratios > 7.0) & (ratios < 10.5)), ratios
 
 
-def test_etd2_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(compile_plant):
+def test_etd_splits_a_step_at_a_kink_of_the_forcing(tmp_path):
+    """A forcing linear in t with a break of slope inside a step (at 3/8 of it) is integrated
+    exactly when the kink is known (each piece linear in t: every step of the loop is exact
+    there); the same run told nothing smooths the kink and misses it."""
+    import casadi as ca
+
+    A = _modes(12.0, 0.3)
+    c = np.array([0.0, 40.0, 0.0, 5.0])
+    h, n, tau = 0.032, 60, (20 + 3 / 8) * 0.032
+    x0 = np.array([1e-3, 0.0, 0.0, 0.02])
+    g = lambda t, x, zd: ca.DM(c) * ca.fmax(t - tau, 0)  # noqa: E731
+    told = _etd_solve(A, g, x0, h, n, tmp_path / "told", kinks=[tau])
+    blind = _etd_solve(A, g, x0, h, n, tmp_path / "blind")
+    x_tau = _forced(A, x0, tau)
+    exact = np.array([_forced(A, x0, k * h) if k * h <= tau else _forced(A, x_tau, k * h - tau, slope=c)
+                      for k in range(n + 1)])
+    scale = np.max(np.abs(exact))
+    np.testing.assert_allclose(told, exact, rtol=0, atol=1e-10 * scale)  # round-off, as above
+    assert np.max(np.abs(blind - exact)) > 1e-4 * scale  # the chord through the kink
+
+
+def test_etd_restarts_where_an_update_changes_a_held_input(tmp_path):
+    """A held input that flips at every other tick (a square wave into the modes): exact with
+    the entry flagged as read by the ode (each tick's forcing constant, the history restarted at
+    each flip); with the flag off, the multistep history straddles the jumps and misses them."""
+    import casadi as ca
+
+    A = _modes(5.0, 0.4)
+    b = np.array([0.0, 2.0, 0.0, -1.0])
+    h, n, x0 = 0.032, 40, np.zeros(4)
+    g = lambda t, x, zd: ca.DM(b) * zd[0]  # noqa: E731
+    flip = lambda tick, zd: ca.if_else(ca.fmod(tick, 2) == 0, 1 - zd[0], zd[0])  # noqa: E731
+    held = _etd_solve(A, g, x0, h, n, tmp_path / "held", held=[True], update=flip, zd0=[0.0])
+    ignored = _etd_solve(A, g, x0, h, n, tmp_path / "ignored", held=[False], update=flip, zd0=[0.0])
+    exact, level = [x0], 0.0
+    for k in range(n):
+        level = 1 - level if k % 2 == 0 else level
+        exact.append(_forced(A, exact[-1], h, constant=b * level))
+    exact = np.array(exact)
+    scale = np.max(np.abs(exact))
+    np.testing.assert_allclose(held, exact, rtol=0, atol=1e-10 * scale)  # round-off, as above
+    assert np.max(np.abs(ignored - exact)) > 1e-3 * scale
+def test_etd_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(compile_plant):
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     reference = _run(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14, log_substeps=4))
 
     def errors(q):
-        run = _run(plant, IntegratorSettings(method="etd2", log_substeps=4, etd_steps_per_substep=q))
+        run = _run(plant, IntegratorSettings(method="etd", log_substeps=4, etd_steps_per_substep=q))
         return {label: np.max(np.abs(run.signal(label) - reference.signal(label))) / np.max(np.abs(
             reference.signal(label))) for label in ("bus.attitude", "bus.rate", "boom.eta", "gimbal.torque")}
 
     one, two = errors(1), errors(2)
-    # ETD2 at h = 0.032 s: the modes are exact; what is left is second order in the variation of the
-    # kinematic driver's forcing and the rigid body's nonlinear terms over a step: measured at most
-    # 4e-3 (boom.eta) over 20 s, and four times smaller at half the step
+    # etd at h = 0.032 s: the modes are exact; what is left is third order in the variation of the
+    # kinematic driver's (sine) forcing and the rigid body's nonlinear terms over a step: measured
+    # at most 3.1e-3 (boom.eta) over 20 s, and eight times smaller at half the step
     assert max(one.values()) < 1e-2, one
-    assert 3.0 < one["boom.eta"] / two["boom.eta"] < 5.0, (one, two)
-    # one step per tick, where RK4 diverges (test above): stable, and still within 12 % (measured)
-    # of the modal motion after 200 s, the second-order error of a 0.128 s step on the driver's forcing
+    assert 6.0 < one["boom.eta"] / two["boom.eta"] < 10.0, (one, two)
+    # one step per tick, where RK4 diverges (test above): stable, the error not growing over 200 s and
+    # within 35 % of the modal motion (measured 33 %: the multistep steps extrapolate the rest over
+    # 0.128 s, where the boom's 2.9 Hz turns by 2.3 rad; ETD2RK alone was within 12 %)
     x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
-    coarse = Stepper(plant, IntegratorSettings(method="etd2")).run(200.0, x0=x0)
+    coarse = Stepper(plant, IntegratorSettings(method="etd")).run(200.0, x0=x0)
     fine = Stepper(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14)).run(200.0, x0=x0)
     eta_ref = fine.signal("boom.eta")
-    assert np.max(np.abs(coarse.signal("boom.eta") - eta_ref)) < 0.15 * np.max(np.abs(eta_ref))
+    error = np.max(np.abs(coarse.signal("boom.eta") - eta_ref), axis=1)
+    assert np.max(error) < 0.35 * np.max(np.abs(eta_ref))
+    assert np.max(error[coarse.time > 150.0]) < np.max(error[coarse.time < 50.0])
 
 
-def test_etd2_remakes_its_matrices_for_another_run_start(compile_plant):
+def test_etd_remakes_its_matrices_for_another_run_start(compile_plant):
     """One Stepper, two runs with other parameters: each equals a fresh Stepper's run."""
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
-    settings = IntegratorSettings(method="etd2", log_substeps=2)
+    settings = IntegratorSettings(method="etd", log_substeps=2)
     shared = Stepper(plant, settings)
     p = plant.parameters.nominal()
     stiffer = p.copy()
@@ -148,50 +214,70 @@ def test_etd2_remakes_its_matrices_for_another_run_start(compile_plant):
     assert not np.allclose(shared.run(5.0, x0=x0, p=stiffer).y, shared.run(5.0, x0=x0, p=p).y)
 
 
-def test_etd2_refuses_derivatives_and_running_steppers(compile_plant):
+def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
     from modelgen.spec import Block
     from sim.plant import PlantError
 
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
-    with pytest.raises(PlantError, match="'etd2' has no derivatives"):
-        Stepper(plant, IntegratorSettings(method="etd2"), differentiable=True)
+    with pytest.raises(PlantError, match="'etd' has no derivatives"):
+        Stepper(plant, IntegratorSettings(method="etd"), differentiable=True)
     craft = observatory(kinematic=False, damping=0.01)
     drive = next(j for j in craft.joints if j.drives and j.drives[0].kind == "dynamic")
     pulses = Block("pan_drive", "stepper", 0.128, (), (f"{drive.name}.axis0.motor_rate",),
                    {"step_angle": 0.01, "step_time": 0.02, "pulse_rate": 5.0})
     stepped = compile_plant(dataclasses.replace(craft, blocks=(pulses,)))
     with pytest.raises(PlantError, match="cannot follow the pulses of stepper block 'pan_drive'"):
-        Stepper(stepped, IntegratorSettings(method="etd2")).run(1.0)
+        Stepper(stepped, IntegratorSettings(method="etd")).run(1.0)
     p = stepped.parameters.nominal()
     p[stepped.parameters.scalar_index("pan_drive.enabled")] = 0.0
-    assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd2")).run(1.0, p=p).y).all()
+    assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd")).run(1.0, p=p).y).all()
+    # the held pulse slots restart the multistep history only while the block drives the motor
+    from sim.run import _held_by_ode
+
+    slots = np.array(["pan_drive.slots" in label for label in stepped.discrete.scalar_labels()])
+    u = stepped.inputs.nominal()
+    assert _held_by_ode(stepped, u, stepped.parameters.nominal())[slots].all()
+    assert not _held_by_ode(stepped, u, p)[slots].any()
 
 
-def test_etd2_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
-    """Two output substeps of two steps each per tick make the same ETD2RK steps as one step
-    per tick of a quarter of the period: equal states at the common instants (round-off)."""
+def test_etd_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
+    """Two output substeps of two steps each per tick make the same steps as one step per tick
+    of a quarter of the period, kinks included: equal states at the common instants (round-off)."""
     import casadi as ca
 
     A = np.array([[0.0, 1.0], [-400.0, -0.4]])
-    lib = _etd_library(A, lambda t, x: ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2), tmp_path)
+    lib = _etd_library(A, lambda t, x, zd: ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2), tmp_path)
     from sim import exponential
 
-    x0, h, n = np.array([0.05, 0.0]), 0.01, 50
+    x0, h, n, kinks = np.array([0.05, 0.0]), 0.01, 50, [0.3, 0.5 + 0.25 * 0.01]  # at a step start, inside one
     fine, grouped = exponential.TickLoop(lib, (2, 0, 0, 0, 2), h), exponential.TickLoop(lib, (2, 0, 0, 0, 2), 4 * h)
-    fine.set_step(A, 1, 1)
-    grouped.set_step(A, 2, 2)
-    x_fine, _, log_fine, y_fine = fine.run(x0, [], 0, 4 * n, [], [])
-    x_grouped, _, log_grouped, y_grouped = grouped.run(x0, [], 0, n, [], [])
+    fine.set_step(A, [], 1, 1)
+    grouped.set_step(A, [], 2, 2)
+    x_fine, _, log_fine, y_fine = fine.run(x0, [], 0, 4 * n, [], [], kinks)
+    x_grouped, _, log_grouped, y_grouped = grouped.run(x0, [], 0, n, [], [], kinks)
     scale = np.max(np.abs(log_fine))
     np.testing.assert_allclose(x_grouped, x_fine, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(log_grouped, log_fine[::2], rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(y_grouped, log_grouped, rtol=0, atol=0)  # outputs: x at the substeps
 
 
-def test_etd2_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
+def test_etd_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
     from sim import exponential
     from sim.plant import PlantError
 
-    lib = _etd_library(np.eye(2), lambda t, x: 0 * x, tmp_path)
+    lib = _etd_library(np.eye(2), lambda t, x, zd: 0 * x, tmp_path)
     with pytest.raises(PlantError, match=r"vector sizes \(2, 0, 0, 0, 2\) \(outputs: 2\) differ from the manifest's"):
         exponential.TickLoop(lib, (3, 0, 0, 0, 3), 0.1)
+
+
+def test_kink_plan_marks_the_steps_with_a_kink():
+    from sim.exponential import KINK_RESOLUTION as Q
+    from sim.exponential import kink_plan
+
+    h = 0.032
+    # at a step start (to round-off), inside step 3 at 3/8, two in step 5 (the first wins),
+    # one just before the chunk and one after it
+    plan = kink_plan([2 * h * (1 + 1e-12), (3 + 3 / 8) * h, (5 + 0.5) * h, (5 + 0.25) * h, -0.01, 8 * h], 0.0, h, 8)
+    assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4, -1, -1]
+    assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
+

@@ -103,6 +103,10 @@ BAD = [
     ("unknown key", ("spin_inertia = 0.05", "spin_inertia = 0.05\nspin_rate = 3.0"), "wheel[0].spin_rate: unknown key"),
     ("missing modal file", ('modal_data = "boom.npz"', 'modal_data = "nothere.npz"'), "file not found"),
     ("unknown driver", ('kind = "sine"', 'kind = "square"'), "expected one of sine, steps"),
+    ("overlapping stepper pulses", ('driver = { kind = "sine", amplitude = 0.1, frequency = 0.2 }',
+                                    'driver = { kind = "steps", times = [0.0, 0.5], increments = [0.01, 0.01], '
+                                    'step_time = 0.6 }'),
+     "times: each pulse must start at least step_time after the one before"),
     ("unattached body", ('child = "camera"', 'child = "boom"'), "already attached"),
     ("period not a multiple of the tick", ("period = 0.256", "period = 0.3"), "not a multiple of the base tick"),
     ("unknown block kind", ('kind = "gain"', 'kind = "fuzzy"'), "block[0].kind: expected one of"),

@@ -79,6 +79,40 @@ def test_kinematic_stepper_angle_rate_acceleration_agree_by_finite_differences(k
     np.testing.assert_allclose(out("scan.angle", [4.0, 8.0]), [0.015, 0.03], rtol=0, atol=1e-15)
 
 
+
+def test_pulse_kinks_are_the_starts_and_ends_of_the_scheduled_pulses(kinematic):
+    from sim.run import pulse_kinks
+
+    plant, _ = kinematic
+    p = plant.parameters.nominal()
+    one = np.concatenate([TIMES, np.array(TIMES) + STEP_TIME])
+    expected = np.sort((np.arange(-1, 4)[:, None] * PERIOD + one[None, :]).ravel())
+    np.testing.assert_allclose(pulse_kinks(plant, p, 1.0, 13.0), expected[(expected >= 1.0) & (expected < 13.0)])
+    p[plant.parameters.scalar_index("scan.axis0.scale")] = 0.0
+    assert pulse_kinks(plant, p, 0.0, 13.0).size == 0  # the schedule switched off
+
+
+def test_etd_follows_the_kinematic_pulses_by_splitting_its_steps_at_their_ends(kinematic, monkeypatch):
+    """The pulses start and end off the 16-ms steps (0.5, 1.1, 2.0, 2.6, 3.1, 3.7 s ...): with
+    the steps split there, the spinning bus's rates follow CVODES's; with the kinks hidden, the
+    chord through each break of the acceleration's slope leaves a visible error."""
+    from sim import run
+
+    plant, traj = kinematic
+    settings = IntegratorSettings(method="etd", log_substeps=8)
+    x0 = plant.states.vector({"bus.rate": [0.02, -0.01, 0.015]})
+
+    def error():
+        got = Stepper(plant, settings).run(9.0, x0=x0).signal("bus.rate")
+        return np.max(np.abs(got - traj.signal("bus.rate"))) / np.max(np.abs(traj.signal("bus.rate")))
+
+    split = error()
+    monkeypatch.setattr(run, "pulse_kinks", lambda *args: np.zeros(0))
+    hidden = error()
+    # measured 1.6e-4 with the kinks (the third-order error of the 16-ms steps on the spinning bus:
+    # 1.6e-5 at 8 ms), 1.1e-3 without
+    assert split < 3e-4 and hidden > 5 * split, (split, hidden)
+
 def _rotation(axis, angle):
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
