@@ -18,7 +18,7 @@ Generated functions (fixed names):
                                        against 35 k + 34 k apart)
   update(t, tick, x, zd, u, p) -> zd+  (all blocks, each gated by its sampling instants)
   mass_matrix(t, x, zd, u, p) -> M     (free speeds; for checks and linear analysis)
-  csisynth_etd_chunk                  the etd tick loop over these (tickloop.c, not generated)
+  csisynth_etd_chunk                   the etd tick loop over these (tickloop.c, not generated)
 
 The same Functions are also saved as serialised CasADi graphs (``<name>.casadi``) so that
 ``sim`` can differentiate them to any order (linearisation, sensitivities) without the
@@ -47,11 +47,13 @@ from .synthesis import System, synthesise
 MANIFEST_VERSION = 1
 
 
-def _fma() -> tuple[str, ...]:
+def fma_flags() -> tuple[str, ...]:
     """-mfma on an x86-64 processor that has fused multiply-add (Linux /proc/cpuinfo): the
     generated sums of products then take one instruction per term (measured 20 % off the
-    UARS outputs at -O2). Part of the model hash, so a library is never loaded on a
-    processor without it (other architectures fuse by default or lack the flag)."""
+    UARS outputs at -O2; results differ from a build without it in the last bits). Part of
+    the model hash, so `generate` rebuilds on a processor without it, and in the manifest,
+    so that a Plant refuses to load such a library there (other architectures fuse by
+    default or lack the flag)."""
     try:
         with open("/proc/cpuinfo") as f:
             flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
@@ -63,8 +65,8 @@ def _fma() -> tuple[str, ...]:
 # -O1 for most generated code: about as fast at run time as -O2 for this straight-line code
 # and about 4x faster to compile; -O2 for the functions every integrator step calls (with
 # fused multiply-add: 10.3 against 12.9 us for the UARS outputs at -O1, measured)
-CFLAGS = ("-O1", "-fPIC", *_fma())
-HOT_CFLAGS = ("-O2", "-fPIC", *_fma())
+CFLAGS = ("-O1", "-fPIC", *fma_flags())
+HOT_CFLAGS = ("-O2", "-fPIC", *fma_flags())
 HOT_FUNCTIONS = ("ode", "outputs")
 # the etd tick loop, a fixed source linked into every library; its matrix-vector loops
 # need -O3 to vectorise (2.1 against 9 us for 110 x 110, measured)
@@ -287,5 +289,6 @@ def _manifest(craft: Spacecraft, system: System, digest: str, lib: str, c_bytes:
         "blocks": system.blocks,
         "drivers": system.drivers,
         "c_bytes": c_bytes,
+        "cflags": list(HOT_CFLAGS),
         "timing": timing,
     }

@@ -15,15 +15,18 @@ import math
 
 import casadi as ca
 
-from .spec import Driver
+from .spec import Driver, pulses_overlap
 from .symbols import SymbolTable
 
 
 def _pulses(local, times, increments, T):
-    """(angle, rate, acceleration) at ``local`` of non-overlapping cycloidal pulses."""
+    """(angle, rate, acceleration) at ``local`` of non-overlapping cycloidal pulses (a pulse
+    that touches the next to round-off ends where the next starts)."""
+    if pulses_overlap(times, T):
+        raise ValueError(f"stepper pulses at {list(times)} s overlap: each must start at least {T} s after the one before")
     done = start = rise = 0
-    for t_i, d_i in zip(times, increments):
-        ended = local >= t_i + T
+    for t_i, d_i, t_next in zip(times, increments, [*times[1:], math.inf]):
+        ended = local >= min(t_i + T, t_next)
         running = (local >= t_i) - ended  # 1 in [t_i, t_i + T), else 0
         done += d_i * ended
         start += t_i * running

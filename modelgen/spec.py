@@ -404,6 +404,12 @@ AUTO = -1.0  # residual compliance not given: taken from the parent's truncated 
 _DRIVE_KINDS = ("free", "kinematic", "dynamic")
 
 
+def pulses_overlap(times, step_time: float) -> bool:
+    """Whether a pulse of a "steps" schedule starts before the one before it ends (pulses
+    that touch to round-off do not overlap)."""
+    return any(b < a + step_time - 1e-9 * max(1.0, abs(a) + step_time) for a, b in zip(times, times[1:]))
+
+
 def _driver(t: _Table) -> Driver:
     kind = t.choice("kind", _DRIVER_KINDS)
     if kind == "sine":
@@ -420,7 +426,7 @@ def _driver(t: _Table) -> Driver:
             raise ModelError(t.source, t.key("increments"), "expected one increment per pulse time (at least one)")
         period = t.get("period", 0.0, kind="nonnegative")
         step_time = t.get("step_time", kind="positive")
-        if any(b < a + step_time for a, b in zip(times, times[1:])):
+        if pulses_overlap(times, step_time):
             raise ModelError(t.source, t.key("times"), "each pulse must start at least step_time after the one "
                              "before (one stepper step at a time)")
         if period and times[-1] + step_time > period:

@@ -16,11 +16,13 @@
  *   ETD2 (multistep):  x <- x + d + P1 (f0 - d / h) + P2 df
  *   ETD2RK:            a = x + P1 f0;  x <- x + R f0 + P2 f(t + h, a)
  * each as far as the history is on the same smooth piece of the forcing: ETD2RK for the first
- * step of a chunk, the step after an update changed a held input that the ode reads, and the
+ * step of a run, the step after an update changed a held input that the ode reads, and the
  * steps at a break in the forcing's rate (plan[step] = 0: at its start; plan[step] = j > 0:
- * at j/Q of the step, which is then split into ETD2RK steps of j h / Q and (Q - j) h / Q);
- * ETD2 for the step after an ETD2RK step. The matrices (n_x x n_x, column-major) come from
- * sim.exponential.PhiTable; those of the split steps from fractions[j] (P1, R, P2 of j h / Q).
+ * at j/Q of the step, which is then split into ETD2RK steps of j h / Q and (Q - j) h / Q,
+ * and the next step is ETD2RK again); ETD2 for the step after a whole ETD2RK step. The
+ * history passes from chunk to chunk, so the steps do not depend on the chunks. The matrices
+ * (n_x x n_x, column-major) come from sim.exponential.PhiTable; those of the split steps from
+ * fractions[j] (P1, R, P2 of j h / Q).
  */
 #include <stdlib.h>
 #include <string.h>
@@ -138,16 +140,18 @@ static int rk_step(const double *M, int nx, double t, double h, double *x, const
     return 0;
 }
 
-/* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd), which it leaves at the end of the last tick
- * (undefined after a failure). `full` holds P1, R, P2, P3 of the step h; `held` flags the
+/* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd, history), which it leaves at the end of the
+ * last tick (undefined after a failure); history = (steps in it, x1, x2, f1, f2): 1 + 4 n_x
+ * values, zero at a run's start. `full` holds P1, R, P2, P3 of the step h; `held` flags the
  * entries of zd that the ode reads; `plan` has one entry per step (-1: smooth), `q` = Q.
  * Writes, per tick, the held discrete state to zd_log (n_ticks x n_zd, row-major) and per
  * output sample the states and outputs at its start to x_log and y_log (n_ticks substeps
  * rows). Returns 0, -1 if out of memory, or 1 + the index of the tick in which a generated
  * function reported failure (logs complete up to the tick before). */
 int csisynth_etd_chunk(const double *full, const double *fractions, int q, const int *plan, const int *held,
-                        double base_tick, int substeps, int steps, long k0, int n_ticks, double *x, double *zd,
-                        const double *u, const double *p, double *x_log, double *y_log, double *zd_log) {
+                       double base_tick, int substeps, int steps, long k0, int n_ticks, double *x, double *zd,
+                       double *history, const double *u, const double *p, double *x_log, double *y_log,
+                       double *zd_log) {
     long n[6];
     csisynth_sizes(n);
     const int nx = (int)n[0], nz = (int)n[1], nu = (int)n[2], np = (int)n[3], ny = (int)n[4];
@@ -160,17 +164,19 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
     double *f0 = buf, *v1 = f0 + nx, *v2 = v1 + nx, *v3 = v2 + nx;
     double *x1 = v3 + nx, *x2 = x1 + nx, *f1 = x2 + nx, *f2 = f1 + nx, *x_start = f2 + nx;
     double *pa = x_start + nx, *znew = pa + np + nz + nu;
-    int history = 0; /* steps in x1, f1, x2, f2 on the same smooth piece as the next step (0 .. 2) */
+    int level = 0; /* steps in x1, f1, x2, f2 on the same smooth piece as the next step (0 .. 2) */
     if (!status) {
         memcpy(pa, p, np * sizeof(double));
         memcpy(pa + np + nz, u, nu * sizeof(double));
+        level = (int)history[0];
+        memcpy(x1, history + 1, 4 * nx * sizeof(double)); /* x1, x2, f1, f2 lie in this order in buf */
     }
     for (int i = 0; i < n_ticks && !status; ++i) {
         const double tick = (double)(k0 + i), tk = tick * base_tick;
         const double *up_arg[6] = {&tk, &tick, x, zd, u, p};
         if (call(update, &ws, up_arg, 6, znew, NULL)) { status = 1 + i; break; }
         for (int e = 0; e < nz; ++e)
-            if (held[e] && znew[e] != zd[e]) history = 0;
+            if (held[e] && znew[e] != zd[e]) level = 0;
         memcpy(zd, znew, nz * sizeof(double));
         memcpy(pa + np, zd, nz * sizeof(double));
         memcpy(zd_log + (size_t)i * nz, zd, nz * sizeof(double));
@@ -193,12 +199,12 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
                         status = 1 + i;
                         break;
                     }
-                    history = 0;
+                    level = 0;
                     continue;
                 }
-                if (split == 0) history = 0;
+                if (split == 0) level = 0;
                 memcpy(x_start, x, nx * sizeof(double));
-                if (history == 2) {
+                if (level == 2) {
                     for (int e = 0; e < nx; ++e) {
                         const double d = x[e] - x1[e], D = d - (x1[e] - x2[e]);
                         const double df = f0[e] - f1[e], D2f = df - (f1[e] - f2[e]);
@@ -208,7 +214,7 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
                         x[e] += d + D;
                     }
                     add_matvec3(nx, P1, v1, P2, v2, P3, v3, x);
-                } else if (history == 1) {
+                } else if (level == 1) {
                     for (int e = 0; e < nx; ++e) {
                         const double d = x[e] - x1[e];
                         v1[e] = f0[e] - d / h;
@@ -225,9 +231,16 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
                 oldest = f2;
                 f2 = f1, f1 = oldest;
                 memcpy(f1, f0, nx * sizeof(double));
-                history = history < 2 ? history + 1 : 2;
+                level = level < 2 ? level + 1 : 2;
             }
         }
+    }
+    if (!status) {
+        history[0] = level;
+        memcpy(history + 1, x1, nx * sizeof(double));
+        memcpy(history + 1 + nx, x2, nx * sizeof(double));
+        memcpy(history + 1 + 2 * nx, f1, nx * sizeof(double));
+        memcpy(history + 1 + 3 * nx, f2, nx * sizeof(double));
     }
     workspace_free(&ws);
     free(buf);

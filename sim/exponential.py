@@ -24,16 +24,23 @@ The linear dynamics in A (the structural modes up to 16 Hz and the stiff drive m
 to some 80 Hz on UARS) are integrated exactly whatever h; the error is third order in how
 N varies over the steps (the rigid body's nonlinear terms, the drift of A along the run,
 the kinematic drivers' forcing), as long as N is smooth over the step and its history. So
-the history restarts (ETD2RK, then ETD2) at the first step of each chunk, after an update
-that changed a held input the ode reads, and at the *kinks* of the forcing: the start and
-the end of each kinematic stepper pulse, where the cycloid's acceleration breaks its slope.
+the history restarts (ETD2RK, then ETD2) at the first step of a run, after an update that
+changed a held input the ode reads, and at the *kinks* of the forcing: the start and the
+end of each kinematic stepper pulse, where the cycloid's acceleration breaks its slope.
 A step with a kink inside is split there (to 1/KINK_RESOLUTION of the step) into two ETD2RK
-steps: without that, the chord through a kink leaves every pulse a small error in the
+steps, and the step after is ETD2RK again: without that, the chord through a kink leaves every pulse a small error in the
 momentum it exchanges, which adds up into the rigid body's drift (measured on mls-scan with
 ETD2RK alone: 3.8 % of the roll drift at 32-ms steps, none left with the kinks on step
 boundaries).
 
-There is no error control: `make bench` measures the error against CVODES. The matrices
+Breaks that the loop is not told of are carried through the history: an analog delay
+block's interpolated output (its buffer is held, so the history restarts at each update,
+but the slope breaks inside the tick stay) and the saturations of wheels and thrusters;
+there the error is second order, as with ETD2RK alone. The multistep steps extrapolate N
+from the last steps, so h must stay a small fraction of the periods N varies with: at one
+step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
+32 ms UARS's within 0.2 %. There is no error control: `make bench` measures the error
+against CVODES. The matrices
 depend on the run's parameters and initial state (a Monte Carlo dispersion of a modal
 frequency changes A), so they are computed per run.
 
@@ -74,8 +81,8 @@ class PhiTable:
 
     @staticmethod
     def _compose(u, v, b: float):
-        """U(a + b) from U(a) = u and U(b) = v (the lower block rows of exp(a W) are
-        [I, a I, a^2 I / 2] shifted)."""
+        """U(a + b) from U(a) = u and U(b) = v (the lower block rows of exp(b W) are
+        [I, b I, b^2 I / 2] shifted)."""
         E, F1, F2, F3 = u
         return E @ v[0], E @ v[1] + F1, E @ v[2] + b * F1 + F2, E @ v[3] + b * b / 2 * F1 + b * F2 + F3
 
@@ -106,7 +113,8 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int) -> np.ndarray:
     plan = np.full(n_steps, -1, dtype=np.intc)
     plan[i[keep & (j == 0)]] = 0
     inside = keep & (j > 0)
-    plan[i[inside][::-1]] = j[inside][::-1]  # reversed: a step's earliest kink is written last
+    steps, first = np.unique(i[inside], return_index=True)  # the kinks are sorted: first = earliest
+    plan[steps] = j[inside][first]
     return plan
 
 
@@ -131,7 +139,7 @@ class TickLoop:
         vec = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
         ints = np.ctypeslib.ndpointer(np.intc, flags="C_CONTIGUOUS")
         self._chunk.argtypes = [vec, vec, ctypes.c_int, ints, ints, ctypes.c_double, ctypes.c_int, ctypes.c_int,
-                                ctypes.c_long, ctypes.c_int, vec, vec, vec, vec, vec, vec, vec]
+                                ctypes.c_long, ctypes.c_int, vec, vec, vec, vec, vec, vec, vec, vec]
         self._chunk.restype = ctypes.c_int
         self.sizes, self.base_tick = sizes, base_tick
         self._table: PhiTable | None = None
@@ -151,8 +159,8 @@ class TickLoop:
         # column-major, as the loop's matrix-vector products read them
         self._full = np.ascontiguousarray(np.stack(self._table.matrices(KINK_RESOLUTION)).transpose(0, 2, 1))
         n = A.shape[0]
-        self._fractions = np.zeros((KINK_RESOLUTION + 1, 3, n, n))  # ETD2RK's of j h / Q, made when needed
-        self._have = np.zeros(KINK_RESOLUTION + 1, dtype=bool)
+        self._fractions = np.zeros((KINK_RESOLUTION, 3, n, n))  # ETD2RK's of j h / Q, made when needed
+        self._have = np.zeros(KINK_RESOLUTION, dtype=bool)
 
     def _ensure_fractions(self, plan: np.ndarray) -> None:
         split = np.unique(plan[plan > 0])
@@ -161,11 +169,17 @@ class TickLoop:
                 self._fractions[j] = np.stack(self._table.matrices(int(j))[:3]).transpose(0, 2, 1)
                 self._have[j] = True
 
-    def run(self, x, zd, k0: int, n: int, u, p, kinks=(), y_log=None):
-        """Ticks k0 .. k0 + n - 1 from (x, zd): (x at the end, zd held in each tick (n, n_zd),
-        states (n m, n_x) and outputs (n m, n_y) at the start of each output substep, written
-        into ``y_log`` if given). ``kinks``: the times (s) where the forcing's rate breaks.
-        Raises RuntimeError if a generated function fails."""
+    def new_history(self) -> np.ndarray:
+        """The multistep history at a run's start (none): the state :meth:`run` carries from
+        chunk to chunk."""
+        return np.zeros(1 + 4 * self.sizes[0])
+
+    def run(self, x, zd, k0: int, n: int, u, p, history, kinks=(), y_log=None):
+        """Ticks k0 .. k0 + n - 1 from (x, zd) and the multistep ``history`` (updated in place;
+        undefined after a failure): (x at the end, zd held in each tick (n, n_zd), states
+        (n m, n_x) and outputs (n m, n_y) at the start of each output substep, written into
+        ``y_log`` if given). ``kinks``: the times (s) where the forcing's rate breaks. Raises
+        RuntimeError if a generated function fails."""
         if self._table is None:
             raise RuntimeError("TickLoop.run before set_step")
         nx, nz, nu, n_p, ny = self.sizes
@@ -174,6 +188,8 @@ class TickLoop:
         u, p = np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(p, dtype=float)
         if (x.size, zd.size, u.size, p.size) != (nx, nz, nu, n_p):
             raise ValueError(f"sizes of x, zd, u, p {(x.size, zd.size, u.size, p.size)}, expected {(nx, nz, nu, n_p)}")
+        if history.shape != (1 + 4 * nx,) or history.dtype != np.float64:
+            raise ValueError(f"history must be a float64 array of {1 + 4 * nx} (TickLoop.new_history)")
         plan = kink_plan(kinks, k0 * self.base_tick, self._table.h, n * m * self._steps)
         self._ensure_fractions(plan)
         x_log, zd_log = np.empty((n * m, nx)), np.empty((n, nz))
@@ -182,7 +198,7 @@ class TickLoop:
         elif y_log.shape != (n * m, ny) or y_log.dtype != np.float64 or not y_log.flags.c_contiguous:
             raise ValueError(f"y_log must be a C-contiguous float64 array of shape {(n * m, ny)}")
         status = self._chunk(self._full, self._fractions, KINK_RESOLUTION, plan, self._held, self.base_tick, m,
-                             self._steps, k0, n, x, zd, u, p, x_log, y_log, zd_log)
+                             self._steps, k0, n, x, zd, history, u, p, x_log, y_log, zd_log)
         if status < 0:
             raise MemoryError("etd tick loop: out of memory for its work arrays")
         if status:

@@ -15,6 +15,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from modelgen import codegen
+
 SUPPORTED_MANIFEST = 1
 
 
@@ -125,6 +127,9 @@ class Plant:
         self.library = self.directory / self.manifest["library"]
         if not self.library.is_file() or self.manifest["model_hash"][:12] not in self.library.name:
             raise PlantError(f"{self.library}: library missing or not of this manifest; regenerate")
+        if "-mfma" in self.manifest.get("cflags", []) and not codegen.fma_flags():
+            raise PlantError(f"{self.library}: built for a processor with fused multiply-add, which this one "
+                             f"lacks; regenerate here")
         m = self.manifest
         self.name = m["system"]
         self.base_tick = float(m["base_tick"])

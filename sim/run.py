@@ -76,8 +76,9 @@ class IntegratorSettings:
     the exponential integrator of :mod:`sim.exponential` (fixed steps, ``etd_steps_per_substep``
     per output substep, the linear dynamics at the start of the run exact, third order in the
     rest, no error control; for forcing that is smooth between known breaks, the kinematic
-    pulses' ends and the updates: it refuses to run with a stepper block switched on, whose
-    rectangular rate pulses its steps would alias).
+    pulses' ends and the updates, over steps short against the periods it varies with: it
+    refuses to run with a stepper block switched on, whose rectangular rate pulses its steps
+    would alias).
     ``max_step`` in s for CVODES (0: a quarter of the shortest stepper pulse).
     ``log_substeps``: output samples per base tick."""
 
@@ -238,16 +239,18 @@ class Stepper:
         m = s.log_substeps
         times = np.append(sample_times(0, n_ticks, m, plant.base_tick), n_ticks * plant.base_tick)
         ys = np.empty((times.size, plant.outputs.size))  # filled chunk by chunk
+        history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
         k0 = 0
         while k0 < n_ticks:
             n = min(s.chunk_ticks, n_ticks - k0)
             rows = slice(k0 * m, (k0 + n) * m)
+            start = None if history is None else history.copy()
             try:
-                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, ys[rows])
+                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, ys[rows])
             except RuntimeError as exc:
-                self._locate_failure(x, zd, k0, n, u, p, sink, str(exc))
+                self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
             if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
-                self._locate_failure(x, zd, k0, n, u, p, sink, "non-finite state")
+                self._locate_failure(x, zd, k0, n, u, p, start, sink, "non-finite state")
             x, zd = x_end, Z[-1]
             if sink is not None:
                 sink(times[rows], y, XL, np.repeat(Z, m, axis=0))
@@ -259,13 +262,14 @@ class Stepper:
             sink(times[-1:], ys[-1:], x[None, :], zd[None, :])
         return Trajectory(times, ys, x, zd, plant)
 
-    def _chunk(self, x, zd, k0: int, n: int, u, p, y_out=None):
+    def _chunk(self, x, zd, k0: int, n: int, u, p, history=None, y_out=None):
         """Ticks k0 .. k0 + n - 1 in compiled code: (x at the end, held zd per tick (n, n_zd),
         states (n m, n_x) and outputs (n m, n_y) at the output substeps; the outputs in
-        ``y_out`` if given)."""
+        ``y_out`` if given; etd's ``history`` updated in place)."""
         if self.settings.method == "etd":
             dt = self.plant.base_tick
-            return self._etd.run(x, zd, k0, n, u, p, pulse_kinks(self.plant, p, k0 * dt, (k0 + n) * dt), y_out)
+            kinks = pulse_kinks(self.plant, p, k0 * dt, (k0 + n) * dt)
+            return self._etd.run(x, zd, k0, n, u, p, history, kinks, y_out)
         ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
         X, Z, Y, XL = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
         if y_out is None:
@@ -273,12 +277,13 @@ class Stepper:
         y_out[:] = Y.T
         return X[:, -1], Z.T, XL.T, y_out
 
-    def _locate_failure(self, x, zd, k0, n, u, p, sink, reason: str):
-        """Re-run a failed chunk tick by tick, keep the good ticks, and say where it failed."""
+    def _locate_failure(self, x, zd, k0, n, u, p, history, sink, reason: str):
+        """Re-run a failed chunk tick by tick (the same steps, from etd's ``history`` at the
+        chunk's start), keep the good ticks, and say where it failed."""
         plant = self.plant
         for k in range(k0, k0 + n):
             try:
-                x_next, Z, XL, y = self._chunk(x, zd, k, 1, u, p)
+                x_next, Z, XL, y = self._chunk(x, zd, k, 1, u, p, history)
                 good = np.isfinite(x_next).all() and np.isfinite(y).all()
             except RuntimeError:
                 good = False

@@ -90,6 +90,19 @@ def test_stale_library_is_refused(tmp_path):
         Plant(d)
 
 
+def test_a_library_built_with_fma_is_refused_on_a_processor_without(tmp_path, monkeypatch):
+    small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
+    d = codegen.generate(small, tmp_path, log=lambda *_: None)
+    manifest = json.loads((d / "manifest.json").read_text())
+    manifest["cflags"] = ["-O2", "-fPIC", "-mfma"]  # as built on a processor with it
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    if codegen.fma_flags():
+        Plant(d)  # loads where the processor has it
+    monkeypatch.setattr(codegen, "fma_flags", lambda: ())
+    with pytest.raises(PlantError, match="fused multiply-add, which this one lacks; regenerate"):
+        Plant(d)
+
+
 def test_missing_compiler_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setenv("CC", "no-such-cc")
     monkeypatch.setenv("PATH", str(tmp_path))

@@ -75,7 +75,8 @@ def _etd_loop(A, g, h, folder, held=(), update=None):
 
 def _etd_solve(A, g, x0, h, n, folder, kinks=(), held=(), update=None, zd0=()):
     """n steps of h (one per tick) of x' = A x + g(t, x, zd) in the compiled tick loop."""
-    x_end, _, x_log, _ = _etd_loop(A, g, h, folder, held, update).run(x0, zd0, 0, n, [], [], kinks)
+    loop = _etd_loop(A, g, h, folder, held, update)
+    x_end, _, x_log, _ = loop.run(x0, zd0, 0, n, [], [], loop.new_history(), kinks)
     return np.vstack([x_log, x_end])
 
 
@@ -173,6 +174,8 @@ def test_etd_restarts_where_an_update_changes_a_held_input(tmp_path):
     scale = np.max(np.abs(exact))
     np.testing.assert_allclose(held, exact, rtol=0, atol=1e-10 * scale)  # round-off, as above
     assert np.max(np.abs(ignored - exact)) > 1e-3 * scale
+
+
 def test_etd_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(compile_plant):
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     reference = _run(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14, log_substeps=4))
@@ -214,6 +217,18 @@ def test_etd_remakes_its_matrices_for_another_run_start(compile_plant):
     assert not np.allclose(shared.run(5.0, x0=x0, p=stiffer).y, shared.run(5.0, x0=x0, p=p).y)
 
 
+def test_etd_steps_do_not_depend_on_the_chunks(compile_plant):
+    """The multistep history passes from chunk to chunk: a run in chunks of 7 ticks makes the
+    same steps, bit for bit, as one in chunks of 500 (the stepper's failure location reruns a
+    chunk tick by tick and relies on it)."""
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
+    runs = [Stepper(plant, IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=c)).run(10.0, x0=x0)
+            for c in (500, 7)]
+    np.testing.assert_array_equal(runs[0].y, runs[1].y)
+    np.testing.assert_array_equal(runs[0].x_final, runs[1].x_final)
+
+
 def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
     from modelgen.spec import Block
     from sim.plant import PlantError
@@ -253,8 +268,8 @@ def test_etd_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
     fine, grouped = exponential.TickLoop(lib, (2, 0, 0, 0, 2), h), exponential.TickLoop(lib, (2, 0, 0, 0, 2), 4 * h)
     fine.set_step(A, [], 1, 1)
     grouped.set_step(A, [], 2, 2)
-    x_fine, _, log_fine, y_fine = fine.run(x0, [], 0, 4 * n, [], [], kinks)
-    x_grouped, _, log_grouped, y_grouped = grouped.run(x0, [], 0, n, [], [], kinks)
+    x_fine, _, log_fine, y_fine = fine.run(x0, [], 0, 4 * n, [], [], fine.new_history(), kinks)
+    x_grouped, _, log_grouped, y_grouped = grouped.run(x0, [], 0, n, [], [], grouped.new_history(), kinks)
     scale = np.max(np.abs(log_fine))
     np.testing.assert_allclose(x_grouped, x_fine, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(log_grouped, log_fine[::2], rtol=0, atol=1e-12 * scale)

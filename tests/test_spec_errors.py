@@ -145,3 +145,8 @@ def test_unknown_signal_in_block_wiring(model_dir):
     craft = spec.load(write(model_dir, GOOD.replace('inputs = ["bus.rate[0]"]', 'inputs = ["bus.rates[0]"]')))
     with pytest.raises(ModelError, match=r"block\[0\].inputs: unknown signal 'bus.rates\[0\]'"):
         synthesis.synthesise(craft)
+
+
+def test_stepper_pulses_that_touch_to_round_off_do_not_overlap():
+    assert not spec.pulses_overlap([0.1, 0.3], 0.2)  # 0.1 + 0.2 > 0.3 in binary
+    assert spec.pulses_overlap([0.1, 0.3], 0.2 + 1e-6)

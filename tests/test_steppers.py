@@ -79,7 +79,6 @@ def test_kinematic_stepper_angle_rate_acceleration_agree_by_finite_differences(k
     np.testing.assert_allclose(out("scan.angle", [4.0, 8.0]), [0.015, 0.03], rtol=0, atol=1e-15)
 
 
-
 def test_pulse_kinks_are_the_starts_and_ends_of_the_scheduled_pulses(kinematic):
     from sim.run import pulse_kinks
 
@@ -112,6 +111,7 @@ def test_etd_follows_the_kinematic_pulses_by_splitting_its_steps_at_their_ends(k
     # measured 1.6e-4 with the kinks (the third-order error of the 16-ms steps on the spinning bus:
     # 1.6e-5 at 8 ms), 1.1e-3 without
     assert split < 3e-4 and hidden > 5 * split, (split, hidden)
+
 
 def _rotation(axis, angle):
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
