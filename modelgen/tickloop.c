@@ -129,12 +129,13 @@ static int call(casadi_fn f, workspace *ws, const double *const *arg, int n_arg,
 
 /* ETD2RK step of x from t with f0 = f(t, x): matrices M = (P1, R, P2) of its length h */
 static int rk_step(const double *M, int nx, double t, double h, double *x, const double *f0, double *a, double *f1,
-                   double *pa, workspace *ws) {
+                   double *pa, workspace *ws, long *calls) {
     const size_t nn = (size_t)nx * nx;
     double t1 = t + h;
     const double *arg[5] = {&t1, a, NULL, pa, NULL};
     memcpy(a, x, nx * sizeof(double));
     add_matvec(nx, M, f0, a);
+    ++calls[1];
     if (call(ode, ws, arg, 5, f1, NULL)) return 1;
     add_matvec2(nx, M + nn, f0, M + 2 * nn, f1, x);
     return 0;
@@ -143,7 +144,8 @@ static int rk_step(const double *M, int nx, double t, double h, double *x, const
 /* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd, history), which it leaves at the end of the
  * last tick (undefined after a failure); history = (steps in it, x1, x2, f1, f2): 1 + 4 n_x
  * values, zero at a run's start. `full` holds P1, R, P2, P3 of the step h; `held` flags the
- * entries of zd that the ode reads; `plan` has one entry per step (-1: smooth), `q` = Q.
+ * entries of zd that the ode reads; `plan` has one entry per step (-1: smooth), `q` = Q;
+ * `calls` counts the calls of outputs and ode (added to).
  * Writes, per tick, the held discrete state to zd_log (n_ticks x n_zd, row-major) and per
  * output sample the states and outputs at its start to x_log and y_log (n_ticks substeps
  * rows). Returns 0, -1 if out of memory, or 1 + the index of the tick in which a generated
@@ -151,7 +153,7 @@ static int rk_step(const double *M, int nx, double t, double h, double *x, const
 int csisynth_etd_chunk(const double *full, const double *fractions, int q, const int *plan, const int *held,
                        double base_tick, int substeps, int steps, long k0, int n_ticks, double *x, double *zd,
                        double *history, const double *u, const double *p, double *x_log, double *y_log,
-                       double *zd_log) {
+                       double *zd_log, long *calls) {
     long n[6];
     csisynth_sizes(n);
     const int nx = (int)n[0], nz = (int)n[1], nu = (int)n[2], np = (int)n[3], ny = (int)n[4];
@@ -185,17 +187,22 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
             double t = tk + (s * steps) * h;
             const double *out_arg[5] = {&t, x, zd, u, p}, *f0_arg[5] = {&t, x, NULL, pa, NULL};
             memcpy(x_log + row * nx, x, nx * sizeof(double));
+            ++calls[0];
             if (call(outputs, &ws, out_arg, 5, y_log + row * ny, f0)) { status = 1 + i; break; }
             for (int j = 0; j < steps; ++j) {
                 const int split = plan[row * steps + j];
                 t = tk + (s * steps + j) * h;
-                if (j > 0 && call(ode, &ws, f0_arg, 5, f0, NULL)) { status = 1 + i; break; }
+                if (j > 0) {
+                    ++calls[1];
+                    if (call(ode, &ws, f0_arg, 5, f0, NULL)) { status = 1 + i; break; }
+                }
                 if (split > 0) {
                     const double h1 = h * split / q;
-                    if (rk_step(fractions + (size_t)split * 3 * nn, nx, t, h1, x, f0, v1, v2, pa, &ws)) { status = 1 + i; break; }
+                    if (rk_step(fractions + (size_t)split * 3 * nn, nx, t, h1, x, f0, v1, v2, pa, &ws, calls)) { status = 1 + i; break; }
                     t += h1;
+                    ++calls[1];
                     if (call(ode, &ws, f0_arg, 5, f0, NULL) ||
-                        rk_step(fractions + (size_t)(q - split) * 3 * nn, nx, t, h - h1, x, f0, v1, v2, pa, &ws)) {
+                        rk_step(fractions + (size_t)(q - split) * 3 * nn, nx, t, h - h1, x, f0, v1, v2, pa, &ws, calls)) {
                         status = 1 + i;
                         break;
                     }
@@ -222,7 +229,7 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
                         x[e] += d;
                     }
                     add_matvec2(nx, P1, v1, P2, v2, x);
-                } else if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws)) {
+                } else if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls)) {
                     status = 1 + i;
                     break;
                 }

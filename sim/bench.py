@@ -159,9 +159,9 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
         per_tick = settings.log_substeps * settings.etd_steps_per_substep
         out["per_tick"] = per_tick
         out["note"] = (f"{name}: {per_tick} steps per tick (h = {tick / per_tick * 1e3:.0f} ms; one right-hand "
-                       f"side each, the outputs', two at the restarts of the multistep history); Jacobian and "
-                       f"step matrices made in {time.perf_counter() - t0:.2f} s per run start, outside the wall "
-                       f"time as A's integrator set-up")
+                       f"side each, the outputs', more at the restarts of the multistep history and the steps split "
+                       f"at pulse ends: RHS calls counted); Jacobian and step matrices made in "
+                       f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's integrator set-up")
     if name == "B":
         from scipy.integrate import solve_ivp
 
@@ -196,6 +196,7 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
     per_tick_wall = (time.perf_counter() - t0) / PROBE_TICKS
     if per_tick_wall * n_ticks > budget:
         n_ticks = max(PROBE_TICKS, int(budget / per_tick_wall))
+    calls = stepper.rhs_calls if name == "A3" else 0
     t0 = time.perf_counter()
     out["x_final"] = run(n_ticks, x0)
     out["wall"] = time.perf_counter() - t0
@@ -203,7 +204,7 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
     out["duration"] = n_ticks * tick
     if name in ("A2", "A3"):
         out["steps"] = n_ticks * out["per_tick"]
-        out["rhs"] = (4 if name == "A2" else 2) * out["steps"]
+        out["rhs"] = 4 * out["steps"] if name == "A2" else stepper.rhs_calls - calls  # A3: counted
     if name == "A" and count:
         x, out["steps"], out["rhs"] = _tick_loop(stepper.integrator, plant, x0, u, p, n_ticks)
         out["note"] = f"A: the counting pass reproduced A's final state to {np.max(np.abs(x - out['x_final'])):.1e}"

@@ -139,11 +139,13 @@ class TickLoop:
         vec = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
         ints = np.ctypeslib.ndpointer(np.intc, flags="C_CONTIGUOUS")
         self._chunk.argtypes = [vec, vec, ctypes.c_int, ints, ints, ctypes.c_double, ctypes.c_int, ctypes.c_int,
-                                ctypes.c_long, ctypes.c_int, vec, vec, vec, vec, vec, vec, vec, vec]
+                                ctypes.c_long, ctypes.c_int, vec, vec, vec, vec, vec, vec, vec, vec,
+                                np.ctypeslib.ndpointer(ctypes.c_long, flags="C_CONTIGUOUS")]
         self._chunk.restype = ctypes.c_int
         self.sizes, self.base_tick = sizes, base_tick
         self._table: PhiTable | None = None
         self._substeps = self._steps = 0
+        self.calls = np.zeros(2, dtype=ctypes.c_long)  # outputs (with xdot) and ode evaluated so far
 
     def set_step(self, A: np.ndarray, held, substeps: int, steps: int) -> None:
         """Step matrices for the Jacobian A: ``steps`` steps per output substep, ``substeps``
@@ -198,7 +200,7 @@ class TickLoop:
         elif y_log.shape != (n * m, ny) or y_log.dtype != np.float64 or not y_log.flags.c_contiguous:
             raise ValueError(f"y_log must be a C-contiguous float64 array of shape {(n * m, ny)}")
         status = self._chunk(self._full, self._fractions, KINK_RESOLUTION, plan, self._held, self.base_tick, m,
-                             self._steps, k0, n, x, zd, history, u, p, x_log, y_log, zd_log)
+                             self._steps, k0, n, x, zd, history, u, p, x_log, y_log, zd_log, self.calls)
         if status < 0:
             raise MemoryError("etd tick loop: out of memory for its work arrays")
         if status:

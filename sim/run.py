@@ -217,6 +217,11 @@ class Stepper:
                            self.settings.log_substeps, self.settings.etd_steps_per_substep)
         self._etd_key = key
 
+    @property
+    def rhs_calls(self) -> int:
+        """For etd: the right-hand sides its loop has evaluated (outputs with xdot, and ode)."""
+        return int(self._etd.calls.sum())
+
     def loop(self, n: int) -> ca.Function:
         """The CasADi loop over n ticks (CVODES and RK4; etd has its C loop)."""
         if self.step is None:

@@ -274,6 +274,10 @@ def test_etd_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
     np.testing.assert_allclose(x_grouped, x_fine, rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(log_grouped, log_fine[::2], rtol=0, atol=1e-12 * scale)
     np.testing.assert_allclose(y_grouped, log_grouped, rtol=0, atol=0)  # outputs: x at the substeps
+    # right-hand sides: the outputs at each substep, the ode at each later step of a substep, and
+    # the ode for ETD2RK's second stage at the first step, at the kink on a step start and the step
+    # after the split one, plus three in the split step (its two stages and the f at the kink)
+    assert fine.calls.tolist() == [4 * n, 6] and grouped.calls.tolist() == [2 * n, 2 * n + 6]
 
 
 def test_etd_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
