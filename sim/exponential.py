@@ -26,12 +26,12 @@ N varies over the steps (the rigid body's nonlinear terms, the drift of A along 
 the kinematic drivers' forcing), as long as N is smooth over the step and its history. So
 the history restarts (ETD2RK, then ETD2) at the first step of a run, after an update that
 changed a held input the ode reads, and at the *kinks* of the forcing: the start and the
-end of each kinematic stepper pulse, where the cycloid's acceleration breaks its slope.
-A step with a kink inside is split there (to 1/KINK_RESOLUTION of the step) into two ETD2RK
-steps, and the step after is ETD2RK again: without that, the chord through a kink leaves every pulse a small error in the
-momentum it exchanges, which adds up into the rigid body's drift (measured on mls-scan with
-ETD2RK alone: 3.8 % of the roll drift at 32-ms steps, none left with the kinks on step
-boundaries).
+end of each kinematic stepper pulse, where the cycloid's acceleration breaks its slope. A
+step with a kink inside is split there (to 1/KINK_RESOLUTION of the step) into two ETD2RK
+steps, and the step after is ETD2RK again. Without that, the chord through a kink leaves
+every pulse a small error in the momentum it exchanges, which adds up into the rigid
+body's drift (measured on mls-scan with ETD2RK alone: 3.8 % of the roll drift at 32-ms
+steps, none left with the kinks on step boundaries).
 
 Breaks that the loop is not told of are carried through the history: an analog delay
 block's interpolated output (its buffer is held, so the history restarts at each update,
@@ -40,9 +40,8 @@ there the error is second order, as with ETD2RK alone. The multistep steps extra
 from the last steps, so h must stay a small fraction of the periods N varies with: at one
 step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
 32 ms UARS's within 0.2 %. There is no error control: `make bench` measures the error
-against CVODES. The matrices
-depend on the run's parameters and initial state (a Monte Carlo dispersion of a modal
-frequency changes A), so they are computed per run.
+against CVODES. The matrices depend on the run's parameters and initial state (a Monte
+Carlo dispersion of a modal frequency changes A), so they are computed per run.
 
 The steps run in compiled code: the tick loop of modelgen/tickloop.c, linked into every
 generated library, called here once per chunk of ticks (:class:`TickLoop`).
