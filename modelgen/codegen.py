@@ -65,8 +65,9 @@ def fma_flags() -> tuple[str, ...]:
 # -O1 for most generated code: about as fast at run time as -O2 for this straight-line code
 # and about 4x faster to compile; -O2 for the functions every integrator step calls (with
 # fused multiply-add: 10.3 against 12.9 us for the UARS outputs at -O1, measured)
-CFLAGS = ("-O1", "-fPIC", *fma_flags())
-HOT_CFLAGS = ("-O2", "-fPIC", *fma_flags())
+_FMA = fma_flags()
+CFLAGS = ("-O1", "-fPIC", *_FMA)
+HOT_CFLAGS = ("-O2", "-fPIC", *_FMA)
 HOT_FUNCTIONS = ("ode", "outputs")
 # the etd tick loop, a fixed source linked into every library; its matrix-vector loops
 # need -O3 to vectorise (2.1 against 9 us for 110 x 110, measured)

@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import dataclasses
 
+import casadi as ca
 import numpy as np
 import pytest
+import scipy.linalg
+from scipy.integrate import solve_ivp
 
+from modelgen import codegen
+from modelgen.spec import Block
 from models import observatory
-from sim.run import IntegratorSettings, SimulationError, Stepper
+from sim import exponential
+from sim.exponential import KINK_RESOLUTION, kink_plan
+from sim.plant import PlantError
+from sim.run import IntegratorSettings, SimulationError, Stepper, _held_by_ode
 
 
 def _run(plant, settings, duration=20.0):
@@ -50,10 +58,6 @@ def _etd_library(A, g, folder, update=None):
     generated library (modelgen/tickloop.c): no inputs or parameters; the discrete state zd
     (one entry) follows ``update(tick, zd)`` if given, else there is none; outputs x (and, as
     every library's outputs, xdot)."""
-    import casadi as ca
-
-    from modelgen import codegen
-
     folder.mkdir(exist_ok=True)
     t, tick, x, none = ca.SX.sym("t"), ca.SX.sym("tick"), ca.SX.sym("x", A.shape[0]), ca.SX(0, 1)
     zd = ca.SX.sym("zd", 1 if update else 0)
@@ -65,17 +69,10 @@ def _etd_library(A, g, folder, update=None):
     return codegen.compile_library(codegen.find_compiler(), codegen.write_sources(fns, folder, "etd"), folder / "etd.so")
 
 
-def _etd_loop(A, g, h, folder, held=(), update=None):
-    from sim import exponential
-
-    loop = exponential.TickLoop(_etd_library(A, g, folder, update), (A.shape[0], len(held), 0, 0, A.shape[0]), h)
-    loop.set_step(A, np.asarray(held, dtype=bool), 1, 1)
-    return loop
-
-
 def _etd_solve(A, g, x0, h, n, folder, kinks=(), held=(), update=None, zd0=()):
     """n steps of h (one per tick) of x' = A x + g(t, x, zd) in the compiled tick loop."""
-    loop = _etd_loop(A, g, h, folder, held, update)
+    loop = exponential.TickLoop(_etd_library(A, g, folder, update), (A.shape[0], len(held), 0, 0, A.shape[0]), h)
+    loop.set_step(A, np.asarray(held, dtype=bool), 1, 1)
     x_end, _, x_log, _ = loop.run(x0, zd0, 0, n, [], [], loop.new_history(), kinks)
     return np.vstack([x_log, x_end])
 
@@ -91,8 +88,6 @@ def _modes(*frequencies_hz, zeta=0.005):
 
 def _forced(A, x0, t, constant=0.0, slope=0.0):
     """x(t) of x' = A x + constant + slope t from x(0) = x0 (closed form: one matrix exponential)."""
-    import scipy.linalg
-
     n = A.shape[0]
     aug = np.zeros((n + 2, n + 2))
     aug[:n, :n], aug[:n, n], aug[:n, n + 1], aug[n, n + 1] = A, slope, constant, 1.0
@@ -117,9 +112,6 @@ def test_etd_is_third_order_in_a_smooth_forcing(tmp_path):
     about eight (ETD3 steps after an ETD2RK and an ETD2 start: global order 3; measured 8.3 to
     9.3). With a nonlinear N the error's components change sign with h and the ratios scatter
     (measured 4.8 to 34 for -30 x^2 here), so the order is read off a forcing in t."""
-    import casadi as ca
-    from scipy.integrate import solve_ivp
-
     A = np.array([[0.0, 1.0], [-400.0, -0.4]])
     def rest(t, x, zd=None):
         return ca.vertcat(0, 50 * ca.sin(3 * t)) if isinstance(x, ca.SX) else np.array([0.0, 50 * np.sin(3 * t)])
@@ -136,8 +128,6 @@ def test_etd_splits_a_step_at_a_kink_of_the_forcing(tmp_path):
     """A forcing linear in t with a break of slope inside a step (at 3/8 of it) is integrated
     exactly when the kink is known (each piece linear in t: every step of the loop is exact
     there); the same run told nothing smooths the kink and misses it."""
-    import casadi as ca
-
     A = _modes(12.0, 0.3)
     c = np.array([0.0, 40.0, 0.0, 5.0])
     h, n, tau = 0.032, 60, (20 + 3 / 8) * 0.032
@@ -157,8 +147,6 @@ def test_etd_restarts_where_an_update_changes_a_held_input(tmp_path):
     """A held input that flips at every other tick (a square wave into the modes): exact with
     the entry flagged as read by the ode (each tick's forcing constant, the history restarted at
     each flip); with the flag off, the multistep history straddles the jumps and misses them."""
-    import casadi as ca
-
     A = _modes(5.0, 0.4)
     b = np.array([0.0, 2.0, 0.0, -1.0])
     h, n, x0 = 0.032, 40, np.zeros(4)
@@ -230,9 +218,6 @@ def test_etd_steps_do_not_depend_on_the_chunks(compile_plant):
 
 
 def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
-    from modelgen.spec import Block
-    from sim.plant import PlantError
-
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     with pytest.raises(PlantError, match="'etd' has no derivatives"):
         Stepper(plant, IntegratorSettings(method="etd"), differentiable=True)
@@ -247,8 +232,6 @@ def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
     p[stepped.parameters.scalar_index("pan_drive.enabled")] = 0.0
     assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd")).run(1.0, p=p).y).all()
     # the held pulse slots restart the multistep history only while the block drives the motor
-    from sim.run import _held_by_ode
-
     slots = np.array(["pan_drive.slots" in label for label in stepped.discrete.scalar_labels()])
     u = stepped.inputs.nominal()
     assert _held_by_ode(stepped, u, stepped.parameters.nominal())[slots].all()
@@ -258,11 +241,8 @@ def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
 def test_etd_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
     """Two output substeps of two steps each per tick make the same steps as one step per tick
     of a quarter of the period, kinks included: equal states at the common instants (round-off)."""
-    import casadi as ca
-
     A = np.array([[0.0, 1.0], [-400.0, -0.4]])
     lib = _etd_library(A, lambda t, x, zd: ca.vertcat(0, 50 * ca.sin(3 * t) - 30 * x[0] ** 2), tmp_path)
-    from sim import exponential
 
     x0, h, n, kinks = np.array([0.05, 0.0]), 0.01, 50, [0.3, 0.5 + 0.25 * 0.01]  # at a step start, inside one
     fine, grouped = exponential.TickLoop(lib, (2, 0, 0, 0, 2), h), exponential.TickLoop(lib, (2, 0, 0, 0, 2), 4 * h)
@@ -281,19 +261,13 @@ def test_etd_tick_loop_substeps_and_steps_are_the_same_steps(tmp_path):
 
 
 def test_etd_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
-    from sim import exponential
-    from sim.plant import PlantError
-
     lib = _etd_library(np.eye(2), lambda t, x, zd: 0 * x, tmp_path)
     with pytest.raises(PlantError, match=r"vector sizes \(2, 0, 0, 0, 2\) \(outputs: 2\) differ from the manifest's"):
         exponential.TickLoop(lib, (3, 0, 0, 0, 3), 0.1)
 
 
 def test_kink_plan_marks_the_steps_with_a_kink():
-    from sim.exponential import KINK_RESOLUTION as Q
-    from sim.exponential import kink_plan
-
-    h = 0.032
+    Q, h = KINK_RESOLUTION, 0.032
     # at a step start (to round-off), inside step 3 at 3/8, two in step 5 (the first wins),
     # one just before the chunk and one after it
     plan = kink_plan([2 * h * (1 + 1e-12), (3 + 3 / 8) * h, (5 + 0.5) * h, (5 + 0.25) * h, -0.01, 8 * h], 0.0, h, 8)
