@@ -26,7 +26,7 @@ test: generate
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
 
 bench: generate
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m sim.bench
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m csisynth.bench
 
 clean:
 	rm -rf $(OUT) build

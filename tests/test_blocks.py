@@ -7,11 +7,11 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from modelgen.controllers import check_block_settings
-from modelgen.errors import ModelError
-from modelgen.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
-from modelgen.synthesis import synthesise
-from sim.run import IntegratorSettings, Stepper
+from csisynth.modelgen.blocks.controllers import check_block_settings
+from csisynth.modelgen.compiler.synthesis import synthesise
+from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 H = 0.128  # s, base tick
 AMP, FREQ = 0.3, 0.3  # rad, Hz: the swing joint angle, the test input of most blocks
@@ -26,21 +26,33 @@ def swing(t):
 
 
 def _craft(name, blocks, with_arm=True) -> Spacecraft:
-    bus = RigidBody("bus", 1000.0, (0.0, 0.0, 0.0), ((J_ROLL, 0, 0), (0, 500.0, 0), (0, 0, 600.0)), {"top": (0, 0, 1.0)})
+    bus = RigidBody(
+        "bus", 1000.0, (0.0, 0.0, 0.0), ((J_ROLL, 0, 0), (0, 500.0, 0), (0, 0, 600.0)), {"top": (0, 0, 1.0)}
+    )
     arm = RigidBody("arm", 5.0, (0.2, 0, 0), ((0.1, 0, 0), (0, 0.1, 0), (0, 0, 0.1)))
-    joint = Joint("swing", "bus", "top", "arm", "revolute", axes=((0.0, 0.0, 1.0),),
-                  drives=(Drive("kinematic", Driver("sine", amplitude=AMP, frequency=FREQ)),))
-    return Spacecraft(name, bus, rigid_bodies=(arm,) if with_arm else (), joints=(joint,) if with_arm else (),
-                      blocks=tuple(blocks))
+    joint = Joint(
+        "swing",
+        "bus",
+        "top",
+        "arm",
+        "revolute",
+        axes=((0.0, 0.0, 1.0),),
+        drives=(Drive("kinematic", Driver("sine", amplitude=AMP, frequency=FREQ)),),
+    )
+    return Spacecraft(
+        name, bus, rigid_bodies=(arm,) if with_arm else (), joints=(joint,) if with_arm else (), blocks=tuple(blocks)
+    )
 
 
 ANGLE = ("swing.angle",)
 MODES = {
     "modes": ["idle", "high", "hold", "low"],
-    "transitions": [{"from": "idle", "to": "high", "when": "input[0] > 0.2"},
-                    {"from": "high", "to": "hold", "after": 1.5},
-                    {"from": "hold", "to": "low", "when": "input[0] < -0.1 and input[0] > -0.25"},
-                    {"from": "low", "to": "idle", "after": 2.0}],
+    "transitions": [
+        {"from": "idle", "to": "high", "when": "input[0] > 0.2"},
+        {"from": "high", "to": "hold", "after": 1.5},
+        {"from": "hold", "to": "low", "when": "input[0] < -0.1 and input[0] > -0.25"},
+        {"from": "low", "to": "idle", "after": 2.0},
+    ],
     "mode_output": {"idle": 0.0, "high": 1.0, "hold": 2.0, "low": 3.0},
 }
 LIBRARY = [
@@ -88,7 +100,7 @@ def test_sampled_transfer_functions_match_dlsim(library, name):
     if method:
         num, den, _ = scipy.signal.cont2discrete((num, den), blk.period, method=method)
         num = np.ravel(num)
-        num = num[np.argmax(np.abs(num) > 1e-12 * np.max(np.abs(num))):]  # drop zoh's round-off leading term
+        num = num[np.argmax(np.abs(num) > 1e-12 * np.max(np.abs(num))) :]  # drop zoh's round-off leading term
     y, t = _at_instants(traj, f"{name}.output", blk.period)
     _, expected = scipy.signal.dlsim((num, np.ravel(den), blk.period), swing(t))
     # the same arithmetic in another order: agreement to round-off of the O(1) values
@@ -102,7 +114,7 @@ def test_continuous_lead_lag_matches_the_matrix_exponential(library):
     # the sine input as two more states: exact solution of the augmented linear system
     n = A.shape[0]
     big = np.zeros((n + 2, n + 2))
-    big[:n, :n], big[:n, n:n + 1] = A, B * AMP
+    big[:n, :n], big[:n, n : n + 1] = A, B * AMP
     big[n, n + 1], big[n + 1, n] = W, -W  # [sin, cos]' = W [cos, -sin]
     z0 = np.r_[np.zeros(n), 0.0, 1.0]
     t = traj.time
@@ -150,8 +162,12 @@ def test_mode_logic_transitions_at_the_right_instants(library):
     mode, entered, expected, visits = 0, 0, [], []
     for k, u in zip(np.round(t / H).astype(int), swing(t)):
         elapsed = (k - entered) * H
-        nxt = {0: 1 if u > 0.2 else 0, 1: 2 if elapsed >= 1.5 - 1e-9 else 1,
-               2: 3 if -0.25 < u < -0.1 else 2, 3: 0 if elapsed >= 2.0 - 1e-9 else 3}[mode]
+        nxt = {
+            0: 1 if u > 0.2 else 0,
+            1: 2 if elapsed >= 1.5 - 1e-9 else 1,
+            2: 3 if -0.25 < u < -0.1 else 2,
+            3: 0 if elapsed >= 2.0 - 1e-9 else 3,
+        }[mode]
         if nxt != mode:
             mode, entered = nxt, k
             visits.append((k * H, nxt))
@@ -212,16 +228,20 @@ def test_analog_delay_inside_a_loop_with_sampled_blocks(library):
 
 def test_continuous_state_space_closes_the_loop_through_x(compile_plant):
     a, b, c, d = [[-2.0]], [[1.0, 0.0]], [[-3.0]], [[-20.0, -150.0]]
-    ctrl = Block("pd_cont", "state_space", 0.0, ("bus.attitude[0]", "bus.rate[0]"), ("bus.torque[0]",),
-                 {"a": a, "b": b, "c": c, "d": d})
+    ctrl = Block(
+        "pd_cont",
+        "state_space",
+        0.0,
+        ("bus.attitude[0]", "bus.rate[0]"),
+        ("bus.torque[0]",),
+        {"a": a, "b": b, "c": c, "d": d},
+    )
     plant = compile_plant(_craft("continuous_pd", [ctrl], with_arm=False))
     assert "pd_cont.state" in plant.states and plant.discrete.size == 0
     x0 = plant.states.vector({"bus.rate": [0.01, 0.0, 0.0], "pd_cont.state": [0.002]})
     traj = Stepper(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14)).run(30.0, x0=x0)
     # roll about a principal axis alone is linear: [roll, rate, s]' = F [roll, rate, s]
-    F = np.array([[0.0, 1.0, 0.0],
-                  [d[0][0] / J_ROLL, d[0][1] / J_ROLL, c[0][0] / J_ROLL],
-                  [b[0][0], b[0][1], a[0][0]]])
+    F = np.array([[0.0, 1.0, 0.0], [d[0][0] / J_ROLL, d[0][1] / J_ROLL, c[0][0] / J_ROLL], [b[0][0], b[0][1], a[0][0]]])
     expected = np.array([scipy.linalg.expm(F * tk) @ [0.0, 0.01, 0.002] for tk in traj.time])
     # CVODES at reltol 1e-12: states of size 1e-2 agree to about 1e-12
     np.testing.assert_allclose(traj.signal("bus.attitude[0]"), expected[:, 0], rtol=0, atol=1e-11)
@@ -248,35 +268,100 @@ def test_algebraic_loop_through_a_plant_input_is_refused():
 BAD_BLOCKS = [
     (Block("b", "pid", 0.0, ANGLE, (), {"kp": 1.0}), "block[0].period", "needs a sample period"),
     (Block("b", "analog_delay", 0.128, ANGLE, (), {"delay": 1.0}), "block[0].period", "give period = 0"),
-    (Block("b", "transfer_function", 0.0, ANGLE, (), {"num": [1.0], "den": [1.0, 2.0], "discretize": "zoh"}),
-     "block[0].discretize", "only a sampled block"),
-    (Block("b", "transfer_function", 0.128, ANGLE, (), {"num": [1.0], "den": [1.0], "discretize": "euler"}),
-     "block[0].discretize", "expected 'tustin' or 'zoh'"),
-    (Block("b", "transfer_function", 0.0, ANGLE, (), {"num": [1.0, 0.0, 0.0], "den": [1.0, 2.0]}),
-     "block[0].num", "improper"),
+    (
+        Block("b", "transfer_function", 0.0, ANGLE, (), {"num": [1.0], "den": [1.0, 2.0], "discretize": "zoh"}),
+        "block[0].discretize",
+        "only a sampled block",
+    ),
+    (
+        Block("b", "transfer_function", 0.128, ANGLE, (), {"num": [1.0], "den": [1.0], "discretize": "euler"}),
+        "block[0].discretize",
+        "expected 'tustin' or 'zoh'",
+    ),
+    (
+        Block("b", "transfer_function", 0.0, ANGLE, (), {"num": [1.0, 0.0, 0.0], "den": [1.0, 2.0]}),
+        "block[0].num",
+        "improper",
+    ),
     (Block("b", "quantiser", 0.128, ANGLE, (), {"step": 0.0}), "block[0].step", "positive"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "modes": ["idle", "high", "hold", "low", "idle"]}),
-     "block[0].modes", "duplicate"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "modes": ["idle", "high", "hold", "lo w"],
-                                                  "mode_output": {"idle": 0, "high": 1, "hold": 2, "lo w": 3}}),
-     "block[0].modes[3]", "expected a name"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "transitions": [
-        {"from": "idle", "to": "high", "when": "__import__('os').system('true')"}]}),
-     "block[0].transitions[0].when", "cannot read"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "transitions": [
-        {"from": "idle", "to": "high", "when": "input[0] > 0.2 or input[0] < 1"}]}),
-     "block[0].transitions[0].when", "cannot read 'or"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "transitions": [{"from": "idle", "to": "nowhere", "after": 1.0}]}),
-     "block[0].transitions[0].to", "unknown mode"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_output": {"idle": 0.0}}),
-     "block[0].mode_output", "one output per mode"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"busy": [1.0]}}),
-     "block[0].mode_gain", "unknown mode 'busy'"),
-    (Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"high": ["x"]}}),
-     "block[0].mode_gain.high", "matrix"),
+    (
+        Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "modes": ["idle", "high", "hold", "low", "idle"]}),
+        "block[0].modes",
+        "duplicate",
+    ),
+    (
+        Block(
+            "b",
+            "mode_logic",
+            0.128,
+            ANGLE,
+            (),
+            {
+                **MODES,
+                "modes": ["idle", "high", "hold", "lo w"],
+                "mode_output": {"idle": 0, "high": 1, "hold": 2, "lo w": 3},
+            },
+        ),
+        "block[0].modes[3]",
+        "expected a name",
+    ),
+    (
+        Block(
+            "b",
+            "mode_logic",
+            0.128,
+            ANGLE,
+            (),
+            {**MODES, "transitions": [{"from": "idle", "to": "high", "when": "__import__('os').system('true')"}]},
+        ),
+        "block[0].transitions[0].when",
+        "cannot read",
+    ),
+    (
+        Block(
+            "b",
+            "mode_logic",
+            0.128,
+            ANGLE,
+            (),
+            {**MODES, "transitions": [{"from": "idle", "to": "high", "when": "input[0] > 0.2 or input[0] < 1"}]},
+        ),
+        "block[0].transitions[0].when",
+        "cannot read 'or",
+    ),
+    (
+        Block(
+            "b",
+            "mode_logic",
+            0.128,
+            ANGLE,
+            (),
+            {**MODES, "transitions": [{"from": "idle", "to": "nowhere", "after": 1.0}]},
+        ),
+        "block[0].transitions[0].to",
+        "unknown mode",
+    ),
+    (
+        Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_output": {"idle": 0.0}}),
+        "block[0].mode_output",
+        "one output per mode",
+    ),
+    (
+        Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"busy": [1.0]}}),
+        "block[0].mode_gain",
+        "unknown mode 'busy'",
+    ),
+    (
+        Block("b", "mode_logic", 0.128, ANGLE, (), {**MODES, "mode_gain": {"high": ["x"]}}),
+        "block[0].mode_gain.high",
+        "matrix",
+    ),
     (Block("b", "stepper", 0.128, (), (), {"step_angle": 0.01, "step_time": 1.0}), "block[0].pulse_rate", "either"),
-    (Block("b", "stepper", 0.128, (), (), {"step_angle": 0.01, "step_time": 1.0, "pulse_times": [0.0, 0.5]}),
-     "block[0].pulse_times", "at least step_time"),
+    (
+        Block("b", "stepper", 0.128, (), (), {"step_angle": 0.01, "step_time": 1.0, "pulse_times": [0.0, 0.5]}),
+        "block[0].pulse_times",
+        "at least step_time",
+    ),
 ]
 
 

@@ -9,22 +9,41 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from models import UARS_INERTIA_ABOUT_COM
-from sim.results import read_result
+
+from csisynth.runtime.results import read_result
 
 ROOT = Path(__file__).resolve().parents[1]
 UARS = ROOT / "modelgen" / "data" / "uars" / "uars.toml"
 
 
 def csi(*args, env=None, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "sim.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env={**os.environ, **(env or {})}, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "csisynth.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env={**os.environ, **(env or {})},
+        timeout=600,
+    )
 
 
 def test_help_shows_an_example_for_each_command():
-    for command in ("generate", "modes", "scenarios", "simulate", "report", "compare", "export", "linearize", "bode",
-                    "jitter", "sensitivity", "tune", "montecarlo"):
+    for command in (
+        "generate",
+        "modes",
+        "scenarios",
+        "simulate",
+        "report",
+        "compare",
+        "export",
+        "linearize",
+        "bode",
+        "jitter",
+        "sensitivity",
+        "tune",
+        "montecarlo",
+    ):
         out = csi(command, "--help")
         assert out.returncode == 0
         assert "example:" in out.stdout and f"csi {command}" in out.stdout
@@ -58,17 +77,37 @@ def test_scenarios_lists_mls_scan():
 
 
 def test_simulate_writes_results_and_plots(tmp_path):
-    out = csi("simulate", "mls-scan", "--duration", "8", "--out", tmp_path / "mls.h5", "--plots", tmp_path / "plots",
-              "--set", "integrator.log_substeps=2", "--quiet")
+    out = csi(
+        "simulate",
+        "mls-scan",
+        "--duration",
+        "8",
+        "--out",
+        tmp_path / "mls.h5",
+        "--plots",
+        tmp_path / "plots",
+        "--set",
+        "integrator.log_substeps=2",
+        "--quiet",
+    )
     assert out.returncode == 0, out.stderr
     result = read_result(tmp_path / "mls.h5")
     assert result.metadata["status"] == "completed"
     assert result.time[-1] == pytest.approx(63 * 0.128)  # whole ticks, up to the first one past 8 s
     assert result.units["bus.rate"] == "rad/s" and result.units["mls_scan.angle"] == "rad"
-    stable = {"bus.attitude.roll": "rad", "bus.attitude.pitch": "rad", "bus.attitude.yaw": "rad",
-              "bus.rate.roll": "rad/s", "bus.rate.pitch": "rad/s", "bus.rate.yaw": "rad/s",
-              "mls.antenna.angle": "rad", "haloe.elevation": "rad", "haloe.azimuth": "rad", "sad.angle": "rad",
-              **{f"{i}.los": "1" for i in ("mls", "haloe", "hrdi", "sspp", "windii", "isams", "claes")}}
+    stable = {
+        "bus.attitude.roll": "rad",
+        "bus.attitude.pitch": "rad",
+        "bus.attitude.yaw": "rad",
+        "bus.rate.roll": "rad/s",
+        "bus.rate.pitch": "rad/s",
+        "bus.rate.yaw": "rad/s",
+        "mls.antenna.angle": "rad",
+        "haloe.elevation": "rad",
+        "haloe.azimuth": "rad",
+        "sad.angle": "rad",
+        **{f"{i}.los": "1" for i in ("mls", "haloe", "hrdi", "sspp", "windii", "isams", "claes")},
+    }
     assert {label: result.units[label] for label in stable} == stable
     assert (result.signals["bus.rate.roll"] == result.signals["bus.rate"][:, 0]).all()
     assert abs(result.signals["mls_scan.angle"]).max() > 1e-3  # the scan moved
@@ -81,8 +120,22 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     out = csi("jitter", tmp_path / "r.h5", "--signal", "bus.attitude", "--window", "2")
     assert out.returncode == 0, out.stderr
     assert "arcsec" in out.stdout
-    bode = csi("bode", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--n", "50", "--fmin", "0.01",
-               "--fmax", "0.02", "--csv", tmp_path / "bode.csv", "--quiet")
+    bode = csi(
+        "bode",
+        "--input",
+        "bus.torque[0]",
+        "--output",
+        "bus.attitude[0]",
+        "--n",
+        "50",
+        "--fmin",
+        "0.01",
+        "--fmax",
+        "0.02",
+        "--csv",
+        tmp_path / "bode.csv",
+        "--quiet",
+    )
     assert bode.returncode == 0, bode.stderr
     omega, mag = np.loadtxt(tmp_path / "bode.csv", delimiter=",", skiprows=1, usecols=(0, 1)).T
     # far below the first flexible mode (0.34 Hz coupled) the observatory is a free rigid body:
@@ -101,13 +154,34 @@ def test_report_interaction_table_and_linear_sensitivity(tmp_path):
     rep = csi("report", tmp_path / "r.h5", "--out", tmp_path / "rep", "--quiet")
     assert rep.returncode == 0, rep.stderr
     assert "<img" in (tmp_path / "rep" / "report.html").read_text()
-    table = csi("jitter", "--matrix", "--source", "mls_disturbance.torque[0]", "--source", "sad_disturbance.force[2]",
-                "--instrument", "haloe", "--plot", tmp_path / "matrix.png", "--quiet")
+    table = csi(
+        "jitter",
+        "--matrix",
+        "--source",
+        "mls_disturbance.torque[0]",
+        "--source",
+        "sad_disturbance.force[2]",
+        "--instrument",
+        "haloe",
+        "--plot",
+        tmp_path / "matrix.png",
+        "--quiet",
+    )
     assert table.returncode == 0, table.stderr
     assert "mls_disturbance/torque[0]" in table.stdout and "haloe/los_angle[1]" in table.stdout
     assert (tmp_path / "matrix.png").stat().st_size > 1000
-    sens = csi("sensitivity", "--input", "mls_disturbance.torque[0]", "--output", "haloe.los_angle[0]",
-               "--parameter", "im.damping[0]", "--parameter", "im.frequency[0]", "--quiet")
+    sens = csi(
+        "sensitivity",
+        "--input",
+        "mls_disturbance.torque[0]",
+        "--output",
+        "haloe.los_angle[0]",
+        "--parameter",
+        "im.damping[0]",
+        "--parameter",
+        "im.frequency[0]",
+        "--quiet",
+    )
     assert sens.returncode == 0, sens.stderr
     assert "im.damping[0]" in sens.stdout and "im.frequency[0]" in sens.stdout
 
@@ -123,7 +197,10 @@ def test_existing_result_is_not_overwritten(tmp_path):
 BAD = [
     (("simulate", "no-such-scenario"), "unknown scenario 'no-such-scenario'"),
     (("simulate", "mls-scan", "--set", "bus.mas=3000"), "unknown parameter 'bus.mas'; did you mean bus.mass"),
-    (("simulate", "mls-scan", "--set", "bus.mass=heavy"), "--set bus.mass: expected a number or a list of numbers, got 'heavy'"),
+    (
+        ("simulate", "mls-scan", "--set", "bus.mass=heavy"),
+        "--set bus.mass: expected a number or a list of numbers, got 'heavy'",
+    ),
     (("simulate", "mls-scan", "--set", "bus.mass"), "expected key=value"),
     (("simulate", "mls-scan", "--duration", "-5"), "duration -5.0 s is out of range"),
     (("simulate", "mls-scan", "--duration", "1e12"), "out of range"),
@@ -131,12 +208,31 @@ BAD = [
     (("simulate", "mls-scan", "--set", "inputs.bus.torque[7]=1"), "index out of range"),
     (("simulate", "mls-scan", "--set", "integrator.method=euler"), "method must be"),
     (("simulate", "mls-scan", "--set", "integrator.step=3"), "unknown integrator setting 'step'"),
-    (("simulate", "mls-scan", "--set", "integrator.method=etd", "--set", "integrator.etd_steps_per_substep=0"),
-     "invalid integrator settings"),
-    (("simulate", "haloe-sunrise", "--duration", "1", "--set", "integrator.method=etd"),
-     "cannot follow the pulses of stepper block 'haloe_azimuth'"),
-    (("sensitivity", "--quiet", "--scenario", "mls-scan", "--duration", "3", "--signal", "bus.attitude[0]",
-      "--parameter", "bus.mass", "--set", "integrator.method=etd"), "'etd' has no derivatives"),
+    (
+        ("simulate", "mls-scan", "--set", "integrator.method=etd", "--set", "integrator.etd_steps_per_substep=0"),
+        "invalid integrator settings",
+    ),
+    (
+        ("simulate", "haloe-sunrise", "--duration", "1", "--set", "integrator.method=etd"),
+        "cannot follow the pulses of stepper block 'haloe_azimuth'",
+    ),
+    (
+        (
+            "sensitivity",
+            "--quiet",
+            "--scenario",
+            "mls-scan",
+            "--duration",
+            "3",
+            "--signal",
+            "bus.attitude[0]",
+            "--parameter",
+            "bus.mass",
+            "--set",
+            "integrator.method=etd",
+        ),
+        "'etd' has no derivatives",
+    ),
     (("simulate", "mls-scan", "--set", "bus.mass=-2000", "--duration", "1"), "mass matrix not positive definite"),
     (("generate", "nothere.toml"), "nothere.toml: cannot read the file"),
     (("modes", "nothere.toml"), "nothere.toml: cannot read the file"),
@@ -174,7 +270,10 @@ BAD_MODELS = [
     (("mass = 2005.0", "mass = 0.0"), "bus.mass: expected a positive number"),
     (('name = "haloe.elevation"', 'name = "sad.angle"'), "'sad.angle' names an existing output"),
     (('name = "haloe.elevation"', 'name = "haloe.elev ation"'), "output[8].name: expected a name"),
-    (('inputs = ["bus.attitude", "bus.rate_error"]', 'inputs = ["bus.attitude", "bus.rates"]'), "unknown signal 'bus.rates'"),
+    (
+        ('inputs = ["bus.attitude", "bus.rate_error"]', 'inputs = ["bus.attitude", "bus.rates"]'),
+        "unknown signal 'bus.rates'",
+    ),
 ]
 
 
@@ -205,6 +304,13 @@ def test_validate_prints_the_study_table(tmp_path):
     assert "sad-start (" in out.stdout and "roll-rate rise after the drive starts" in out.stdout
     assert "pitch peak while tracking (0.3-3 Hz): HALOE never tracked" in out.stdout  # it tracks from 95.5 s
     # the study's figures, redrawn
-    for fig in ("fig4_mls_antenna", "fig5_roll", "fig6_roll_jitter", "fig7_haloe_elevation", "fig8_pitch_spectrum",
-                "fig10_sad_start", "fig11_sad_steady"):
+    for fig in (
+        "fig4_mls_antenna",
+        "fig5_roll",
+        "fig6_roll_jitter",
+        "fig7_haloe_elevation",
+        "fig8_pitch_spectrum",
+        "fig10_sad_start",
+        "fig11_sad_steady",
+    ):
         assert (tmp_path / f"{fig}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from modelgen.modal import ModalData, from_lumped_masses
-from modelgen.spec import FlexibleBody, Joint, RigidBody, Spacecraft
+from csisynth.modelgen.description.spec import FlexibleBody, Joint, RigidBody, Spacecraft
+from csisynth.modelgen.structure.modal import ModalData, from_lumped_masses
 
 
 def _oscillation_frequencies(A: np.ndarray) -> np.ndarray:
@@ -22,14 +22,22 @@ def test_single_mode_appendage_on_free_hub(compile_plant):
     no first moment and no translational participation)."""
     J_hub, J_app, l, f = 300.0, 50.0, 6.0, 0.5
     modal = ModalData(
-        frequency=np.array([f]), damping=np.array([0.0]), mass=20.0, first_moment=np.zeros(3),
-        inertia=np.diag([10.0, 10.0, J_app]), translation_participation=np.zeros((3, 1)),
-        rotation_participation=np.array([[0.0], [0.0], [l]]), node_names=("root",),
-        node_positions=np.zeros((1, 3)), node_translation=np.zeros((1, 3, 1)), node_rotation=np.zeros((1, 3, 1)),
+        frequency=np.array([f]),
+        damping=np.array([0.0]),
+        mass=20.0,
+        first_moment=np.zeros(3),
+        inertia=np.diag([10.0, 10.0, J_app]),
+        translation_participation=np.zeros((3, 1)),
+        rotation_participation=np.array([[0.0], [0.0], [l]]),
+        node_names=("root",),
+        node_positions=np.zeros((1, 3)),
+        node_translation=np.zeros((1, 3, 1)),
+        node_rotation=np.zeros((1, 3, 1)),
     )
     hub = RigidBody("bus", 500.0, (0.0, 0.0, 0.0), ((400.0, 0, 0), (0, 450.0, 0), (0, 0, J_hub)), {"root": (0, 0, 0)})
-    craft = Spacecraft("hub", hub, flexible_bodies=(FlexibleBody("panel", modal),),
-                       joints=(Joint("mount", "bus", "root", "panel"),))
+    craft = Spacecraft(
+        "hub", hub, flexible_bodies=(FlexibleBody("panel", modal),), joints=(Joint("mount", "bus", "root", "panel"),)
+    )
     plant = compile_plant(craft)
     p = plant.parameters.nominal()
     A = plant.state_jacobian(0.0, plant.states.nominal(), plant.discrete.nominal(), plant.inputs.nominal(), p)
@@ -49,8 +57,13 @@ def _spinning_craft(second_order: bool) -> Spacecraft:
     shapes[0, 0, 0], shapes[1, 0, 0] = 1.0, -1.0
     modal = from_lumped_masses([M_TIP / 2, M_TIP / 2], [[R, 0, 0], [-R, 0, 0]], shapes, [F_N], 0.0, ("a", "b"))
     hub = RigidBody("bus", 100.0, (0.0, 0.0, 0.0), ((60.0, 0, 0), (0, 70.0, 0), (0, 0, J_HUB)), {"c": (0, 0, 0)})
-    return Spacecraft("spinner", hub, flexible_bodies=(FlexibleBody("rotor", modal),),
-                      joints=(Joint("mount", "bus", "c", "rotor"),), second_order_terms=second_order)
+    return Spacecraft(
+        "spinner",
+        hub,
+        flexible_bodies=(FlexibleBody("rotor", modal),),
+        joints=(Joint("mount", "bus", "c", "rotor"),),
+        second_order_terms=second_order,
+    )
 
 
 @pytest.mark.parametrize("second_order", [True, False])
@@ -75,7 +88,11 @@ def test_second_order_terms_spinning_deformed(compile_plant, second_order):
     assert np.max(np.abs(xdot[plant.states.index("rotor.eta_dot")])) < 1e-12
     assert np.max(np.abs(xdot[plant.states.index("bus.rate")])) < 1e-12
     A = plant.state_jacobian(0.0, x, *args)
-    keep = [plant.states.index("bus.rate[2]"), plant.states.index("rotor.eta[0]"), plant.states.index("rotor.eta_dot[0]")]
+    keep = [
+        plant.states.index("bus.rate[2]"),
+        plant.states.index("rotor.eta[0]"),
+        plant.states.index("rotor.eta_dot[0]"),
+    ]
     others = [i for i in range(plant.states.size) if i not in keep and i >= plant.states.index("bus.velocity[0]")]
     # by symmetry the spin/radial subsystem is decoupled from the other rates and velocities
     assert np.max(np.abs(A[np.ix_(keep, others)])) < 1e-12

@@ -8,11 +8,11 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 import pytest
-
-from modelgen import codegen, synthesis
-from modelgen.errors import ToolchainError
 from models import observatory
-from sim.plant import Plant, PlantError
+
+from csisynth.modelgen.compiler import codegen, synthesis
+from csisynth.modelgen.contract.errors import ToolchainError
+from csisynth.runtime.plant import Plant, PlantError
 
 
 @pytest.fixture(scope="module")
@@ -38,11 +38,13 @@ def test_compiled_equals_symbolic(craft, compile_plant):
         u = rng.normal(size=plant.inputs.size)
         # parameters perturbed around nominal, so that masses stay physical
         p = plant.parameters.nominal() * (1 + 0.05 * rng.normal(size=plant.parameters.size))
-        for compiled, symbolic in ((plant.xdot(t, x, zd, u, p), sym_ode(t, x, zd, u, p)),
-                                   (plant.y(t, x, zd, u, p), sym_y(t, x, zd, u, p)),
-                                   (plant.mass_matrix(t, x, zd, u, p), sym_M(t, x, zd, u, p)),
-                                   (plant.y(t, x, zd, u, p), saved_y(t, x, zd, u, p)),
-                                   (np.array(sampled_xdot(t, x, zd, u, p)).ravel(), sym_ode(t, x, zd, u, p))):
+        for compiled, symbolic in (
+            (plant.xdot(t, x, zd, u, p), sym_ode(t, x, zd, u, p)),
+            (plant.y(t, x, zd, u, p), sym_y(t, x, zd, u, p)),
+            (plant.mass_matrix(t, x, zd, u, p), sym_M(t, x, zd, u, p)),
+            (plant.y(t, x, zd, u, p), saved_y(t, x, zd, u, p)),
+            (np.array(sampled_xdot(t, x, zd, u, p)).ravel(), sym_ode(t, x, zd, u, p)),
+        ):
             symbolic = np.array(symbolic).reshape(np.shape(compiled))
             # the C code and CasADi's virtual machine run the same operations in the same
             # order; 1e-12 relative leaves room only for libm differences in sin/cos
@@ -114,13 +116,16 @@ def test_missing_compiler_is_a_clear_error(tmp_path, monkeypatch):
 def test_fingerprint_ignores_last_bit_noise_but_not_changes():
     """Values derived from the modal files differ in their last bits with the BLAS threading;
     the same model must not look changed (it would regenerate for nothing), a real change must."""
-    from modelgen.codegen import fingerprint
+    from csisynth.modelgen.compiler.codegen import fingerprint
 
     craft = observatory()
     boom = craft.flexible_bodies[0]
     noisy = replace(boom.modal, rotation_participation=boom.modal.rotation_participation * (1 + 1e-13))
-    same = replace(craft, flexible_bodies=(replace(boom, modal=noisy), *craft.flexible_bodies[1:]),
-                   bus=replace(craft.bus, mass=craft.bus.mass * (1 + 1e-14)))
+    same = replace(
+        craft,
+        flexible_bodies=(replace(boom, modal=noisy), *craft.flexible_bodies[1:]),
+        bus=replace(craft.bus, mass=craft.bus.mass * (1 + 1e-14)),
+    )
     assert fingerprint(same) == fingerprint(craft)
     changed = replace(craft, bus=replace(craft.bus, mass=craft.bus.mass * (1 + 1e-3)))
     assert fingerprint(changed) != fingerprint(craft)

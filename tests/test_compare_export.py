@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from sim.compare import ComparisonError
-from sim.jitter import ARCSEC_PER_RAD, peak_to_peak
-from sim.results import ResultFileError, UnknownSignalError, read_result
 from test_report import ROLL_AMPLITUDE, ROLL_HZ, run, write_synthetic
+
+from csisynth.analysis.jitter import ARCSEC_PER_RAD, peak_to_peak
+from csisynth.report.compare import ComparisonError
+from csisynth.runtime.results import ResultFileError, UnknownSignalError, read_result
 
 ROOT = Path(__file__).resolve().parents[1]
 DEG = np.pi / 180
@@ -46,8 +46,13 @@ def test_export_writes_every_component_with_units(result, tmp_path):
     assert run("export", result, "--out", tmp_path / "all.csv", "--quiet") == 0
     with (tmp_path / "all.csv").open() as f:
         rows = list(csv.reader(f))
-    assert rows[0][:5] == ["time [s]", "bus.attitude[0] [rad]", "bus.attitude[1] [rad]", "bus.attitude[2] [rad]",
-                           "bus.rate[0] [rad/s]"]
+    assert rows[0][:5] == [
+        "time [s]",
+        "bus.attitude[0] [rad]",
+        "bus.attitude[1] [rad]",
+        "bus.attitude[2] [rad]",
+        "bus.rate[0] [rad/s]",
+    ]
     assert rows[0][-1] == "mls_scan.angle [rad]" and len(rows[0]) == 1 + 3 + 3 + 3 + 1
     data = np.array(rows[1:], dtype=float)
     r = read_result(result)
@@ -66,8 +71,21 @@ def test_export_selected_components_to_stdout(result, capsys):
 def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):
     telemetry = flight_csv(tmp_path / "flight.csv")
     out = tmp_path / "cmp"
-    assert run("compare", result, telemetry, "--map", "bus.rate[0]=gyro_x", "--scale", f"gyro_x={DEG!r}",
-               "--out", out, "--quiet") == 0
+    assert (
+        run(
+            "compare",
+            result,
+            telemetry,
+            "--map",
+            "bus.rate[0]=gyro_x",
+            "--scale",
+            f"gyro_x={DEG!r}",
+            "--out",
+            out,
+            "--quiet",
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert text == (out / "jitter.txt").read_text()
     assert text.startswith("bus.rate[0] vs gyro_x [rad/s] (values in arcsec/s)")
@@ -85,14 +103,28 @@ def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):
 def test_compare_an_export_of_the_run_with_itself(result, tmp_path, capsys):
     exported = tmp_path / "sim.csv"
     run("export", result, "--signals", "bus.attitude", "--out", exported, "--quiet")
-    assert run("compare", result, exported, "--map", "bus.attitude[0]=bus.attitude[0]", "--window", "0.4",
-               "--out", tmp_path / "cmp", "--quiet") == 0
+    assert (
+        run(
+            "compare",
+            result,
+            exported,
+            "--map",
+            "bus.attitude[0]=bus.attitude[0]",
+            "--window",
+            "0.4",
+            "--out",
+            tmp_path / "cmp",
+            "--quiet",
+        )
+        == 0
+    )
     rows = capsys.readouterr().out.splitlines()[2:]
     pp = next(line for line in rows if line.startswith("peak-to-peak")).split()[-2:]
     assert pp[0] == pp[1]
     r = read_result(result)
-    assert float(pp[0]) == pytest.approx(peak_to_peak(r.time, r.signals["bus.attitude"][:, 0], 0.4)
-                                         * ARCSEC_PER_RAD, rel=1e-3)
+    assert float(pp[0]) == pytest.approx(
+        peak_to_peak(r.time, r.signals["bus.attitude"][:, 0], 0.4) * ARCSEC_PER_RAD, rel=1e-3
+    )
 
 
 def _bad_files(tmp: Path) -> None:
@@ -107,33 +139,71 @@ MAP = ("--map", "bus.rate[0]=gyro_x")
 BAD = [
     (("report", "missing.h5"), ResultFileError, "missing.h5: no such result file"),
     (("report", "{run}", "--out", "flight.csv"), FileExistsError, "--out flight.csv: exists and is not a folder"),
-    (("export", "{run}", "--signals", "bus.rat"), UnknownSignalError, "unknown signal 'bus.rat'; did you mean bus.rate"),
-    (("export", "{run}", "--signals", "bus.rate[3]"), UnknownSignalError,
-     "'bus.rate[3]': index out of range (signal 'bus.rate' has 3 components, 0..2)"),
+    (
+        ("export", "{run}", "--signals", "bus.rat"),
+        UnknownSignalError,
+        "unknown signal 'bus.rat'; did you mean bus.rate",
+    ),
+    (
+        ("export", "{run}", "--signals", "bus.rate[3]"),
+        UnknownSignalError,
+        "'bus.rate[3]': index out of range (signal 'bus.rate' has 3 components, 0..2)",
+    ),
     (("export", "{run}", "--signals", "mls_scan.angle[1]"), UnknownSignalError, "is a scalar; drop the index"),
     (("export", "{run}", "--signals", "bus.rate[-1]"), UnknownSignalError, "expected LABEL or LABEL[INDEX]"),
     (("compare", "{run}", "nowhere.csv", *MAP), ComparisonError, "nowhere.csv: no such telemetry file"),
-    (("compare", "{run}", "flight.csv", "--map", "bus.rate[0]=gyro_q"), ComparisonError,
-     "flight.csv: no column 'gyro_q' (columns: time, gyro_x, status)"),
+    (
+        ("compare", "{run}", "flight.csv", "--map", "bus.rate[0]=gyro_q"),
+        ComparisonError,
+        "flight.csv: no column 'gyro_q' (columns: time, gyro_x, status)",
+    ),
     (("compare", "{run}", "flight.csv", *MAP, "--time-column", "t"), ComparisonError, "no column 't'"),
-    (("compare", "{run}", "backwards.csv", *MAP), ComparisonError,
-     "backwards.csv line 4: time 0.1 s does not increase (line 3 has 0.1 s)"),
-    (("compare", "{run}", "text.csv", *MAP), ComparisonError, "text.csv line 3, column 'gyro_x': 'n/a' is not a number"),
+    (
+        ("compare", "{run}", "backwards.csv", *MAP),
+        ComparisonError,
+        "backwards.csv line 4: time 0.1 s does not increase (line 3 has 0.1 s)",
+    ),
+    (
+        ("compare", "{run}", "text.csv", *MAP),
+        ComparisonError,
+        "text.csv line 3, column 'gyro_x': 'n/a' is not a number",
+    ),
     (("compare", "{run}", "ragged.csv", *MAP), ComparisonError, "ragged.csv line 3: 1 cells, the header has 2"),
-    (("compare", "{run}", "flight.csv", "--map", "bus.rte[0]=gyro_x"), UnknownSignalError,
-     "unknown signal 'bus.rte'; did you mean bus.rate"),
-    (("compare", "{run}", "flight.csv", "--map", "bus.rate=gyro_x"), UnknownSignalError,
-     "'bus.rate' has 3 components; map one of them (bus.rate[0] .. bus.rate[2])"),
-    (("compare", "{run}", "later.csv", *MAP), ComparisonError,
-     "no overlap in time: the result spans 0 .. 200 s, later.csv 300 .. 300.2 s"),
-    (("compare", "{run}", "flight.csv", "--map", "bus.rate[0]"), ComparisonError,
-     "--map 'bus.rate[0]': expected LABEL=COLUMN"),
-    (("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_x=deg"), ComparisonError,
-     "--scale gyro_x=deg: 'deg' is not a number"),
-    (("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_y=2"), ComparisonError,
-     "--scale gyro_y: neither the time column nor a mapped column (mapped: gyro_x)"),
-    (("compare", "{run}", "flight.csv", *MAP, "--window", "500"), ComparisonError,
-     "--window 500 s is longer than the common time span (99.9 s)"),
+    (
+        ("compare", "{run}", "flight.csv", "--map", "bus.rte[0]=gyro_x"),
+        UnknownSignalError,
+        "unknown signal 'bus.rte'; did you mean bus.rate",
+    ),
+    (
+        ("compare", "{run}", "flight.csv", "--map", "bus.rate=gyro_x"),
+        UnknownSignalError,
+        "'bus.rate' has 3 components; map one of them (bus.rate[0] .. bus.rate[2])",
+    ),
+    (
+        ("compare", "{run}", "later.csv", *MAP),
+        ComparisonError,
+        "no overlap in time: the result spans 0 .. 200 s, later.csv 300 .. 300.2 s",
+    ),
+    (
+        ("compare", "{run}", "flight.csv", "--map", "bus.rate[0]"),
+        ComparisonError,
+        "--map 'bus.rate[0]': expected LABEL=COLUMN",
+    ),
+    (
+        ("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_x=deg"),
+        ComparisonError,
+        "--scale gyro_x=deg: 'deg' is not a number",
+    ),
+    (
+        ("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_y=2"),
+        ComparisonError,
+        "--scale gyro_y: neither the time column nor a mapped column (mapped: gyro_x)",
+    ),
+    (
+        ("compare", "{run}", "flight.csv", *MAP, "--window", "500"),
+        ComparisonError,
+        "--window 500 s is longer than the common time span (99.9 s)",
+    ),
     (("compare", "{run}", "flight.csv", *MAP, "--window", "0"), ComparisonError, "--window 0: must be > 0 s"),
 ]
 
@@ -148,18 +218,25 @@ def test_bad_input_is_one_line_naming_the_problem(result, tmp_path, monkeypatch,
 
 
 def test_csi_main_runs_the_results_commands(result, tmp_path):
-    """Through `sim.cli.main`: success, and a user error as one line with exit code 2."""
+    """Through `csisynth.cli.main.main`: success, and a user error as one line with exit code 2."""
     flight_csv(tmp_path / "flight.csv")
 
     def csi(*argv):
-        code = f"import sys; from sim.cli import main; sys.exit(main({[str(a) for a in argv]!r}))"
-        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
+        code = f"import sys; from csisynth.cli.main import main; sys.exit(main({[str(a) for a in argv]!r}))"
+        return subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            timeout=120,
+        )
 
     ok = csi("export", result, "--signals", "bus.rate", "--out", tmp_path / "rates.csv")
     assert ok.returncode == 0, ok.stderr
     assert ok.stderr.strip() == f"3 columns -> {tmp_path / 'rates.csv'}"
     bad = csi("compare", result, tmp_path / "flight.csv", "--map", "bus.rate[0]=gyro_q")
     assert bad.returncode == 2
-    assert bad.stderr.strip().splitlines() == [f"csi: error: {tmp_path / 'flight.csv'}: no column 'gyro_q' "
-                                               "(columns: time, gyro_x, status)"]
+    assert bad.stderr.strip().splitlines() == [
+        f"csi: error: {tmp_path / 'flight.csv'}: no column 'gyro_q' (columns: time, gyro_x, status)"
+    ]

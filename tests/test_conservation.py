@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
 from models import observatory
-from sim.run import IntegratorSettings, Stepper
+
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 # CVODES at reltol 1e-12 keeps the global error of 100 s of motion near 1e-10 relative
 # (measured 3e-10 on the drift of H at 1e-12, 1e-8 at 1e-10): tight enough to see a
@@ -14,14 +14,16 @@ TIGHT = IntegratorSettings(reltol=1e-12, abstol=1e-14, log_substeps=2)
 
 
 def initial_state(plant):
-    return plant.states.vector({
-        "bus.velocity": [0.02, -0.01, 0.03],
-        "bus.rate": [0.01, -0.02, 0.015],
-        "boom.eta_dot": [0.02, -0.03, 0.01],
-        "array.eta": [0.01, 0.0],
-        "rw_x.speed": 50.0,
-        "rw_y.speed": -30.0,
-    })
+    return plant.states.vector(
+        {
+            "bus.velocity": [0.02, -0.01, 0.03],
+            "bus.rate": [0.01, -0.02, 0.015],
+            "boom.eta_dot": [0.02, -0.03, 0.01],
+            "array.eta": [0.01, 0.0],
+            "rw_x.speed": 50.0,
+            "rw_y.speed": -30.0,
+        }
+    )
 
 
 def test_angular_momentum_conserved_with_kinematic_gimbal_and_modes(compile_plant):
@@ -66,8 +68,9 @@ def test_thruster_force_and_moment_change_the_momenta(compile_plant):
     logged force and moment (8 ms samples: quadrature error far below the tolerance)."""
     from dataclasses import replace
 
-    from modelgen.spec import Thruster
     from scipy.integrate import simpson
+
+    from csisynth.modelgen.description.spec import Thruster
 
     craft = observatory(kinematic=True, damping=0.01)
     craft = replace(craft, thrusters=(Thruster("jet", "bus", "tip_of_bus", (0.0, 0.6, 0.8), max_force=20.0),))
@@ -77,9 +80,13 @@ def test_thruster_force_and_moment_change_the_momenta(compile_plant):
     t = traj.time
     q = traj.signal("bus.quaternion")
     w, x, y, z = q.T
-    C = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]).transpose(2, 0, 1)
+    C = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    ).transpose(2, 0, 1)
     force = C @ (5.0 * np.array([0.0, 0.6, 0.8]))
     arm = traj.signal("bus.position") + C @ np.array([1.0, 0.0, 0.0])
     P, H = traj.signal("system.linear_momentum"), traj.signal("system.angular_momentum")

@@ -7,7 +7,6 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-
 from models import disturbed, observatory
 from test_numpy_model import random_state
 
@@ -17,9 +16,13 @@ TORQUE = np.array([-3.0, 4.0, 9.0])  # N m
 
 def quaternion_dcm(q):
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def momentum_rates(plant, t, x, u):
@@ -73,12 +76,22 @@ def test_momentum_rates_are_the_applied_force_and_moment(compile_plant, second_o
         np.testing.assert_allclose(dH, np.cross(arm, C_ib @ FORCE) + C_ib @ TORQUE, rtol=0, atol=1e-8)
 
 
-FREE_SPEEDS = ("bus.velocity", "bus.rate", "boom.eta_dot", "array.eta_dot", "gimbal.axis0.rate",
-               "gimbal.axis1.rate", "sad.axis0.rate", "rw_x.speed", "rw_y.speed")
+FREE_SPEEDS = (
+    "bus.velocity",
+    "bus.rate",
+    "boom.eta_dot",
+    "array.eta_dot",
+    "gimbal.axis0.rate",
+    "gimbal.axis1.rate",
+    "sad.axis0.rate",
+    "rw_x.speed",
+    "rw_y.speed",
+)
 
 
-@pytest.mark.parametrize("force,torque", [(FORCE, np.zeros(3)), (np.zeros(3), TORQUE), (FORCE, TORQUE)],
-                         ids=["force", "torque", "both"])
+@pytest.mark.parametrize(
+    "force,torque", [(FORCE, np.zeros(3)), (np.zeros(3), TORQUE), (FORCE, TORQUE)], ids=["force", "torque", "both"]
+)
 def test_generalised_force_at_a_flexible_node_at_rest(compile_plant, force, torque):
     """At rest and undeformed (no velocity terms, no elastic or drive forces) M u' = Q, with Q
     in closed form from the node's position r (bus frame), mode shapes Phi and slopes Psi:

@@ -8,15 +8,15 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
+from models import observatory
 from scipy.integrate import solve_ivp
 
-from modelgen import codegen
-from modelgen.spec import Block
-from models import observatory
-from sim import exponential
-from sim.exponential import KINK_RESOLUTION, kink_plan
-from sim.plant import PlantError
-from sim.run import IntegratorSettings, SimulationError, Stepper, _held_by_ode
+from csisynth.modelgen.compiler import codegen
+from csisynth.modelgen.description.spec import Block
+from csisynth.runtime import exponential
+from csisynth.runtime.exponential import KINK_RESOLUTION, kink_plan
+from csisynth.runtime.plant import PlantError
+from csisynth.runtime.run import IntegratorSettings, SimulationError, Stepper, _held_by_ode
 
 
 def _run(plant, settings, duration=20.0):
@@ -39,7 +39,8 @@ def test_rk4_fast_path_agrees_with_cvodes(compile_plant):
     coarse = _run(plant, IntegratorSettings(method="rk4", rk_steps_per_tick=4))
     # and the comparison can fail: at four steps per tick (still stable) the error is visible
     assert np.max(np.abs(coarse.signal("boom.eta") - reference.signal("boom.eta"))) > 1e-4 * np.max(
-        np.abs(reference.signal("boom.eta")))
+        np.abs(reference.signal("boom.eta"))
+    )
 
 
 def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_plant):
@@ -55,7 +56,7 @@ def test_a_diverging_run_fails_with_the_time_and_keeps_the_good_part(compile_pla
 
 def _etd_library(A, g, folder, update=None):
     """A library of the ode x' = A x + g(t, x, zd) with the compiled tick loop of every
-    generated library (modelgen/tickloop.c): no inputs or parameters; the discrete state zd
+    generated library (modelgen/compiler/tickloop.c): no inputs or parameters; the discrete state zd
     (one entry) follows ``update(tick, zd)`` if given, else there is none; outputs x (and, as
     every library's outputs, xdot)."""
     folder.mkdir(exist_ok=True)
@@ -63,10 +64,14 @@ def _etd_library(A, g, folder, update=None):
     zd = ca.SX.sym("zd", 1 if update else 0)
     xdot = ca.mtimes(ca.DM(A), x) + g(t, x, zd)
     zd_next = update(tick, zd) if update else none
-    fns = [ca.Function("ode", [t, x, none, zd, none], [xdot, none, none, none]),
-           ca.Function("update", [t, tick, x, zd, none, none], [zd_next]),
-           ca.Function("outputs", [t, x, zd, none, none], [x, xdot])]
-    return codegen.compile_library(codegen.find_compiler(), codegen.write_sources(fns, folder, "etd"), folder / "etd.so")
+    fns = [
+        ca.Function("ode", [t, x, none, zd, none], [xdot, none, none, none]),
+        ca.Function("update", [t, tick, x, zd, none, none], [zd_next]),
+        ca.Function("outputs", [t, x, zd, none, none], [x, xdot]),
+    ]
+    return codegen.compile_library(
+        codegen.find_compiler(), codegen.write_sources(fns, folder, "etd"), folder / "etd.so"
+    )
 
 
 def _etd_solve(A, g, x0, h, n, folder, kinks=(), held=(), update=None, zd0=()):
@@ -82,7 +87,7 @@ def _modes(*frequencies_hz, zeta=0.005):
     A = np.zeros((2 * len(frequencies_hz),) * 2)
     for k, f in enumerate(frequencies_hz):
         w = 2 * np.pi * f
-        A[2 * k, 2 * k + 1], A[2 * k + 1, 2 * k], A[2 * k + 1, 2 * k + 1] = 1.0, -w**2, -2 * zeta * w
+        A[2 * k, 2 * k + 1], A[2 * k + 1, 2 * k], A[2 * k + 1, 2 * k + 1] = 1.0, -(w**2), -2 * zeta * w
     return A
 
 
@@ -113,12 +118,12 @@ def test_etd_is_third_order_in_a_smooth_forcing(tmp_path):
     9.3). With a nonlinear N the error's components change sign with h and the ratios scatter
     (measured 4.8 to 34 for -30 x^2 here), so the order is read off a forcing in t."""
     A = np.array([[0.0, 1.0], [-400.0, -0.4]])
+
     def rest(t, x, zd=None):
         return ca.vertcat(0, 50 * ca.sin(3 * t)) if isinstance(x, ca.SX) else np.array([0.0, 50 * np.sin(3 * t)])
 
     x0 = np.array([0.05, 0.0])
-    ref = solve_ivp(lambda t, x: A @ x + rest(t, x), (0, 2.0), x0, method="DOP853", rtol=2.5e-14,
-                    atol=1e-16).y[:, -1]
+    ref = solve_ivp(lambda t, x: A @ x + rest(t, x), (0, 2.0), x0, method="DOP853", rtol=2.5e-14, atol=1e-16).y[:, -1]
     errors = [np.linalg.norm(_etd_solve(A, rest, x0, 2.0 / n, n, tmp_path / str(n))[-1] - ref) for n in (80, 160, 320)]
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all((ratios > 7.0) & (ratios < 10.5)), ratios
@@ -136,8 +141,9 @@ def test_etd_splits_a_step_at_a_kink_of_the_forcing(tmp_path):
     told = _etd_solve(A, g, x0, h, n, tmp_path / "told", kinks=[tau])
     blind = _etd_solve(A, g, x0, h, n, tmp_path / "blind")
     x_tau = _forced(A, x0, tau)
-    exact = np.array([_forced(A, x0, k * h) if k * h <= tau else _forced(A, x_tau, k * h - tau, slope=c)
-                      for k in range(n + 1)])
+    exact = np.array(
+        [_forced(A, x0, k * h) if k * h <= tau else _forced(A, x_tau, k * h - tau, slope=c) for k in range(n + 1)]
+    )
     scale = np.max(np.abs(exact))
     np.testing.assert_allclose(told, exact, rtol=0, atol=1e-10 * scale)  # round-off, as above
     assert np.max(np.abs(blind - exact)) > 1e-4 * scale  # the chord through the kink
@@ -170,8 +176,10 @@ def test_etd_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(comp
 
     def errors(q):
         run = _run(plant, IntegratorSettings(method="etd", log_substeps=4, etd_steps_per_substep=q))
-        return {label: np.max(np.abs(run.signal(label) - reference.signal(label))) / np.max(np.abs(
-            reference.signal(label))) for label in ("bus.attitude", "bus.rate", "boom.eta", "gimbal.torque")}
+        return {
+            label: np.max(np.abs(run.signal(label) - reference.signal(label))) / np.max(np.abs(reference.signal(label)))
+            for label in ("bus.attitude", "bus.rate", "boom.eta", "gimbal.torque")
+        }
 
     one, two = errors(1), errors(2)
     # etd at h = 0.032 s: the modes are exact; what is left is third order in the variation of the
@@ -201,7 +209,9 @@ def test_etd_remakes_its_matrices_for_another_run_start(compile_plant):
     stiffer[plant.parameters.scalar_index("boom.frequency[0]")] *= 1.5
     x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
     for params in (p, stiffer, p):
-        np.testing.assert_array_equal(shared.run(5.0, x0=x0, p=params).y, Stepper(plant, settings).run(5.0, x0=x0, p=params).y)
+        np.testing.assert_array_equal(
+            shared.run(5.0, x0=x0, p=params).y, Stepper(plant, settings).run(5.0, x0=x0, p=params).y
+        )
     assert not np.allclose(shared.run(5.0, x0=x0, p=stiffer).y, shared.run(5.0, x0=x0, p=p).y)
 
 
@@ -211,8 +221,10 @@ def test_etd_steps_do_not_depend_on_the_chunks(compile_plant):
     chunk tick by tick and relies on it)."""
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
-    runs = [Stepper(plant, IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=c)).run(10.0, x0=x0)
-            for c in (500, 7)]
+    runs = [
+        Stepper(plant, IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=c)).run(10.0, x0=x0)
+        for c in (500, 7)
+    ]
     np.testing.assert_array_equal(runs[0].y, runs[1].y)
     np.testing.assert_array_equal(runs[0].x_final, runs[1].x_final)
 
@@ -223,8 +235,14 @@ def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
         Stepper(plant, IntegratorSettings(method="etd"), differentiable=True)
     craft = observatory(kinematic=False, damping=0.01)
     drive = next(j for j in craft.joints if j.drives and j.drives[0].kind == "dynamic")
-    pulses = Block("pan_drive", "stepper", 0.128, (), (f"{drive.name}.axis0.motor_rate",),
-                   {"step_angle": 0.01, "step_time": 0.02, "pulse_rate": 5.0})
+    pulses = Block(
+        "pan_drive",
+        "stepper",
+        0.128,
+        (),
+        (f"{drive.name}.axis0.motor_rate",),
+        {"step_angle": 0.01, "step_time": 0.02, "pulse_rate": 5.0},
+    )
     stepped = compile_plant(dataclasses.replace(craft, blocks=(pulses,)))
     with pytest.raises(PlantError, match="cannot follow the pulses of stepper block 'pan_drive'"):
         Stepper(stepped, IntegratorSettings(method="etd")).run(1.0)
@@ -273,4 +291,3 @@ def test_kink_plan_marks_the_steps_with_a_kink():
     plan = kink_plan([2 * h * (1 + 1e-12), (3 + 3 / 8) * h, (5 + 0.5) * h, (5 + 0.25) * h, -0.01, 8 * h], 0.0, h, 8)
     assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4, -1, -1]
     assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
-

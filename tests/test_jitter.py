@@ -1,4 +1,4 @@
-"""Tests of sim.jitter: time-domain metrics against closed forms and frequency-domain weights."""
+"""Tests of csisynth.analysis.jitter: time-domain metrics against closed forms and frequency-domain weights."""
 
 import math
 
@@ -6,15 +6,18 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from sim import jitter
-from sim.jitter import Weight
+from csisynth.analysis import jitter
+from csisynth.analysis.jitter import Weight
 
 METRICS = ("ape", "mpe", "rpe", "stability", "pde")
 
 
 def _weight(metric, window, ts):
-    return Weight(metric, window=window if metric in ("mpe", "rpe", "pde") else None,
-                  ts=ts if metric in ("stability", "pde") else None)
+    return Weight(
+        metric,
+        window=window if metric in ("mpe", "rpe", "pde") else None,
+        ts=ts if metric in ("stability", "pde") else None,
+    )
 
 
 def _time_rms(metric, t, y, window, ts):
@@ -117,8 +120,9 @@ def test_filtered_white_noise_time_domain_within_statistical_error():
     q = 2 * a * sigma**2
     phi = math.exp(-a * h)
     rng = np.random.default_rng(12345)
-    x, _ = signal.lfilter([sigma * math.sqrt(1 - phi**2)], [1, -phi], rng.standard_normal(n),
-                          zi=[phi * sigma * rng.standard_normal()])
+    x, _ = signal.lfilter(
+        [sigma * math.sqrt(1 - phi**2)], [1, -phi], rng.standard_normal(n), zi=[phi * sigma * rng.standard_normal()]
+    )
     t = h * np.arange(n)
     omega = np.concatenate(([0.0], np.geomspace(1e-4, 1e4, 3000)))
     psd = q / (omega**2 + a**2)
@@ -185,7 +189,8 @@ def test_psd_sides_and_validation():
     s = 1 / (1 + omega**2)
     weight = Weight("rpe", window=0.5)
     assert jitter.rms_from_psd(omega, 2 * s, weight, sides="one") == pytest.approx(
-        jitter.rms_from_psd(omega, s, weight, sides="two"), rel=1e-14)
+        jitter.rms_from_psd(omega, s, weight, sides="two"), rel=1e-14
+    )
     with pytest.raises(ValueError, match="sides"):
         jitter.rms_from_psd(omega, s, weight, sides="both")
     with pytest.raises(ValueError, match="omega must be strictly increasing"):
@@ -210,13 +215,15 @@ def test_nonuniform_and_non_dividing_steps_are_resampled():
     np.testing.assert_allclose(np.diff(tc), 0.125, rtol=1e-9)
     t_native = 0.125 * np.arange(6143)
     assert jitter.rpe(t, a * np.sin(w * t), 2.0).rms == pytest.approx(
-        jitter.rpe(t_native, a * np.sin(w * t_native), 2.0).rms, rel=2.1e-3)
+        jitter.rpe(t_native, a * np.sin(w * t_native), 2.0).rms, rel=2.1e-3
+    )
     rng = np.random.default_rng(3)
     t_irregular = np.sort(np.concatenate(([0.0, t[-1]], rng.uniform(0, t[-1], 6000))))
     # p-p of a 2 s window centred on a zero crossing; the resampled step (2/16 s) puts a window within
     # h/2 of it and interpolation costs <= (ω · 0.128)² / 8 ~ 2.6e-4: 5e-4 in all.
     assert jitter.peak_to_peak(t_irregular, a * np.sin(w * t_irregular), 2.0) == pytest.approx(
-        2 * a * math.sin(w * 1.0), rel=5e-4)
+        2 * a * math.sin(w * 1.0), rel=5e-4
+    )
 
 
 def test_edge_cases_raise_clear_errors():

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim import jitter
+from csisynth.analysis import jitter
 
 A_RATE, Q = 0.7, 2.0  # 1/s, two-sided intensity
 
@@ -24,9 +24,16 @@ def _first_order(weight):
     return math.sqrt(mpe if weight.metric == "mpe" else r0 - mpe)
 
 
-@pytest.mark.parametrize("weight", [jitter.Weight("ape"), jitter.Weight("stability", ts=1.5),
-                                    jitter.Weight("mpe", window=2.0), jitter.Weight("rpe", window=2.0)],
-                         ids=lambda w: w.metric)
+@pytest.mark.parametrize(
+    "weight",
+    [
+        jitter.Weight("ape"),
+        jitter.Weight("stability", ts=1.5),
+        jitter.Weight("mpe", window=2.0),
+        jitter.Weight("rpe", window=2.0),
+    ],
+    ids=lambda w: w.metric,
+)
 def test_first_order_closed_forms(weight):
     got = jitter.rms_from_state_space([[-A_RATE]], [[1.0]], [[1.0]], weight, Q)
     # matrix exponentials and a 1x1 Lyapunov equation: round-off only
@@ -36,7 +43,7 @@ def test_first_order_closed_forms(weight):
 @pytest.mark.parametrize("ts", [0.5, 2.0, 5.0])  # Ts < Δt (overlapping windows), = Δt, > Δt
 def test_pde_of_a_lightly_damped_mode_equals_frequency_integration(ts):
     wn, zeta = 3.0, 0.02
-    a = np.array([[0.0, 1.0], [-wn**2, -2 * zeta * wn]])
+    a = np.array([[0.0, 1.0], [-(wn**2), -2 * zeta * wn]])
     b, c = np.array([[0.0], [1.0]]), np.array([[1.0, 0.0]])
     weight = jitter.Weight("pde", window=2.0, ts=ts)
     exact = jitter.rms_from_state_space(a, b, c, weight)

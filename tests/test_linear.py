@@ -4,20 +4,26 @@ from __future__ import annotations
 
 import math
 
+import models
 import numpy as np
 import pytest
 from scipy import signal
 
-import models
-from modelgen.modal import ModalData
-from modelgen.spec import Block, FlexibleBody, Joint, RigidBody, Spacecraft
-from sim import jitter, linear, sensitivity
-from sim.run import IntegratorSettings, Stepper
+from csisynth.analysis import jitter, linear, sensitivity
+from csisynth.modelgen.description.spec import Block, FlexibleBody, Joint, RigidBody, Spacecraft
+from csisynth.modelgen.structure.modal import ModalData
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 # two sampled blocks with periods 2 and 3 ticks: a hyper-period of 6 ticks
 BLOCKS = (
-    Block("acs", "gain", 0.256, ("bus.attitude", "bus.rate"), ("rw_x.torque", "rw_y.torque"),
-          {"gain": [[2.0, 0.0, 0.0, 40.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 40.0, 0.0]]}),
+    Block(
+        "acs",
+        "gain",
+        0.256,
+        ("bus.attitude", "bus.rate"),
+        ("rw_x.torque", "rw_y.torque"),
+        {"gain": [[2.0, 0.0, 0.0, 40.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 40.0, 0.0]]},
+    ),
     Block("damper", "gain", 0.384, ("gimbal.rate[0]",), ("gimbal.axis0.torque",), {"gain": -5.0}),
 )
 
@@ -32,10 +38,20 @@ def op(plant):
     """Away from the nominal: rotated, spinning, deformed, with held block outputs."""
     q = np.array([0.9, 0.1, -0.2, 0.3])
     return linear.OperatingPoint.nominal(
-        plant, states={"bus.quaternion": q / np.linalg.norm(q), "bus.rate": [0.01, -0.02, 0.015],
-                       "boom.eta": [0.01, -0.02, 0.005], "array.eta_dot": [0.003, 0.001],
-                       "gimbal.axis0.angle": 0.3, "gimbal.axis1.angle": -0.2, "rw_x.speed": 50.0},
-        discrete={"acs.output": [0.01, -0.02]}, inputs={"bus.torque": [0.1, 0.0, -0.2]}, t=0.0)
+        plant,
+        states={
+            "bus.quaternion": q / np.linalg.norm(q),
+            "bus.rate": [0.01, -0.02, 0.015],
+            "boom.eta": [0.01, -0.02, 0.005],
+            "array.eta_dot": [0.003, 0.001],
+            "gimbal.axis0.angle": 0.3,
+            "gimbal.axis1.angle": -0.2,
+            "rw_x.speed": 50.0,
+        },
+        discrete={"acs.output": [0.01, -0.02]},
+        inputs={"bus.torque": [0.1, 0.0, -0.2]},
+        t=0.0,
+    )
 
 
 def _central(f, v0, scale):
@@ -111,12 +127,17 @@ def test_lifted_sampled_loop_matches_simulation(plant):
 def test_operating_point_from_a_result_is_the_simulated_state(plant, tmp_path):
     """The state a result keeps at a sample is the one the tick loop reaches there (same compiled
     loop and settings: equal to round-off), with the run's inputs and parameters."""
-    from sim.results import read_result
-    from sim.scenario import Scenario
-    from sim.session import run_scenario
+    from csisynth.runtime.results import read_result
+    from csisynth.runtime.scenario import Scenario
+    from csisynth.runtime.session import run_scenario
 
-    sc = Scenario("spin", duration=3.0, initial={"bus.rate": [0.01, -0.02, 0.015], "boom.eta": [0.01, 0.0, 0.0]},
-                  inputs={"gimbal.axis1.torque": 0.2}, parameters={"boom.damping[0]": 0.03})
+    sc = Scenario(
+        "spin",
+        duration=3.0,
+        initial={"bus.rate": [0.01, -0.02, 0.015], "boom.eta": [0.01, 0.0, 0.0]},
+        inputs={"gimbal.axis1.torque": 0.2},
+        parameters={"boom.damping[0]": 0.03},
+    )
     run_scenario(plant, sc, tmp_path / "r.h5", progress=False, log=lambda *_: None)
     res = read_result(tmp_path / "r.h5")
     op = linear.OperatingPoint.from_result(plant, res, 1.3)
@@ -140,8 +161,9 @@ def test_frequency_response_of_every_channel_equals_direct_solves(plant, op):
     """The modal sum over the split-off damped modes plus the solved rigid block is a similarity
     transform of C (jωI - A)^-1 B: equal to LU solves of the full system to round-off (the
     eigenvector condition number, ~1e3 here, times 1e-16, times the resonant peaks' gain)."""
-    sys = linear.linearize(plant, op, ["gimbal.axis1.torque", "bus.torque[2]", "acs.output[0]"],
-                           ["antenna_los.los_angle", "bus.rate"])
+    sys = linear.linearize(
+        plant, op, ["gimbal.axis1.torque", "bus.torque[2]", "acs.output[0]"], ["antenna_los.los_angle", "bus.rate"]
+    )
     omega = 2 * np.pi * np.logspace(-3, 1.5, 400)
     # the modal path is taken (not its fallback to the same solves): well-conditioned eigenvectors
     assert np.linalg.cond(np.linalg.eig(linear.SchurSplit.of(sys.A).Tf)[1]) < linear._MAX_CONDITION
@@ -151,25 +173,35 @@ def test_frequency_response_of_every_channel_equals_direct_solves(plant, op):
     assert np.max(np.abs(H - direct) / scale) < 1e-9
     for i, inp in enumerate(sys.input_labels):
         for j, out in enumerate(sys.output_labels):
-            np.testing.assert_allclose(linear.bode(sys, inp, out, omega, delay=0.05), H[:, j, i], rtol=0,
-                                       atol=1e-9 * scale[j, i])
+            np.testing.assert_allclose(
+                linear.bode(sys, inp, out, omega, delay=0.05), H[:, j, i], rtol=0, atol=1e-9 * scale[j, i]
+            )
 
 
-SINGLE = dict(J_hub=300.0, J_app=50.0, l=6.0, f=0.5, zeta=0.02)
+SINGLE = {"J_hub": 300.0, "J_app": 50.0, "l": 6.0, "f": 0.5, "zeta": 0.02}
 
 
 def _single_mode_craft():
     c = SINGLE
     modal = ModalData(
-        frequency=np.array([c["f"]]), damping=np.array([c["zeta"]]), mass=20.0, first_moment=np.zeros(3),
-        inertia=np.diag([10.0, 10.0, c["J_app"]]), translation_participation=np.zeros((3, 1)),
-        rotation_participation=np.array([[0.0], [0.0], [c["l"]]]), node_names=("root",),
-        node_positions=np.zeros((1, 3)), node_translation=np.zeros((1, 3, 1)), node_rotation=np.zeros((1, 3, 1)),
+        frequency=np.array([c["f"]]),
+        damping=np.array([c["zeta"]]),
+        mass=20.0,
+        first_moment=np.zeros(3),
+        inertia=np.diag([10.0, 10.0, c["J_app"]]),
+        translation_participation=np.zeros((3, 1)),
+        rotation_participation=np.array([[0.0], [0.0], [c["l"]]]),
+        node_names=("root",),
+        node_positions=np.zeros((1, 3)),
+        node_translation=np.zeros((1, 3, 1)),
+        node_rotation=np.zeros((1, 3, 1)),
     )
-    hub = RigidBody("bus", 500.0, (0.0, 0.0, 0.0), ((400.0, 0, 0), (0, 450.0, 0), (0, 0, c["J_hub"])),
-                    {"root": (0, 0, 0)})
-    return Spacecraft("single", hub, flexible_bodies=(FlexibleBody("panel", modal),),
-                      joints=(Joint("mount", "bus", "root", "panel"),))
+    hub = RigidBody(
+        "bus", 500.0, (0.0, 0.0, 0.0), ((400.0, 0, 0), (0, 450.0, 0), (0, 0, c["J_hub"])), {"root": (0, 0, 0)}
+    )
+    return Spacecraft(
+        "single", hub, flexible_bodies=(FlexibleBody("panel", modal),), joints=(Joint("mount", "bus", "root", "panel"),)
+    )
 
 
 def test_single_mode_bode_matches_closed_form(compile_plant):
@@ -197,9 +229,14 @@ def test_single_mode_bode_matches_closed_form(compile_plant):
     assert mode.states[0][0] in ("panel/eta_dot", "panel/eta")
 
 
-METRICS = [jitter.Weight("ape"), jitter.Weight("mpe", window=2.0), jitter.Weight("rpe", window=2.0),
-           jitter.Weight("stability", ts=5.0), jitter.Weight("pde", window=2.0, ts=5.0),
-           jitter.Weight("pde", window=2.0, ts=0.5)]
+METRICS = [
+    jitter.Weight("ape"),
+    jitter.Weight("mpe", window=2.0),
+    jitter.Weight("rpe", window=2.0),
+    jitter.Weight("stability", ts=5.0),
+    jitter.Weight("pde", window=2.0, ts=5.0),
+    jitter.Weight("pde", window=2.0, ts=0.5),
+]
 
 
 @pytest.mark.parametrize("weight", METRICS, ids=lambda w: f"{w.metric}-{w.ts}")
@@ -229,20 +266,34 @@ def test_shaped_disturbance_equals_the_series_system(plant, op):
 def test_interaction_table(plant, op, tmp_path):
     table = linear.interaction_table(plant, op)
     # sources: the free gimbal axis, the array drive and the held block outputs (wheels, gimbal damper)
-    assert table.sources == ["gimbal/axis1/torque", "sad/axis0/motor_rate", "acs/output[0]", "acs/output[1]",
-                             "damper/output"]
+    assert table.sources == [
+        "gimbal/axis1/torque",
+        "sad/axis0/motor_rate",
+        "acs/output[0]",
+        "acs/output[1]",
+        "damper/output",
+    ]
     assert table.outputs == ["antenna_los/los_angle[0]", "antenna_los/los_angle[1]"]
     assert np.all(table.ape_rms > 0) and np.all(table.rpe_rms <= table.ape_rms)
     single = linear.jitter_rms(
         linear.flexible_part(linear.linearize(plant, op, ["sad.axis0.motor_rate"], ["antenna_los.los_angle"])),
-        "sad.axis0.motor_rate", "antenna_los.los_angle[1]", jitter.Weight("ape"))
+        "sad.axis0.motor_rate",
+        "antenna_los.los_angle[1]",
+        jitter.Weight("ape"),
+    )
     assert table.ape_rms[1, 1] == pytest.approx(single, rel=1e-12)
     linear.plot_interaction(table, tmp_path / "table.png")
     assert (tmp_path / "table.png").stat().st_size > 1000
 
 
-PARAMS = ["boom.damping[0]", "boom.frequency[1]", "array.frequency[0]", "bus.inertia_zz", "antenna.mass",
-          "sad.axis0.stiffness"]
+PARAMS = [
+    "boom.damping[0]",
+    "boom.frequency[1]",
+    "array.frequency[0]",
+    "bus.inertia_zz",
+    "antenna.mass",
+    "sad.axis0.stiffness",
+]
 
 
 def test_sensitivities_equal_finite_differences(plant):
@@ -259,8 +310,9 @@ def test_sensitivities_equal_finite_differences(plant):
         assert d == pytest.approx(fd, rel=1e-6, abs=round_off), label
     # the discretised chain is the exact RMS to the linear interpolation of |H|² (16 nodes per bandwidth)
     sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
-    assert s.value == pytest.approx(linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w),
-                                  rel=1e-4)
+    assert s.value == pytest.approx(
+        linear.jitter_rms(sys, "gimbal.axis1.torque", "antenna_los.los_angle[0]", w), rel=1e-4
+    )
     assert s.chain(op.p) == s.value
     assert [r[0] for r in s.ranked()][0] in PARAMS and abs(s.ranked()[0][1]) >= abs(s.ranked()[-1][1])
 
@@ -285,20 +337,28 @@ def test_uars_sensitivities_equal_finite_differences(uars_plant):
     s = sensitivity.sensitivities(plant, op, "hrdi_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w)
     assert len(s.labels) == plant.parameters.size
     for label in [lab for lab, _, _ in s.ranked()[:4]] + ["im.frequency[8]", "im.frequency[9]", "im.damping[8]"]:
-        # σ(p) has a rounding noise of up to ~1e-10 relative on UARS (sim.sensitivity; ~1e-12 for this
+        # σ(p) has a rounding noise of up to ~1e-10 relative on UARS (csisynth.analysis.sensitivity; ~1e-12 for this
         # pair): the FD round-off is ~1e-10 / (2e-4 |elasticity|), < 1e-6 for elasticities > 0.4 (all but
         # im.damping[8], 3e-3); truncation ~1e-8
         fd, round_off = _central_chain(s, plant, op.p, label, noise=1e-10)
         assert s.derivative[s.labels.index(label)] == pytest.approx(fd, rel=1e-6, abs=round_off), label
     sys = linear.flexible_part(linear.linearize(plant, op, ["hrdi_gimbal.axis0.motor_rate"], ["sspp.los_angle"]))
-    assert s.value == pytest.approx(linear.jitter_rms(sys, "hrdi_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w),
-                                  rel=1e-4)
+    assert s.value == pytest.approx(
+        linear.jitter_rms(sys, "hrdi_gimbal.axis0.motor_rate", "sspp.los_angle[0]", w), rel=1e-4
+    )
 
 
-@pytest.mark.parametrize("weight", [jitter.Weight("ape"), jitter.Weight("mpe", window=0.5),
-                                    jitter.Weight("rpe", window=2.0), jitter.Weight("stability", ts=3.0),
-                                    jitter.Weight("pde", window=1.0, ts=5.0),
-                                    jitter.Weight("pde", window=1.0, ts=1.001)])
+@pytest.mark.parametrize(
+    "weight",
+    [
+        jitter.Weight("ape"),
+        jitter.Weight("mpe", window=0.5),
+        jitter.Weight("rpe", window=2.0),
+        jitter.Weight("stability", ts=3.0),
+        jitter.Weight("pde", window=1.0, ts=5.0),
+        jitter.Weight("pde", window=1.0, ts=1.001),
+    ],
+)
 def test_hat_weights_are_the_integrals_of_the_weight(weight):
     # intervals as frequency_grid makes them (50 per decade, up to many periods of W each: Gauss-Legendre
     # on short ones, closed forms on long ones), against 20-point Gauss-Legendre on panels of 0.5 rad
@@ -310,7 +370,7 @@ def test_hat_weights_are_the_integrals_of_the_weight(weight):
         edges = np.linspace(a, b, max(1, math.ceil(2 * (b - a) * weight.timescale)) + 1)
         mid, half = (edges[1:] + edges[:-1])[:, None] / 2, (edges[1:] - edges[:-1])[:, None] / 2
         x = (mid + half * x20).ravel()
-        f = (weight(x) * (half * w20).ravel())
+        f = weight(x) * (half * w20).ravel()
         ref[i] += f @ ((b - x) / (b - a))
         ref[i + 1] += f @ ((x - a) / (b - a))
     # to 1e-10 but where the weight's own formula cancels (1 - sinc² for rpe: ~1e-10 at 1e-3 rad/s)

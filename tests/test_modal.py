@@ -1,9 +1,9 @@
 """Modal data bookkeeping: truncation keeps the static compliance at the nodes."""
 
 import numpy as np
-
-from modelgen.structure import cantilever_modes, modal_data
 from test_structure import cantilever
+
+from csisynth.modelgen.structure.fe import cantilever_modes, modal_data
 
 
 def test_truncation_moves_dropped_modes_into_the_residual_flexibility():
@@ -19,6 +19,7 @@ def test_truncation_moves_dropped_modes_into_the_residual_flexibility():
 
     # kept modes + residual = K^-1 at the nodes, whatever the cutoff (round-off of a sum of
     # positive terms of the size of the tip compliance)
-    np.testing.assert_allclose(static_compliance(cut), static_compliance(full), rtol=1e-10,
-                               atol=1e-12 * np.abs(static_compliance(full)).max())
+    np.testing.assert_allclose(
+        static_compliance(cut), static_compliance(full), rtol=1e-10, atol=1e-12 * np.abs(static_compliance(full)).max()
+    )
     assert np.abs(cut.node_residual_flexibility - full.node_residual_flexibility).max() > 0

@@ -11,18 +11,18 @@ import textwrap
 
 import numpy as np
 import pytest
-from scipy import stats
-
 from conftest import GENERATED
-from modelgen.spec import RigidBody, Spacecraft
-from sim.batch_table import read_table
-from sim.cli import main
-from sim.dispersion import draw, parse_dispersion, resolve_dispersion, run_seeds
-from sim.montecarlo import parse_metric, run_batch
-from sim.results import read_result
-from sim.scenario import Scenario, load_scenarios
-from sim.session import run_scenario
+from scipy import stats
 from test_cli import ROOT, UARS, csi
+
+from csisynth.batch.dispersion import draw, parse_dispersion, resolve_dispersion, run_seeds
+from csisynth.batch.montecarlo import parse_metric, run_batch
+from csisynth.batch.table import read_table
+from csisynth.cli.main import main
+from csisynth.modelgen.description.spec import RigidBody, Spacecraft
+from csisynth.runtime.results import read_result
+from csisynth.runtime.scenario import Scenario, load_scenarios
+from csisynth.runtime.session import run_scenario
 
 RIGID = Spacecraft("rigid", RigidBody("bus", 500.0, (0.0, 0.0, 0.0), ((400.0, 0, 0), (0, 450.0, 0), (0, 0, 300.0))))
 SPIN = Scenario("spin", duration=5.0, initial={"bus.rate": [0.01, 0.0, 0.0]}, inputs={"bus.torque": [0.2, 0.0, 0.0]})
@@ -34,8 +34,18 @@ def rigid(compile_plant):
 
 
 def batch(plant, out, vary, metrics, runs, seed=0, scenario=SPIN, **kwargs):
-    path = run_batch(plant, scenario, [parse_dispersion(v) for v in vary], [parse_metric(m, 2.0, None) for m in metrics],
-                     out, runs=runs, seed=seed, progress=False, log=lambda *_: None, **kwargs)
+    path = run_batch(
+        plant,
+        scenario,
+        [parse_dispersion(v) for v in vary],
+        [parse_metric(m, 2.0, None) for m in metrics],
+        out,
+        runs=runs,
+        seed=seed,
+        progress=False,
+        log=lambda *_: None,
+        **kwargs,
+    )
     return read_table(path)
 
 
@@ -78,13 +88,22 @@ def test_run_i_is_independent_of_the_number_of_runs():
 
 def test_the_nominal_is_the_scenario_value_else_the_model_value(rigid):
     scenario = SPIN.with_overrides(["bus.inertia_yy=420"])
-    nominals = {s: resolve_dispersion(parse_dispersion(s + "=normal:1%"), rigid, scenario)
-                for s in ("bus.inertia_xx", "bus.inertia_yy", "initial.bus.rate[0]", "inputs.bus.torque[0]")}
+    nominals = {
+        s: resolve_dispersion(parse_dispersion(s + "=normal:1%"), rigid, scenario)
+        for s in ("bus.inertia_xx", "bus.inertia_yy", "initial.bus.rate[0]", "inputs.bus.torque[0]")
+    }
     assert {s: d.nominal for s, (d, _) in nominals.items()} == {
-        "bus.inertia_xx": 400.0, "bus.inertia_yy": 420.0, "initial.bus.rate[0]": 0.01, "inputs.bus.torque[0]": 0.2}
+        "bus.inertia_xx": 400.0,
+        "bus.inertia_yy": 420.0,
+        "initial.bus.rate[0]": 0.01,
+        "inputs.bus.torque[0]": 0.2,
+    }
     assert {s: unit for s, (_, unit) in nominals.items()} == {
-        "bus.inertia_xx": "kg m^2", "bus.inertia_yy": "kg m^2", "initial.bus.rate[0]": "rad/s",
-        "inputs.bus.torque[0]": "N m"}
+        "bus.inertia_xx": "kg m^2",
+        "bus.inertia_yy": "kg m^2",
+        "initial.bus.rate[0]": "rad/s",
+        "inputs.bus.torque[0]": "N m",
+    }
 
 
 # --------------------------------------------------------------------------- runs (in this process)
@@ -154,9 +173,10 @@ def test_a_killed_batch_keeps_its_finished_runs(tmp_path):
     script = textwrap.dedent(f"""
         import os, signal
         import numpy as np
-        from sim.batch_table import TableWriter
-        w = TableWriter({str(tmp_path / "t.h5")!r}, np.arange(4, dtype=np.uint64), [{{"x": float(i)}} for i in range(4)],
-                        {{"x": "kg", "y:peak": "rad"}}, {{"scenario": "s", "dispersions": [], "metrics": []}})
+        from csisynth.batch.table import TableWriter
+        w = TableWriter({str(tmp_path / "t.h5")!r}, np.arange(4, dtype=np.uint64),
+                        [{{"x": float(i)}} for i in range(4)], {{"x": "kg", "y:peak": "rad"}},
+                        {{"scenario": "s", "dispersions": [], "metrics": []}})
         w.record(2, "completed", "", {{"y:peak": 0.5}})
         w.record(0, "failed", "integration failed", {{}})
         os.kill(os.getpid(), signal.SIGKILL)
@@ -178,8 +198,23 @@ UARS_METRICS = ["bus.attitude.roll:peak_to_peak", "mls.los[2]:rms"]
 
 def test_command_on_dask_writes_the_table_its_csv_and_the_runs(tmp_path, uars_plant):
     options = [x for v in UARS_VARY for x in ("--vary", v)] + [x for m in UARS_METRICS for x in ("--metric", m)]
-    out = csi("montecarlo", "mls-scan", "--duration", 3, "--runs", 4, "--seed", 5, *options, "--workers", 2,
-              "--keep-runs", "--out", tmp_path, "--quiet")
+    out = csi(
+        "montecarlo",
+        "mls-scan",
+        "--duration",
+        3,
+        "--runs",
+        4,
+        "--seed",
+        5,
+        *options,
+        "--workers",
+        2,
+        "--keep-runs",
+        "--out",
+        tmp_path,
+        "--quiet",
+    )
     assert out.returncode == 0, out.stderr
     assert "%|" not in out.stderr and "mls-scan:" not in out.stderr, out.stderr  # --quiet: no bar, no log lines
     assert "mls-scan: 4 runs, 4 completed, 0 failed" in out.stdout and UARS_METRICS[0] in out.stdout
@@ -202,9 +237,27 @@ def test_command_on_dask_writes_the_table_its_csv_and_the_runs(tmp_path, uars_pl
 
 
 def test_failed_runs_make_the_command_exit_1_after_writing_everything(tmp_path, capsys):
-    args = ["montecarlo", "mls-scan", "--duration", "1", "--runs", "4", "--seed", "0", "--workers", "1",
-            "--vary", "bus.mass=uniform:-3000:3000", "--metric", "bus.rate.roll", "--generated", GENERATED,
-            "--out", tmp_path, "--quiet"]
+    args = [
+        "montecarlo",
+        "mls-scan",
+        "--duration",
+        "1",
+        "--runs",
+        "4",
+        "--seed",
+        "0",
+        "--workers",
+        "1",
+        "--vary",
+        "bus.mass=uniform:-3000:3000",
+        "--metric",
+        "bus.rate.roll",
+        "--generated",
+        GENERATED,
+        "--out",
+        tmp_path,
+        "--quiet",
+    ]
     assert main(list(map(str, args))) == 1
     out, err = capsys.readouterr()
     t = read_table(tmp_path / "montecarlo.h5")
@@ -241,8 +294,20 @@ BAD = [
 def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_path, capsys):
     base = {"--vary": "bus.mass=normal:1", "--metric": "bus.rate.roll", "--runs": "2"}
     given = dict(zip(args[::2], args[1::2]))
-    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED),
-            "--out", str(tmp_path / "mc"), "--quiet", *(x for k, v in (base | given).items() for x in (k, v))]
+    argv = [
+        "montecarlo",
+        "mls-scan",
+        "--duration",
+        "1",
+        "--workers",
+        "1",
+        "--generated",
+        str(GENERATED),
+        "--out",
+        str(tmp_path / "mc"),
+        "--quiet",
+        *(x for k, v in (base | given).items() for x in (k, v)),
+    ]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("csi: error:") and message in err, err
@@ -250,9 +315,27 @@ def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_p
 
 
 def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):
-    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED),
-            "--out", str(tmp_path / "mc"), "--quiet", "--metric", "bus.rate.roll", "--runs", "2",
-            "--vary", "bus.mass=normal:1", "--vary", "parameters.bus.mass=normal:2"]
+    argv = [
+        "montecarlo",
+        "mls-scan",
+        "--duration",
+        "1",
+        "--workers",
+        "1",
+        "--generated",
+        str(GENERATED),
+        "--out",
+        str(tmp_path / "mc"),
+        "--quiet",
+        "--metric",
+        "bus.rate.roll",
+        "--runs",
+        "2",
+        "--vary",
+        "bus.mass=normal:1",
+        "--vary",
+        "parameters.bus.mass=normal:2",
+    ]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--vary parameters.bus.mass: sets the same value as --vary bus.mass" in err, err

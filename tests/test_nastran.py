@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from modelgen import nastran
-from modelgen.nastran import NastranError
-from modelgen.structure import BeamSection, FEModel, FEModelBuilder, Modes, cantilever_modes, modal_data
+from csisynth.modelgen.structure import nastran
+from csisynth.modelgen.structure.fe import BeamSection, FEModel, FEModelBuilder, Modes, cantilever_modes, modal_data
+from csisynth.modelgen.structure.nastran import NastranError
 
 NODES = {"root": 10, "elbow": 40, "tip": 70}
 SECTION = BeamSection(2.0e8, 4.0e4, 2.5e4, 1.0e4, 4.0, 0.02)
@@ -41,8 +41,15 @@ def static_compliance(data):
 def assert_same(a, b, rtol):
     """Frequencies, node shapes, participations agree to rtol of their scale; the residual
     flexibility (a difference of K^-1 and the kept modes) to rtol of K^-1 at the nodes."""
-    for name in ("frequency", "translation_participation", "rotation_participation", "node_translation",
-                 "node_rotation", "inertia", "first_moment"):
+    for name in (
+        "frequency",
+        "translation_participation",
+        "rotation_participation",
+        "node_translation",
+        "node_rotation",
+        "inertia",
+        "first_moment",
+    ):
         x, y = getattr(a, name), getattr(b, name)
         assert np.abs(x - y).max() <= rtol * np.abs(y).max(), name
     difference = np.abs(a.node_residual_flexibility - b.node_residual_flexibility).max()
@@ -121,9 +128,18 @@ def test_units_are_converted_to_si(frame, tmp_path):
     length, mass = 1e-3, 1e3  # m per mm, kg per tonne
     # Same energy: q_SI = D q_file with D = length on translations, so A_file = D A_SI D / (mass length^2)
     d = np.tile([length] * 3 + [1.0] * 3, len(model.grid_ids))
-    scaled = lambda a: d[:, None] * a * d[None, :] / (mass * length**2)
-    file_model = FEModel(model.grid_ids, model.coordinates / length, scaled(model.mass), scaled(model.stiffness),
-                         model.node_names, model.attachment)
+
+    def scaled(a):
+        return d[:, None] * a * d[None, :] / (mass * length**2)
+
+    file_model = FEModel(
+        model.grid_ids,
+        model.coordinates / length,
+        scaled(model.mass),
+        scaled(model.stiffness),
+        model.node_names,
+        model.attachment,
+    )
     nastran.write_op4(tmp_path / "mm.op4", file_model, Modes(modes.frequency_hz, modes.shapes / d[:, None]))
     assert_same(load(tmp_path / "mm.op4", length_scale=length, mass_scale=mass), reference, rtol=1e-10)
 
@@ -136,11 +152,18 @@ def write_matrices(path, model, **replace):
     import scipy.sparse
     from pyNastran.op4.op4 import write_op4
 
-    matrices = {"MGG": model.mass, "KGG": model.stiffness,
-                "GRIDS": np.column_stack([model.grid_ids, model.coordinates])}
+    matrices = {
+        "MGG": model.mass,
+        "KGG": model.stiffness,
+        "GRIDS": np.column_stack([model.grid_ids, model.coordinates]),
+    }
     matrices.update(replace)
-    write_op4(str(path), {k: (2, scipy.sparse.coo_matrix(v)) for k, v in matrices.items() if v is not None},
-              precision="double", is_binary=False)
+    write_op4(
+        str(path),
+        {k: (2, scipy.sparse.coo_matrix(v)) for k, v in matrices.items() if v is not None},
+        precision="double",
+        is_binary=False,
+    )
 
 
 def expect_error(path, match, nodes=NODES, **kw):

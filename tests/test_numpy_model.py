@@ -1,4 +1,4 @@
-"""The plain NumPy equations of motion (sim.numpy_model) against the generated plant.
+"""The plain NumPy equations of motion (csisynth.bench.numpy_model) against the generated plant.
 
 The two are formed independently (symbolic Lagrange with CasADi derivatives vs numerical
 body Jacobians and their hand-derived angle derivatives), so agreement on random states
@@ -8,16 +8,15 @@ checks the formulation, not just the code generation.
 from __future__ import annotations
 
 import math
-
 from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from models import disturbed, observatory
-from modelgen import spec
-from modelgen.embedded import default_model
-from sim.numpy_model import NumpyModel
+
+from csisynth.bench.numpy_model import NumpyModel
+from csisynth.modelgen.description import spec
+from csisynth.modelgen.embedded import default_model
 
 
 def random_state(plant, rng, speed_scale=0.3):
@@ -38,8 +37,9 @@ def assert_same_xdot(plant, model, t, x, u, rtol):
     got = model.xdot(t, x, u)
     for e in plant.states.entries:
         scale = np.max(np.abs(expected[e.slice]))
-        np.testing.assert_allclose(got[e.slice], expected[e.slice], rtol=0, atol=rtol * scale + 1e-300,
-                                   err_msg=f"{e.label} at t = {t}")
+        np.testing.assert_allclose(
+            got[e.slice], expected[e.slice], rtol=0, atol=rtol * scale + 1e-300, err_msg=f"{e.label} at t = {t}"
+        )
 
 
 # cond(M) is 3.7e4 for the observatory: a backward-stable solve bounds the round-off
@@ -48,9 +48,11 @@ def assert_same_xdot(plant, model, t, x, u, rtol):
 # (Coriolis, gyroscopic, the joint-angle derivatives of M) changes xdot at 1e-3 or more.
 # Both with disturbance forces and torques at a bus node, a boom node (mode shapes and slopes)
 # and a node of the gimballed antenna (turned by the joint angles), random like every input.
-@pytest.mark.parametrize("craft", [disturbed(observatory(kinematic=True, damping=0.01)),
-                                   disturbed(observatory(kinematic=False))],
-                         ids=["kinematic-gimbal-damped", "free-gimbal"])
+@pytest.mark.parametrize(
+    "craft",
+    [disturbed(observatory(kinematic=True, damping=0.01)), disturbed(observatory(kinematic=False))],
+    ids=["kinematic-gimbal-damped", "free-gimbal"],
+)
 def test_numpy_model_matches_generated_plant(compile_plant, craft):
     plant = compile_plant(craft)
     assert {"bus_kick.force", "boom_kick.torque", "feed_kick.force"} <= set(plant.inputs.by_label)
@@ -75,11 +77,21 @@ def test_numpy_model_matches_generated_uars(compile_plant):
     for t in (0.1, 2.3, 58.2, 61.05, 70.0, 130.9):  # rise, rest, rewind pulses, next cycle
         x = random_state(plant, rng)
         x[plant.states.index("rw_skew.speed")] = 260.0  # beyond max_speed: the limiter acts
-        u = plant.inputs.vector({"rw_skew.torque": 0.5, "bus.torque": rng.normal(size=3),
-                                 "oa_1.thrust": 30.0, "oa_2.thrust": 5.0, "oa_3.thrust": -1.0,
-                                 "sad.axis0.motor_rate": 0.2,
-                                 **{f"{d}_disturbance.{kind}": rng.normal(scale=20.0, size=3)
-                                    for d in ("mls", "haloe", "sad") for kind in ("force", "torque")}})
+        u = plant.inputs.vector(
+            {
+                "rw_skew.torque": 0.5,
+                "bus.torque": rng.normal(size=3),
+                "oa_1.thrust": 30.0,
+                "oa_2.thrust": 5.0,
+                "oa_3.thrust": -1.0,
+                "sad.axis0.motor_rate": 0.2,
+                **{
+                    f"{d}_disturbance.{kind}": rng.normal(scale=20.0, size=3)
+                    for d in ("mls", "haloe", "sad")
+                    for kind in ("force", "torque")
+                },
+            }
+        )
         # cond(M) = 8e7 (wheel and drive axes against the 5900 kg bus): round-off may reach
         # cond * eps = 2e-8 in the worst case; measured 1e-11, so 1e-8 still shows any wrong term
         assert_same_xdot(plant, model, t, x, u, rtol=1e-8)

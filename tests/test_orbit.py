@@ -5,7 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from modelgen.orbit import DEG, MU_EARTH, R_EARTH, Orbit, gravity_gradient_torque, shadow_depth, sun_direction
+from csisynth.modelgen.equations.orbit import (
+    DEG,
+    MU_EARTH,
+    R_EARTH,
+    Orbit,
+    gravity_gradient_torque,
+    shadow_depth,
+    sun_direction,
+)
 
 
 def test_uars_orbit_period():
@@ -64,14 +72,14 @@ def test_gravity_gradient_torque_closed_form():
 
 
 def _rigid_orbiter(inertia, gravity_gradient=True):
-    from modelgen.spec import RigidBody, Spacecraft
+    from csisynth.modelgen.description.spec import RigidBody, Spacecraft
 
     bus = RigidBody("bus", 1000.0, (0.0, 0.0, 0.0), inertia)
     return Spacecraft("orbiter", bus, orbit=Orbit(gravity_gradient=gravity_gradient, raan=0.4, latitude_argument=1.0))
 
 
 def test_earth_pointing_is_kept_with_principal_axes_on_the_orbit_axes(compile_plant):
-    from sim.run import IntegratorSettings, Stepper
+    from csisynth.runtime.run import IntegratorSettings, Stepper
 
     plant = compile_plant(_rigid_orbiter(((900.0, 0, 0), (0, 1000.0, 0), (0, 0, 500.0))))
     traj = Stepper(plant, IntegratorSettings(reltol=1e-11, abstol=1e-13)).run(1000.0)
@@ -84,7 +92,7 @@ def test_earth_pointing_is_kept_with_principal_axes_on_the_orbit_axes(compile_pl
 @pytest.mark.parametrize("gravity_gradient", [True, False])
 def test_gravity_gradient_pitch_libration(compile_plant, gravity_gradient):
     """Small pitch libration of a rigid body on a circular orbit: w = n sqrt(3 (Jx - Jz) / Jy)."""
-    from sim.run import IntegratorSettings, Stepper
+    from csisynth.runtime.run import IntegratorSettings, Stepper
 
     J = (900.0, 1000.0, 500.0)
     plant = compile_plant(_rigid_orbiter(((J[0], 0, 0), (0, J[1], 0), (0, 0, J[2])), gravity_gradient))
@@ -98,7 +106,7 @@ def test_gravity_gradient_pitch_libration(compile_plant, gravity_gradient):
         assert pitch[-1] == pytest.approx(1e-5 * traj.time[-1], rel=1e-3)
         return
     up = np.flatnonzero((pitch[:-1] < 0) & (pitch[1:] >= 0))
-    crossings = [np.interp(0, pitch[i:i + 2], traj.time[i:i + 2]) for i in up]
+    crossings = [np.interp(0, pitch[i : i + 2], traj.time[i : i + 2]) for i in up]
     period = np.diff(crossings).mean()
     expected = 2 * math.pi / (n * math.sqrt(3 * (J[0] - J[2]) / J[1]))
     # amplitude ~1e-5/w ~ 1e-2 rad: the nonlinear period shift (theta^2/16) is ~1e-5

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from sim.commands_results import register
-from sim.jitter import ARCSEC_PER_RAD
-from sim.report import jitter_curve, los_angles, welch_psd
-from sim.results import ResultFileError, ResultWriter, RunMetadata
+from csisynth.analysis.jitter import ARCSEC_PER_RAD
+from csisynth.cli.results import register
+from csisynth.report.page import jitter_curve, los_angles, welch_psd
+from csisynth.runtime.results import ResultFileError, ResultWriter, RunMetadata
 
 CHROMIUM = Path("/usr/bin/chromium")
 STEP = 0.1  # s
@@ -28,8 +28,10 @@ ROLL_HZ = 0.5
 LOS_TILT = 3 / ARCSEC_PER_RAD  # rad
 LOS_HZ = 2.0
 MODEL_HASH = "0123456789abcdef" * 4
-VALIDATION = [{"quantity": "roll jitter 2 s [arcsec]", "flight": 20.0, "simulated": 25.0},
-              {"quantity": "1st array mode [Hz]", "flight": 0.25, "simulated": 0.24}]
+VALIDATION = [
+    {"quantity": "roll jitter 2 s [arcsec]", "flight": 20.0, "simulated": 25.0},
+    {"quantity": "1st array mode [Hz]", "flight": 0.25, "simulated": 0.24},
+]
 
 
 def write_synthetic(path: Path, validation: list | str | None = None) -> Path:
@@ -39,16 +41,23 @@ def write_synthetic(path: Path, validation: list | str | None = None) -> Path:
     w = 2 * np.pi * ROLL_HZ
     roll = ROLL_AMPLITUDE * np.sin(w * t)
     attitude = np.column_stack([roll, 0.2 * roll, np.full_like(t, 0.01)])
-    rate = np.column_stack([ROLL_AMPLITUDE * w * np.cos(w * t), 0.2 * ROLL_AMPLITUDE * w * np.cos(w * t),
-                            np.zeros_like(t)])
+    rate = np.column_stack(
+        [ROLL_AMPLITUDE * w * np.cos(w * t), 0.2 * ROLL_AMPLITUDE * w * np.cos(w * t), np.zeros_like(t)]
+    )
     tilt = LOS_TILT * np.sin(2 * np.pi * LOS_HZ * t)
     los = np.column_stack([np.zeros_like(t), -np.sin(tilt), np.cos(tilt)])
-    signals = {"bus.attitude": (3, "rad"), "bus.rate": (3, "rad/s"), "mls.los": (3, "1"),
-               "mls_scan.angle": (1, "rad")}
+    signals = {"bus.attitude": (3, "rad"), "bus.rate": (3, "rad/s"), "mls.los": (3, "1"), "mls_scan.angle": (1, "rad")}
     meta = RunMetadata(model_hash=MODEL_HASH, scenario="synthetic", settings={"duration": DURATION})
     with ResultWriter(path, signals, meta, chunk_rows=256) as w_:
-        w_.append(t, {"bus.attitude": attitude, "bus.rate": rate, "mls.los": los,
-                      "mls_scan.angle": 0.3 * np.sin(2 * np.pi * 0.05 * t)})
+        w_.append(
+            t,
+            {
+                "bus.attitude": attitude,
+                "bus.rate": rate,
+                "mls.los": los,
+                "mls_scan.angle": 0.3 * np.sin(2 * np.pi * 0.05 * t),
+            },
+        )
     if validation is not None:
         with h5py.File(path, "a") as f:
             f.attrs["validation"] = validation if isinstance(validation, str) else json.dumps(validation)
@@ -58,14 +67,24 @@ def write_synthetic(path: Path, validation: list | str | None = None) -> Path:
 def write_manifest(generated: Path) -> None:
     folder = generated / "synthetic"
     folder.mkdir(parents=True)
-    (folder / "manifest.json").write_text(json.dumps({
-        "system": "synthetic", "model_hash": MODEL_HASH, "source": "synthetic.toml", "base_tick": 0.128,
-        "second_order_terms": False, "states": [{"label": "bus.rate", "size": 3}],
-        "outputs": [{"label": "bus.rate", "size": 3}, {"label": "mls.los", "size": 3}],
-        "flexible_bodies": [{"name": "solar_array", "modes": 2, "frequencies_hz": [0.25, 1.1],
-                             "damping": [0.005, 0.005]}],
-        "blocks": [{"name": "acs", "kind": "pid", "period": 0.512, "ticks": 4}],
-        "drivers": [{"label": "mls_scan.angle[0]", "kind": "sine"}]}))
+    (folder / "manifest.json").write_text(
+        json.dumps(
+            {
+                "system": "synthetic",
+                "model_hash": MODEL_HASH,
+                "source": "synthetic.toml",
+                "base_tick": 0.128,
+                "second_order_terms": False,
+                "states": [{"label": "bus.rate", "size": 3}],
+                "outputs": [{"label": "bus.rate", "size": 3}, {"label": "mls.los", "size": 3}],
+                "flexible_bodies": [
+                    {"name": "solar_array", "modes": 2, "frequencies_hz": [0.25, 1.1], "damping": [0.005, 0.005]}
+                ],
+                "blocks": [{"name": "acs", "kind": "pid", "period": 0.512, "ticks": 4}],
+                "drivers": [{"label": "mls_scan.angle[0]", "kind": "sine"}],
+            }
+        )
+    )
 
 
 def run(*argv) -> int:
@@ -118,8 +137,16 @@ def test_los_angles_recover_a_tilt_about_the_mean_boresight():
 
 
 def test_report_has_every_section_and_the_model_summary(page):
-    for heading in ("Model summary", "Validation against flight", "Attitude", "Body rates", "Lines of sight",
-                    "Gimbal angles", "Jitter against window length", "Spectra of the body rates"):
+    for heading in (
+        "Model summary",
+        "Validation against flight",
+        "Attitude",
+        "Body rates",
+        "Lines of sight",
+        "Gimbal angles",
+        "Jitter against window length",
+        "Spectra of the body rates",
+    ):
         assert f"<h2>{heading}" in page
     assert len(re.findall(r'<img [^>]*src="data:image/png;base64,', page)) == 6
     assert "solar_array" in page and "0.25, 1.1" in page  # flexible body, frequencies
@@ -156,10 +183,23 @@ window.addEventListener("load", () => {
 
 def _chromium(tmp_path: Path, *args) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--window-size=1200,3000", *args],
-        capture_output=True, text=True, timeout=60)
+        [
+            str(CHROMIUM),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--window-size=1200,3000",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def test_the_page_renders_in_a_browser(report_file, page, tmp_path):

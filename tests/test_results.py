@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from sim.results import (
+from csisynth.runtime.results import (
     Result,
     ResultFileError,
     ResultWriter,
@@ -23,8 +23,7 @@ from sim.results import (
 
 REPO = Path(__file__).resolve().parents[1]
 SIGNALS = {"bus.rate": (3, "rad/s"), "mls.antenna.angle": (1, "rad")}
-METADATA = RunMetadata(
-    model_hash="3f2a9c", scenario="slew_90deg", settings={"rtol": 1e-8, "solver": "cvodes"}, seed=42)
+METADATA = RunMetadata(model_hash="3f2a9c", scenario="slew_90deg", settings={"rtol": 1e-8, "solver": "cvodes"}, seed=42)
 
 
 def chunk(start: int, rows: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -123,10 +122,9 @@ def test_existing_file_protected(tmp_path):
 
 def test_failure_in_context_records_status(tmp_path):
     path = tmp_path / "run.h5"
-    with pytest.raises(RuntimeError):
-        with ResultWriter(path, SIGNALS, METADATA) as writer:
-            writer.append(*chunk(0, 8))
-            raise RuntimeError("CVODES step failed\nat t=12.5")
+    with pytest.raises(RuntimeError), ResultWriter(path, SIGNALS, METADATA) as writer:
+        writer.append(*chunk(0, 8))
+        raise RuntimeError("CVODES step failed\nat t=12.5")
     result = read_result(path)
     assert result.metadata["status"] == "failed: RuntimeError: CVODES step failed"
     assert len(result.time) == 8
@@ -150,7 +148,7 @@ def test_read_errors_name_the_path(tmp_path):
 WRITER_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
-    from sim.results import ResultWriter, RunMetadata
+    from csisynth.runtime.results import ResultWriter, RunMetadata
 
     signals = {f"bus.wheel{i}.rate": (3, "rad/s") for i in range(12)}
     signals["mls.antenna.angle"] = (1, "rad")
@@ -195,8 +193,10 @@ def test_sigkill_leaves_readable_file(tmp_path, chunks_before_kill, delay):
 
 def test_writer_killed_while_creating_file_is_reported(tmp_path):
     path = tmp_path / "stillborn.h5"
-    code = ("import os, h5py, sys; f = h5py.File(sys.argv[1], 'w', libver=('v110', 'latest')); "
-            "f.attrs['format'] = 'csisynth-result/1'; f.flush(); os.kill(os.getpid(), 9)")
+    code = (
+        "import os, h5py, sys; f = h5py.File(sys.argv[1], 'w', libver=('v110', 'latest')); "
+        "f.attrs['format'] = 'csisynth-result/1'; f.flush(); os.kill(os.getpid(), 9)"
+    )
     subprocess.run([sys.executable, "-c", code, str(path)])
     with pytest.raises(ResultFileError, match="stillborn.h5.*stopped while creating it"):
         read_result(path)

@@ -6,21 +6,24 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from modelgen.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
-from sim.run import IntegratorSettings, Stepper
+from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 J_ROLL = 400.0  # kg m^2
 KP, KD, PERIOD = 20.0, 150.0, 0.256  # N m/rad, N m s/rad, s
 
 
 def _rigid_bus(blocks, joints=(), bodies=()) -> Spacecraft:
-    bus = RigidBody("bus", 1000.0, (0.0, 0.0, 0.0), ((J_ROLL, 0, 0), (0, 500.0, 0), (0, 0, 600.0)), {"top": (0, 0, 1.0)})
+    bus = RigidBody(
+        "bus", 1000.0, (0.0, 0.0, 0.0), ((J_ROLL, 0, 0), (0, 500.0, 0), (0, 0, 600.0)), {"top": (0, 0, 1.0)}
+    )
     return Spacecraft("sampled", bus, rigid_bodies=tuple(bodies), joints=tuple(joints), blocks=tuple(blocks))
 
 
 def test_discrete_pd_matches_exact_zoh_solution(compile_plant):
-    pd = Block("roll_pd", "gain", PERIOD, ("bus.attitude[0]", "bus.rate[0]"), ("bus.torque[0]",),
-               {"gain": [[-KP, -KD]]})
+    pd = Block(
+        "roll_pd", "gain", PERIOD, ("bus.attitude[0]", "bus.rate[0]"), ("bus.torque[0]",), {"gain": [[-KP, -KD]]}
+    )
     plant = compile_plant(_rigid_bus([pd]))
     x0 = plant.states.vector({"bus.rate": [0.01, 0.0, 0.0]})
     settings = IntegratorSettings(reltol=1e-12, abstol=1e-14)
@@ -70,8 +73,15 @@ def test_multirate_blocks_fire_exactly_on_their_instants_without_drift(compile_p
 
 def test_digital_delay_is_an_exact_shift(compile_plant):
     arm = RigidBody("arm", 5.0, (0.2, 0, 0), ((0.1, 0, 0), (0, 0.1, 0), (0, 0, 0.1)))
-    swing = Joint("swing", "bus", "top", "arm", "revolute", axes=((0.0, 0.0, 1.0),),
-                  drives=(Drive("kinematic", Driver("sine", amplitude=0.3, frequency=0.3)),))
+    swing = Joint(
+        "swing",
+        "bus",
+        "top",
+        "arm",
+        "revolute",
+        axes=((0.0, 0.0, 1.0),),
+        drives=(Drive("kinematic", Driver("sine", amplitude=0.3, frequency=0.3)),),
+    )
     delay = Block("late", "digital_delay", 0.256, ("swing.angle",), (), {"samples": 3})
     plant = compile_plant(_rigid_bus([delay], joints=[swing], bodies=[arm]))
     traj = Stepper(plant, IntegratorSettings()).run(30.0)

@@ -5,17 +5,28 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from modelgen import spec
-from modelgen.embedded import default_model
-from sim.results import read_result
-from sim.scenario import load_scenarios
-from sim.session import run_scenario
-from sim.validation import mode_names
+from csisynth.modelgen.description import spec
+from csisynth.modelgen.embedded import default_model
+from csisynth.runtime.results import read_result
+from csisynth.runtime.scenario import load_scenarios
+from csisynth.runtime.session import run_scenario
+from csisynth.study.validation import mode_names
 
 SCENARIOS = load_scenarios(default_model().with_name("uars.scenarios.toml"))
-STABLE = {"bus.attitude.roll": "rad", "bus.attitude.pitch": "rad", "bus.attitude.yaw": "rad",
-          "bus.rate.roll": "rad/s", "bus.rate.pitch": "rad/s", "bus.rate.yaw": "rad/s", "mls.antenna.angle": "rad",
-          "haloe.elevation": "rad", "haloe.azimuth": "rad", "sad.angle": "rad", "mls.los": "1", "haloe.los": "1"}
+STABLE = {
+    "bus.attitude.roll": "rad",
+    "bus.attitude.pitch": "rad",
+    "bus.attitude.yaw": "rad",
+    "bus.rate.roll": "rad/s",
+    "bus.rate.pitch": "rad/s",
+    "bus.rate.yaw": "rad/s",
+    "mls.antenna.angle": "rad",
+    "haloe.elevation": "rad",
+    "haloe.azimuth": "rad",
+    "sad.angle": "rad",
+    "mls.los": "1",
+    "haloe.los": "1",
+}
 
 
 def test_the_scenarios_of_the_study_are_all_there():
@@ -34,6 +45,7 @@ def test_scenario_runs_and_logs_its_signals(uars_plant, tmp_path, name):
 
 def test_switches_do_what_they_say(uars_plant, tmp_path):
     """mls-scan has the array drive and HALOE off; sad-steady has the MLS scan stopped."""
+
     def run(name, duration):
         sc = SCENARIOS[name].with_overrides([f"duration={duration}"])
         run_scenario(uars_plant, sc, tmp_path / f"{name}.h5", progress=False, log=lambda *_: None)
@@ -78,22 +90,30 @@ ARCMIN = np.pi / 180 / 60
 def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, uars_result):
     """The sunrise sequence of haloe-sunrise (ACS on): pre-point, acquire at the geometric
     sunrise, scan the solar disk, track 12 arcmin above its centre, stow."""
-    from modelgen.orbit import sun_direction
+    from csisynth.modelgen.equations.orbit import sun_direction
 
     res = read_result(uars_result("haloe-sunrise"))
     t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
     modes = mode_names(uars_plant.blocks, "haloe_control")
     entered = np.flatnonzero(np.diff(mode)) + 1
-    assert [modes[m] for m in mode[entered]] == ["rise_prepoint", "rise_acquire", "rise_scan_up", "rise_scan_down",
-                                                 "rise_scan_back", "rise_track", "rise_stow"]
+    assert [modes[m] for m in mode[entered]] == [
+        "rise_prepoint",
+        "rise_acquire",
+        "rise_scan_up",
+        "rise_scan_down",
+        "rise_scan_back",
+        "rise_track",
+        "rise_stow",
+    ]
     # acquisition at the first 0.128 s instant after the shadow depth crosses zero (sunrise)
     sunrise = t[np.flatnonzero(res.signals["orbit.shadow"] < 0)[0]]
     assert sunrise <= t[entered[1]] < sunrise + 0.128 + 1e-9
     # the sensors' sun vector is the inertial sun seen along the head's line of sight (two frame paths)
     epoch = spec.load(default_model()).orbit.epoch_jd
     sun_i = np.array([np.ravel(sun_direction(epoch + tk / 86400.0)) for tk in t[::50]])
-    np.testing.assert_allclose(np.sum(res.signals["haloe.los"][::50] * sun_i, axis=1),
-                               res.signals["haloe.sun"][::50, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        np.sum(res.signals["haloe.los"][::50] * sun_i, axis=1), res.signals["haloe.sun"][::50, 0], atol=1e-12
+    )
     sun = res.signals["haloe.sun"]
     # solar-scan calibration: the boresight crosses the whole disk (radius 16 arcmin)
     scan = np.isin(mode, [modes.index(m) for m in ("rise_scan_up", "rise_scan_down", "rise_scan_back")])
@@ -146,16 +166,25 @@ def _haloe_only():
     bus = replace(craft.bus, nodes={**craft.bus.nodes, "haloe_base": (6.16, -1.60, -1.20)})  # the IM node's position
     gimbal = replace(next(j for j in craft.joints if j.name == "haloe_gimbal"), parent="bus", parent_node="haloe_base")
     keep = {"acs", "haloe_fine_sensor", "haloe_control", "haloe_azimuth", "haloe_elevation"}
-    return replace(craft, name="haloe_only", bus=bus, flexible_bodies=(), joints=(gimbal,), thrusters=(), disturbances=(),
-                   rigid_bodies=tuple(b for b in craft.rigid_bodies if b.name == "haloe_head"),
-                   instruments=tuple(i for i in craft.instruments if i.name == "haloe"),
-                   blocks=tuple(b for b in craft.blocks if b.name in keep), aliases=())
+    return replace(
+        craft,
+        name="haloe_only",
+        bus=bus,
+        flexible_bodies=(),
+        joints=(gimbal,),
+        thrusters=(),
+        disturbances=(),
+        rigid_bodies=tuple(b for b in craft.rigid_bodies if b.name == "haloe_head"),
+        instruments=tuple(i for i in craft.instruments if i.name == "haloe"),
+        blocks=tuple(b for b in craft.blocks if b.name in keep),
+        aliases=(),
+    )
 
 
 def test_haloe_alternates_sunrise_and_sunset_sequences_over_an_orbit(compile_plant):
     """4300 s: the sunrise sequence, the day, the sunset sequence from the terminator plane
     until the sun sets (tracking within the published needs there too), stow, night."""
-    from sim.run import Stepper
+    from csisynth.runtime.run import Stepper
 
     plant = compile_plant(_haloe_only())
     res = Stepper(plant, SCENARIOS["haloe-sunrise"].integrator).run(4300.0)

@@ -6,11 +6,11 @@ import textwrap
 
 import numpy as np
 import pytest
-
-from modelgen import spec
-from modelgen.errors import ModelError
-from modelgen.modal import save_npz
 from models import lumped_appendage
+
+from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.description import spec
+from csisynth.modelgen.structure.modal import save_npz
 
 GOOD = textwrap.dedent("""
     [spacecraft]
@@ -91,10 +91,19 @@ BAD = [
     ("missing key", ("mass = 800.0\n", ""), "bus.mass: missing required key"),
     ("wrong type", ("mass = 800.0", 'mass = "heavy"'), "bus.mass: expected a finite number"),
     ("negative mass", ("mass = 800.0", "mass = -800.0"), "bus.mass: expected a positive number"),
-    ("inertia not positive definite", ("[0.0, 0.0, 700.0]]\nnodes", "[0.0, 0.0, -700.0]]\nnodes"),
-     "bus.inertia: inertia is not positive definite"),
-    ("non-physical inertia", ("[[500.0, 0.0, 0.0], [0.0, 600.0, 0.0], [0.0, 0.0, 700.0]]",
-                              "[[100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 700.0]]"), "triangle inequality"),
+    (
+        "inertia not positive definite",
+        ("[0.0, 0.0, 700.0]]\nnodes", "[0.0, 0.0, -700.0]]\nnodes"),
+        "bus.inertia: inertia is not positive definite",
+    ),
+    (
+        "non-physical inertia",
+        (
+            "[[500.0, 0.0, 0.0], [0.0, 600.0, 0.0], [0.0, 0.0, 700.0]]",
+            "[[100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 700.0]]",
+        ),
+        "triangle inequality",
+    ),
     ("unknown node", ('parent = "boom.n2"', 'parent = "boom.tip"'), "body 'boom' has no node 'tip'"),
     ("bad identifier", ('name = "camera"', 'name = "cam;era"'), "rigid_body[0].name: expected a name"),
     ("C keyword", ('name = "camera"', 'name = "double"'), "'double' is a reserved word"),
@@ -103,26 +112,51 @@ BAD = [
     ("unknown key", ("spin_inertia = 0.05", "spin_inertia = 0.05\nspin_rate = 3.0"), "wheel[0].spin_rate: unknown key"),
     ("missing modal file", ('modal_data = "boom.npz"', 'modal_data = "nothere.npz"'), "file not found"),
     ("unknown driver", ('kind = "sine"', 'kind = "square"'), "expected one of sine, steps"),
-    ("overlapping stepper pulses", ('driver = { kind = "sine", amplitude = 0.1, frequency = 0.2 }',
-                                    'driver = { kind = "steps", times = [0.0, 0.5], increments = [0.01, 0.01], '
-                                    'step_time = 0.6 }'),
-     "times: each pulse must start at least step_time after the one before"),
+    (
+        "overlapping stepper pulses",
+        (
+            'driver = { kind = "sine", amplitude = 0.1, frequency = 0.2 }',
+            'driver = { kind = "steps", times = [0.0, 0.5], increments = [0.01, 0.01], step_time = 0.6 }',
+        ),
+        "times: each pulse must start at least step_time after the one before",
+    ),
     ("unattached body", ('child = "camera"', 'child = "boom"'), "already attached"),
     ("period not a multiple of the tick", ("period = 0.256", "period = 0.3"), "not a multiple of the base tick"),
     ("unknown block kind", ('kind = "gain"', 'kind = "fuzzy"'), "block[0].kind: expected one of"),
     ("zero axis", ("axes = [[0.0, 0.0, 1.0]]", "axes = [[0.0, 0.0, 0.0]]"), "expected a non-zero direction"),
-    ("bad orientation", ('child = "boom"\n', 'child = "boom"\norientation = [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0]]\n'),
-     "proper rotation matrix"),
+    (
+        "bad orientation",
+        ('child = "boom"\n', 'child = "boom"\norientation = [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0]]\n'),
+        "proper rotation matrix",
+    ),
     ("damping list of the wrong length", ("damping = 0.005", "damping = [0.01]"), "expected 2 ratios"),
     ("not TOML", ("[spacecraft]", "[spacecraft"), "not valid TOML"),
-    ("disturbance at an unknown node", ('node = "boom.n2"', 'node = "boom.n7"'),
-     "disturbance[0].node: body 'boom' has no node 'n7' (nodes: n0, n1, n2)"),
-    ("disturbance on an unknown body", ('node = "boom.n2"', 'node = "mast.n2"'), "disturbance[0].node: unknown body 'mast'"),
-    ("disturbance node not body.node", ('node = "boom.n2"', 'node = "n2"'), "disturbance[0].node: expected 'body.node'"),
+    (
+        "disturbance at an unknown node",
+        ('node = "boom.n2"', 'node = "boom.n7"'),
+        "disturbance[0].node: body 'boom' has no node 'n7' (nodes: n0, n1, n2)",
+    ),
+    (
+        "disturbance on an unknown body",
+        ('node = "boom.n2"', 'node = "mast.n2"'),
+        "disturbance[0].node: unknown body 'mast'",
+    ),
+    (
+        "disturbance node not body.node",
+        ('node = "boom.n2"', 'node = "n2"'),
+        "disturbance[0].node: expected 'body.node'",
+    ),
     ("disturbance bad name", ('name = "boom_shake"', 'name = "boom shake"'), "disturbance[0].name: expected a name"),
-    ("disturbance duplicate name", ('name = "boom_shake"', 'name = "rw1"'), "disturbance[0].name: duplicate name 'rw1'"),
-    ("disturbance unknown key", ('node = "boom.n2"', 'node = "boom.n2"\nframe = "inertial"'),
-     "disturbance[0].frame: unknown key"),
+    (
+        "disturbance duplicate name",
+        ('name = "boom_shake"', 'name = "rw1"'),
+        "disturbance[0].name: duplicate name 'rw1'",
+    ),
+    (
+        "disturbance unknown key",
+        ('node = "boom.n2"', 'node = "boom.n2"\nframe = "inertial"'),
+        "disturbance[0].frame: unknown key",
+    ),
 ]
 
 
@@ -140,7 +174,7 @@ def test_bad_description(model_dir, case, edit, message):
 
 
 def test_unknown_signal_in_block_wiring(model_dir):
-    from modelgen import synthesis
+    from csisynth.modelgen.compiler import synthesis
 
     craft = spec.load(write(model_dir, GOOD.replace('inputs = ["bus.rate[0]"]', 'inputs = ["bus.rates[0]"]')))
     with pytest.raises(ModelError, match=r"block\[0\].inputs: unknown signal 'bus.rates\[0\]'"):

@@ -3,6 +3,7 @@ stepper block with pulses placed exactly between sampling instants, and a killed
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -14,17 +15,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from modelgen.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
-from sim.results import read_result
-from sim.run import IntegratorSettings, Stepper
+from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
+from csisynth.runtime.results import read_result
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 REPO = Path(__file__).resolve().parents[1]
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 # ---- kinematic stepper ("steps" driver) on a rigid payload -----------------------------
 TIMES, INCREMENTS, STEP_TIME, PERIOD = (0.5, 2.0, 3.1), (0.01, 0.02, -0.015), 0.6, 4.0
-BUS = RigidBody("bus", 900.0, (0.05, -0.03, 0.02), ((500.0, 12.0, -6.0), (12.0, 620.0, 4.0), (-6.0, 4.0, 700.0)),
-                {"mount": (0.4, 0.7, 1.1)})
+BUS = RigidBody(
+    "bus",
+    900.0,
+    (0.05, -0.03, 0.02),
+    ((500.0, 12.0, -6.0), (12.0, 620.0, 4.0), (-6.0, 4.0, 700.0)),
+    {"mount": (0.4, 0.7, 1.1)},
+)
 PAYLOAD = RigidBody("mls", 70.0, (0.3, -0.1, 0.25), ((9.0, 0.6, -0.4), (0.6, 7.0, 0.3), (-0.4, 0.3, 11.0)))
 AXIS = np.array([0.0, 0.6, 0.8])
 
@@ -80,7 +86,7 @@ def test_kinematic_stepper_angle_rate_acceleration_agree_by_finite_differences(k
 
 
 def test_pulse_kinks_are_the_starts_and_ends_of_the_scheduled_pulses(kinematic):
-    from sim.run import pulse_kinks
+    from csisynth.runtime.run import pulse_kinks
 
     plant, _ = kinematic
     p = plant.parameters.nominal()
@@ -95,7 +101,7 @@ def test_etd_follows_the_kinematic_pulses_by_splitting_its_steps_at_their_ends(k
     """The pulses start and end off the 16-ms steps (0.5, 1.1, 2.0, 2.6, 3.1, 3.7 s ...): with
     the steps split there, the spinning bus's rates follow CVODES's; with the kinks hidden, the
     chord through each break of the acceleration's slope leaves a visible error."""
-    from sim import run
+    from csisynth.runtime import run
 
     plant, traj = kinematic
     settings = IntegratorSettings(method="etd", log_substeps=8)
@@ -135,12 +141,14 @@ def _newton_euler_torque(w, theta, theta_d, theta_dd):
         a_j = a_b + np.cross(al_b, r_j) + np.cross(w, np.cross(w, r_j))
         a_p = a_j + np.cross(al_p, rho) + np.cross(w_p, np.cross(w_p, rho))
         a_cb = a_b + np.cross(al_b, c_b) + np.cross(w, np.cross(w, c_b))
-        return np.concatenate([
-            m_p * a_p - F,
-            I_p @ al_p + np.cross(w_p, I_p @ w_p) - T - np.cross(-rho, F),
-            m_b * a_cb + F,
-            I_b @ al_b + np.cross(w, I_b @ w) + T + np.cross(r_j - c_b, F),
-        ])
+        return np.concatenate(
+            [
+                m_p * a_p - F,
+                I_p @ al_p + np.cross(w_p, I_p @ w_p) - T - np.cross(-rho, F),
+                m_b * a_cb + F,
+                I_b @ al_b + np.cross(w, I_b @ w) + T + np.cross(r_j - c_b, F),
+            ]
+        )
 
     r0 = residual(np.zeros(12))
     M = np.column_stack([residual(e) - r0 for e in np.eye(12)])
@@ -168,19 +176,43 @@ DURATION = 12.8  # s: the last rate pulse (11.67 s) and the last scheduled one (
 
 
 def _stepper_craft() -> Spacecraft:
-    bus = RigidBody("bus", 1000.0, (0.0, 0.0, 0.0), ((400.0, 0, 0), (0, 500.0, 0), (0, 0, 600.0)),
-                    {"left": (0.0, -1.0, 0.0), "right": (0.0, 1.0, 0.0)})
+    bus = RigidBody(
+        "bus",
+        1000.0,
+        (0.0, 0.0, 0.0),
+        ((400.0, 0, 0), (0, 500.0, 0), (0, 0, 600.0)),
+        {"left": (0.0, -1.0, 0.0), "right": (0.0, 1.0, 0.0)},
+    )
     panel = ((20.0, 0, 0), (0, 5.0, 0), (0, 0, 20.0))
     arrays = (RigidBody("array", 40.0, (0.0, -2.0, 0.0), panel), RigidBody("mirror", 10.0, (0.0, 0.5, 0.0), panel))
     drive = Drive("dynamic", gear_ratio=50.0, stiffness=3.0e3, damping=20.0)
-    joints = (Joint("sad", "bus", "left", "array", "revolute", EYE, ((0.0, 1.0, 0.0),), (drive,)),
-              Joint("elev", "bus", "right", "mirror", "revolute", EYE, ((1.0, 0.0, 0.0),), (drive,)))
+    joints = (
+        Joint("sad", "bus", "left", "array", "revolute", EYE, ((0.0, 1.0, 0.0),), (drive,)),
+        Joint("elev", "bus", "right", "mirror", "revolute", EYE, ((1.0, 0.0, 0.0),), (drive,)),
+    )
     blocks = (
-        Block("sad_motor", "stepper", 0.128, (), ("sad.axis0.motor_rate",),
-              {"step_angle": STEP_ANGLE, "step_time": PULSE_TIME, "pulse_rate": PULSE_RATE}),
-        Block("elev_motor", "stepper", 0.384, (), ("elev.axis0.motor_rate",),
-              {"step_angle": STEP_ANGLE, "step_time": PULSE_TIME, "pulse_times": list(SCHEDULE),
-               "directions": list(DIRECTIONS), "pulse_period": SCHEDULE_PERIOD}),
+        Block(
+            "sad_motor",
+            "stepper",
+            0.128,
+            (),
+            ("sad.axis0.motor_rate",),
+            {"step_angle": STEP_ANGLE, "step_time": PULSE_TIME, "pulse_rate": PULSE_RATE},
+        ),
+        Block(
+            "elev_motor",
+            "stepper",
+            0.384,
+            (),
+            ("elev.axis0.motor_rate",),
+            {
+                "step_angle": STEP_ANGLE,
+                "step_time": PULSE_TIME,
+                "pulse_times": list(SCHEDULE),
+                "directions": list(DIRECTIONS),
+                "pulse_period": SCHEDULE_PERIOD,
+            },
+        ),
     )
     return Spacecraft("stepper_block", bus, rigid_bodies=arrays, joints=joints, blocks=blocks)
 
@@ -226,10 +258,10 @@ def test_stepper_pulses_are_placed_exactly_between_instants(compile_plant, block
 # ---- a killed simulation leaves a readable result ---------------------------------------
 SIM_SCRIPT = textwrap.dedent("""
     import sys
-    from sim.plant import Plant
-    from sim.run import IntegratorSettings
-    from sim.scenario import Scenario
-    from sim.session import run_scenario
+    from csisynth.runtime.plant import Plant
+    from csisynth.runtime.run import IntegratorSettings
+    from csisynth.runtime.scenario import Scenario
+    from csisynth.runtime.session import run_scenario
 
     plant = Plant(sys.argv[1])
     settings = IntegratorSettings(method="rk4", rk_steps_per_tick=2, chunk_ticks=100)
@@ -242,16 +274,19 @@ def test_simulation_killed_halfway_leaves_a_readable_file(compile_plant, tmp_pat
     script, out = tmp_path / "simulate.py", tmp_path / "killed.h5"
     script.write_text(SIM_SCRIPT)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, str(script), str(plant.directory), str(out)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(plant.directory), str(out)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     seen, deadline = 0, time.monotonic() + 60
     try:
         while seen < 500 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
-            try:
+            with contextlib.suppress(Exception):  # not created yet, or still creating it
                 seen = len(read_result(out).time)
-            except Exception:  # not created yet, or still creating it
-                pass
     finally:
         proc.send_signal(signal.SIGKILL)
         _, err = proc.communicate()

@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from modelgen.structure import BeamSection, FEModelBuilder, cantilever_modes, effective_mass_fractions, modal_data
+from csisynth.modelgen.structure.fe import (
+    BeamSection,
+    FEModelBuilder,
+    cantilever_modes,
+    effective_mass_fractions,
+    modal_data,
+)
 
 LENGTH = 2.0  # m
 EI_Y, EI_Z, EA, GJ = 3.0e4, 1.0e4, 1.0e8, 5.0e3  # N m^2, N m^2, N, N m^2

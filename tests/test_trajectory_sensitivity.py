@@ -7,15 +7,16 @@ import sys
 import textwrap
 from pathlib import Path
 
+import models
 import numpy as np
 import pytest
-
-import models
-from modelgen.spec import Block
-from sim import jitter, trajectory_sensitivity as sens, tune
-from sim.run import IntegratorSettings, Stepper
 from test_linear import BLOCKS
 from test_sampling import J_ROLL, _rigid_bus
+
+from csisynth.analysis import jitter, tune
+from csisynth.analysis import trajectory_sensitivity as sens
+from csisynth.modelgen.description.spec import Block
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 ROOT = Path(__file__).resolve().parents[1]
 # CVODES at reltol 1e-12: with finite-difference steps of 1e-5 relative, integration noise adds
@@ -72,8 +73,9 @@ def test_substeps_chunks_and_final_sample(compile_plant):
     traj = Stepper(plant, settings).run(2.0, x0=x0)
     np.testing.assert_array_equal(run.time, traj.time)
     np.testing.assert_array_equal(run.time, sens.sample_times(plant, settings, 2.0))
-    row = sens.signal_row(plant, SIGNAL, x0, plant.discrete.nominal(), plant.inputs.nominal(),
-                          plant.parameters.nominal())
+    row = sens.signal_row(
+        plant, SIGNAL, x0, plant.discrete.nominal(), plant.inputs.nominal(), plant.parameters.nominal()
+    )
     np.testing.assert_allclose(run.y, traj.y @ row, rtol=0, atol=1e-13)
     h = _step(plant, "boom.damping[0]")
     p = plant.parameters.nominal()
@@ -107,8 +109,16 @@ def test_tuning_finds_the_deadbeat_rate_gain(compile_plant):
     plant = compile_plant(_rigid_bus([damper]))
     h = plant.base_tick
     x0 = plant.states.vector({"bus.rate": [0.01, 0.0, 0.0]})
-    res = tune.tune(plant, [tune.Bound("damper.gain", -3 * J_ROLL / h, 0.0)], "bus.rate[0]", "ape_rms", 5.0,
-                    window=16 * h, x0=x0, settings=SETTINGS)
+    res = tune.tune(
+        plant,
+        [tune.Bound("damper.gain", -3 * J_ROLL / h, 0.0)],
+        "bus.rate[0]",
+        "ape_rms",
+        5.0,
+        window=16 * h,
+        x0=x0,
+        settings=SETTINGS,
+    )
     assert res.converged, res.message
     # the objective is quadratic in (1 + K h / J) about its minimum: L-BFGS-B at gtol 1e-8 lands within ~1e-6
     assert res.tuned[0] == pytest.approx(-J_ROLL / h, rel=1e-5)
@@ -145,8 +155,9 @@ abstol = 1e-14
 
 
 def _csi(*args):
-    return subprocess.run([sys.executable, "-m", "sim.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "csisynth.cli", *map(str, args)], capture_output=True, text=True, cwd=ROOT, timeout=600
+    )
 
 
 def test_tune_and_time_domain_sensitivity_commands(tmp_path):
@@ -154,24 +165,70 @@ def test_tune_and_time_domain_sensitivity_commands(tmp_path):
     model.write_text(textwrap.dedent(MODEL))
     (tmp_path / "axis.scenarios.toml").write_text(textwrap.dedent(SCENARIOS))
     common = ("--model", model, "--generated", tmp_path / "gen", "--quiet")
-    out = _csi("tune", "kick", "--signal", "bus.rate[0]", "--metric", "ape", "--window", "2.048",
-               "--tune", "damper.gain=-9000:0", *common)
+    out = _csi(
+        "tune",
+        "kick",
+        "--signal",
+        "bus.rate[0]",
+        "--metric",
+        "ape",
+        "--window",
+        "2.048",
+        "--tune",
+        "damper.gain=-9000:0",
+        *common,
+    )
     assert out.returncode == 0, out.stderr
     tuned = float(out.stdout.split("--set damper.gain=")[1].split()[0])
     assert tuned == pytest.approx(-400.0 / 0.128, rel=1e-5)  # the deadbeat gain, as above
-    out = _csi("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]", "--metric", "peak_to_peak",
-               "--parameter", "damper.gain", "--parameter", "bus.inertia_xx", *common)
+    out = _csi(
+        "sensitivity",
+        "--scenario",
+        "kick",
+        "--signal",
+        "bus.rate[0]",
+        "--metric",
+        "peak_to_peak",
+        "--parameter",
+        "damper.gain",
+        "--parameter",
+        "bus.inertia_xx",
+        *common,
+    )
     assert out.returncode == 0, out.stderr
     assert "damper.gain" in out.stdout and "bus.inertia_xx" in out.stdout
-    for args, message in [(("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=0:-5"), "LOWER < UPPER"),
-                          (("tune", "kick", "--signal", "bus.rat[0]", "--tune", "damper.gain=-9000:0"),
-                           "unknown output 'bus.rat'"),
-                          (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=-9:0"),
-                           "outside its bounds"),
-                          (("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]"), "--parameter"),
-                          (("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]", "--parameter",
-                            "damper.gain", "--window", "9"), "longer than the record"),
-                          (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=-9000:0",
-                            "--tune", "damper.gain=-9000:0"), "given twice")]:
+    for args, message in [
+        (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=0:-5"), "LOWER < UPPER"),
+        (("tune", "kick", "--signal", "bus.rat[0]", "--tune", "damper.gain=-9000:0"), "unknown output 'bus.rat'"),
+        (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=-9:0"), "outside its bounds"),
+        (("sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]"), "--parameter"),
+        (
+            (
+                "sensitivity",
+                "--scenario",
+                "kick",
+                "--signal",
+                "bus.rate[0]",
+                "--parameter",
+                "damper.gain",
+                "--window",
+                "9",
+            ),
+            "longer than the record",
+        ),
+        (
+            (
+                "tune",
+                "kick",
+                "--signal",
+                "bus.rate[0]",
+                "--tune",
+                "damper.gain=-9000:0",
+                "--tune",
+                "damper.gain=-9000:0",
+            ),
+            "given twice",
+        ),
+    ]:
         bad = _csi(*args, *common)
         assert bad.returncode == 2 and message in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr

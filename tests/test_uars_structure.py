@@ -6,7 +6,7 @@ import pytest
 import scipy.linalg
 from pyNastran.op4.op4 import read_op4
 
-from modelgen import uars_structure as uars
+from csisynth.modelgen.structure import uars
 
 CUTOFF = 16.0  # Hz, the study's modal cutoff
 
@@ -27,8 +27,9 @@ def test_mode_count_below_16_hz_from_the_stored_matrices(appendage):
     name, data, (model, _) = appendage
     stored = stored_matrices(name)
     free = model.free_dofs
-    eigenvalues = scipy.linalg.eigh(stored["KGG"][np.ix_(free, free)], stored["MGG"][np.ix_(free, free)],
-                                    eigvals_only=True)
+    eigenvalues = scipy.linalg.eigh(
+        stored["KGG"][np.ix_(free, free)], stored["MGG"][np.ix_(free, free)], eigvals_only=True
+    )
     frequencies = np.sqrt(eigenvalues) / (2 * np.pi)
     assert (frequencies < CUTOFF).sum() == uars.EXPECTED_MODES[name] == data.n_modes
     assert np.all(data.frequency < CUTOFF)

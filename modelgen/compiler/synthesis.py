@@ -1,0 +1,234 @@
+"""Model synthesis: the mechanics and every controller block combined into one System.
+
+The System has continuous states x, discrete states z (block states and held block
+outputs), external inputs u, parameters p and outputs y, each labelled
+``subassembly.signal``. Plant inputs driven by a block are replaced by the block's
+output (held, or an expression of t, x and inputs for the analog delay, the stepper and
+continuous blocks); the remaining plant inputs stay external inputs. Continuous blocks add
+their states to x after the mechanical states.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import casadi as ca
+
+from csisynth.modelgen.blocks import controllers
+from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.description.spec import Spacecraft
+from csisynth.modelgen.equations import eom
+from csisynth.modelgen.equations.symbols import SymbolTable
+
+_REF = re.compile(r"([A-Za-z][A-Za-z0-9_]*(?:\.[A-Za-z][A-Za-z0-9_]*)*)(?:\[(\d+)\])?\Z")
+
+
+@dataclass
+class System:
+    """One synthesised system; every expression is in terms of (t, x, z, u, p)."""
+
+    name: str
+    t: ca.SX
+    x: SymbolTable
+    z: SymbolTable
+    u: SymbolTable
+    p: SymbolTable
+    xdot: ca.SX
+    outputs: list[tuple[str, ca.SX, str]]
+    z_next: ca.SX
+    tick: ca.SX
+    mass_matrix: ca.SX
+    blocks: list[dict] = field(default_factory=list)
+    drivers: list[dict] = field(default_factory=list)
+    base_tick: float = 0.128
+
+    @property
+    def y(self) -> ca.SX:
+        return ca.vertcat(*[e for _, e, _ in self.outputs])
+
+    def output_table(self) -> list[dict]:
+        out, offset = [], 0
+        for label, expr, unit in self.outputs:
+            out.append({"label": label, "offset": offset, "size": int(expr.shape[0]), "unit": unit})
+            offset += int(expr.shape[0])
+        return out
+
+    def args(self):
+        return [self.t, self.x.vector, self.z.vector, self.u.vector, self.p.vector]
+
+
+def _resolve(source: str, key: str, ref: str, signals: dict[str, ca.SX]) -> ca.SX:
+    m = _REF.match(ref)
+    if not m or m.group(1) not in signals:
+        close = [s for s in signals if ref.split("[")[0].split(".")[0] in s][:5]
+        hint = f" (known: {', '.join(close)})" if close else ""
+        raise ModelError(source, key, f"unknown signal {ref!r}{hint}")
+    sig = signals[m.group(1)]
+    if m.group(2) is None:
+        return sig
+    i = int(m.group(2))
+    if i >= sig.shape[0]:
+        raise ModelError(source, key, f"{ref!r}: index {i} out of range (size {sig.shape[0]})")
+    return sig[i]
+
+
+def synthesise(craft: Spacecraft) -> System:
+    """Build the System of a spacecraft: mechanics, blocks, wiring, outputs."""
+    t = ca.SX.sym("t")
+    x, z, u, p = (SymbolTable(k) for k in ("state", "discrete state", "input", "parameter"))
+    mech = eom.build(craft, t, x, u, p)
+    src, h = craft.source, craft.base_tick
+
+    # blocks in dependency order, so that each knows its inputs; expressions here are in
+    # the plant-input symbols, replaced below by what drives them
+    signals = {label: expr for label, expr, _ in mech.outputs}
+    index = {blk.name: i for i, blk in enumerate(craft.blocks)}
+    models: dict[str, controllers.BlockModel] = {}
+    inputs: dict[str, ca.SX] = {}
+    block_outputs: list[tuple[str, ca.SX, str]] = []
+    for name in _dependency_order(craft, src):
+        i, blk = index[name], craft.blocks[index[name]]
+        parts = [_resolve(src, f"block[{i}].inputs", r, signals) for r in blk.inputs]
+        inp = ca.vertcat(*parts) if parts else ca.SX(0, 1)
+        bm = controllers.make_block(src, f"block[{i}]", blk, int(inp.shape[0]), x, z, p, h)
+        models[name], inputs[name] = bm, inp
+        outs = [(f"{name}.output", bm.output(inp, t), ""), *bm.extra_outputs(t)]
+        block_outputs += outs
+        signals.update({label: e for label, e, _ in outs})
+
+    # plant inputs driven by blocks are replaced by the blocks' outputs
+    driven_sym, driven_val = [], []
+    driven: set[str] = set()
+    plant_in = {label: sym for label, (sym, _) in mech.plant_inputs.items()}
+    for i, blk in enumerate(craft.blocks):
+        targets = [(r, _resolve(src, f"block[{i}].drives", r, plant_in)) for r in blk.drives]
+        width = sum(int(s.shape[0]) for _, s in targets)
+        out = signals[f"{blk.name}.output"]
+        if targets and width != out.shape[0]:
+            raise ModelError(src, f"block[{i}].drives", f"{width} plant inputs driven by {out.shape[0]} block outputs")
+        # <block>.enabled (1 or 0) switches the block's commands to the plant
+        enabled = p.scalar(f"{blk.name}.enabled", "1", 1.0) if targets else None
+        k = 0
+        for ref, sym in targets:
+            if ref in driven:
+                raise ModelError(src, f"block[{i}].drives", f"plant input {ref!r} is driven twice")
+            driven.add(ref)
+            for j in range(sym.shape[0]):
+                driven_sym.append(sym[j])
+                driven_val.append(enabled * out[k])
+                k += 1
+    u_ext = SymbolTable("input")
+    ext_sym, ext_val = [], []
+    for sig, sym in zip(u.signals, u.symbols):
+        scalars = [sig.label] if sig.size == 1 else [f"{sig.label}[{j}]" for j in range(sig.size)]
+        if sig.label in driven or all(s in driven for s in scalars):
+            continue
+        # a partly driven input stays external; its driven components ignore the external value
+        new = u_ext.add(sig.label, sig.size, sig.unit)
+        for j in range(sig.size):
+            if scalars[j] not in driven:
+                ext_sym.append(sym[j])
+                ext_val.append(new[j])
+    old = ca.vertcat(*driven_sym, *ext_sym)
+    if old.shape[0]:
+        new_val = _resolve_feedthrough(src, craft, driven_sym, driven_val, ext_sym, ext_val)
+
+    def wire(expr):
+        return ca.substitute([expr], [old], [new_val])[0] if old.shape[0] else expr
+
+    continuous = [bm.derivative(inputs[name]) for name, bm in models.items() if bm.xc.shape[0]]
+    xdot = wire(ca.vertcat(mech.xdot, *continuous))
+    outputs = [(label, wire(e), unit) for label, e, unit in mech.outputs + block_outputs]
+    outputs += _aliases(craft, outputs)
+    mass_matrix = wire(mech.mass_matrix)
+
+    # discrete update in dependency order, each block gated by its sampling instants
+    tick = ca.SX.sym("tick")
+    args = [t, x.vector, z.vector, u_ext.vector, p.vector]
+    z_cur = z.vector
+    z_labels = z.describe()
+    clock = controllers.Clock(t, tick, h)
+    for name, bm in models.items():
+        if not bm.sampled:
+            continue
+        inp = ca.Function("inp", args, [wire(inputs[name])])(t, x.vector, z_cur, u_ext.vector, p.vector)
+        z_next = bm.update(inp, clock)
+        if bm.ticks(h) > 1:
+            z_next = ca.if_else(ca.fmod(tick, bm.ticks(h)) == 0, z_next, bm.z)
+        z_cur = _assign(z_cur, z_labels, name, z_next)
+    blocks = [
+        {
+            "name": b.name,
+            "kind": b.kind,
+            "period": b.period,
+            "ticks": round(b.period / h),
+            **({"modes": list(b.settings["modes"])} if b.kind == "mode_logic" else {}),
+        }
+        for b in craft.blocks
+    ]
+    drivers = [
+        {"label": lab, "kind": d.kind, "times": list(d.times), "step_time": d.step_time, "period": d.period, "t0": d.t0}
+        for lab, d in mech.breakpoints
+    ]
+    return System(craft.name, t, x, z, u_ext, p, xdot, outputs, z_cur, tick, mass_matrix, blocks, drivers, h)
+
+
+def _resolve_feedthrough(src, craft, driven_sym, driven_val, ext_sym, ext_val) -> ca.SX:
+    """Values of the driven and external plant inputs in (t, x, zd, u, p): a block output
+    may read a plant output that itself depends on a driven plant input (a continuous
+    block with direct feedthrough); substitute until no driven input is left."""
+    syms, vals = ca.vertcat(*driven_sym), ca.vertcat(*driven_val)
+    if ext_sym:
+        vals = ca.substitute([vals], [ca.vertcat(*ext_sym)], [ca.vertcat(*ext_val)])[0]
+    for _ in range(len(craft.blocks) + 1):
+        if not syms.shape[0] or not ca.depends_on(vals, syms):
+            return ca.vertcat(vals, *ext_val)
+        vals = ca.substitute([vals], [syms], [vals])[0]
+    loop = sorted({str(s) for k, s in enumerate(driven_sym) if ca.depends_on(vals[k], syms)})
+    raise ModelError(
+        src,
+        "block",
+        f"algebraic loop: plant inputs {', '.join(loop)} depend on themselves "
+        "through continuous blocks with direct feedthrough",
+    )
+
+
+def _aliases(craft: Spacecraft, outputs) -> list[tuple[str, ca.SX, str]]:
+    """Stable names for outputs ([[output]] in the description)."""
+    by_label = {label: (e, unit) for label, e, unit in outputs}
+    signals = {label: e for label, (e, _) in by_label.items()}
+    out = []
+    for i, (name, ref) in enumerate(craft.aliases):
+        if name in by_label or any(a == name for a, _, _ in out):
+            raise ModelError(craft.source, f"output[{i}].name", f"{name!r} names an existing output")
+        expr = _resolve(craft.source, f"output[{i}].signal", ref, signals)
+        out.append((name, expr, by_label[ref.split("[")[0]][1]))
+    return out
+
+
+def _assign(z_vec: ca.SX, z_labels: list[dict], block: str, value: ca.SX) -> ca.SX:
+    """z_vec with the discrete states of ``block`` (contiguous) replaced by ``value``."""
+    parts = [e for e in z_labels if e["label"].startswith(f"{block}.")]
+    lo = min(e["offset"] for e in parts)
+    hi = max(e["offset"] + e["size"] for e in parts)
+    before, after = list(range(lo)), list(range(hi, z_vec.shape[0]))
+    # an empty index list would give a 1x0 slice, which vertcat counts as a row
+    return ca.vertcat(*([z_vec[before]] if before else []), value, *([z_vec[after]] if after else []))
+
+
+def _dependency_order(craft: Spacecraft, src: str) -> list[str]:
+    """Block names so that every block comes after the blocks whose outputs it reads."""
+    names = {b.name for b in craft.blocks}
+    deps = {}
+    for b in craft.blocks:
+        refs = {r.split("[")[0].rpartition(".")[0] for r in b.inputs}
+        deps[b.name] = refs & names
+    order: list[str] = []
+    while len(order) < len(deps):
+        ready = [k for k in deps if k not in order and deps[k] <= set(order)]
+        if not ready:
+            loop = sorted(set(deps) - set(order))
+            raise ModelError(src, "block", f"algebraic loop between blocks {', '.join(loop)} (insert a digital_delay)")
+        order.extend(ready)
+    return order

@@ -1,0 +1,255 @@
+/* The etd tick loop (csisynth.runtime.exponential), compiled into every generated library.
+ *
+ * A fixed source: nothing of a model is pasted into it. It calls the library's generated
+ * functions by their fixed names, with CasADi's calling convention:
+ *   ode(t, x, z[0], pa = [p; zd; u], u[0]) -> xdot
+ *   update(t, tick, x, zd, u, p) -> zd_next
+ *   outputs(t, x, zd, u, p) -> (y, xdot)
+ * and reads the vector sizes from their sparsity patterns (csisynth_sizes).
+ *
+ * One tick k (t_k = k base_tick): the discrete blocks update, then `substeps` output samples,
+ * each the outputs at the start of the substep (with xdot there, the first step's f0)
+ * followed by `steps` steps of h = base_tick / (substeps steps). A step from x with f0 = f(t, x)
+ * is one of, with the history x1, f1 and x2, f2 of the last two steps,
+ *   ETD3 (multistep):  d = x - x1,  D = d - (x1 - x2),  df = f0 - f1,  D2f = df - (f1 - f2),
+ *                      x <- x + d + D + P1 (f0 - (d + D / 2) / h) + P2 (df + D2f / 2 - D / h) + P3 D2f
+ *   ETD2 (multistep):  x <- x + d + P1 (f0 - d / h) + P2 df
+ *   ETD2RK:            a = x + P1 f0;  x <- x + R f0 + P2 f(t + h, a)
+ * each as far as the history is on the same smooth piece of the forcing: ETD2RK for the first
+ * step of a run, the step after an update changed a held input that the ode reads, and the
+ * steps at a break in the forcing's rate (plan[step] = 0: at its start; plan[step] = j > 0:
+ * at j/Q of the step, which is then split into ETD2RK steps of j h / Q and (Q - j) h / Q,
+ * and the next step is ETD2RK again); ETD2 for the step after a whole ETD2RK step. The
+ * history passes from chunk to chunk, so the steps do not depend on the chunks. The matrices
+ * (n_x x n_x, column-major) come from csisynth.runtime.exponential.PhiTable; those of the split steps from
+ * fractions[j] (P1, R, P2 of j h / Q).
+ */
+#include <stdlib.h>
+#include <string.h>
+
+typedef long long int casadi_int;  /* CasADi's default, as in the generated sources */
+typedef int (*casadi_fn)(const double **arg, double **res, casadi_int *iw, double *w, int mem);
+typedef int (*work_fn)(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+
+int ode(const double **, double **, casadi_int *, double *, int);
+int update(const double **, double **, casadi_int *, double *, int);
+int outputs(const double **, double **, casadi_int *, double *, int);
+int ode_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+int update_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+int outputs_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+const casadi_int *ode_sparsity_in(casadi_int);
+const casadi_int *update_sparsity_in(casadi_int);
+const casadi_int *outputs_sparsity_out(casadi_int);
+casadi_int outputs_n_out(void);
+
+/* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
+ * them against the manifest's tables */
+void csisynth_sizes(long *out) {
+    out[0] = (long)ode_sparsity_in(1)[0];
+    out[1] = (long)update_sparsity_in(3)[0];
+    out[2] = (long)update_sparsity_in(4)[0];
+    out[3] = (long)update_sparsity_in(5)[0];
+    out[4] = (long)outputs_sparsity_out(0)[0];
+    out[5] = (long)outputs_n_out();
+}
+
+/* y += A v (+ B w (+ C c)) for dense column-major n x n matrices: unit-stride columns, vectorised;
+ * on x86-64 an AVX2 variant is chosen at load time where the processor has it. One pass for
+ * the products of a step (measured 4.1 against 4.9 us for two of 110 x 110). */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define VECTOR_CLONES
+#endif
+VECTOR_CLONES static void add_matvec(int n, const double *restrict A, const double *restrict v, double *restrict y) {
+    for (int j = 0; j < n; ++j) {
+        const double vj = v[j], *restrict a = A + (size_t)j * n;
+        for (int i = 0; i < n; ++i) y[i] += a[i] * vj;
+    }
+}
+
+VECTOR_CLONES static void add_matvec2(int n, const double *restrict A, const double *restrict v,
+                                      const double *restrict B, const double *restrict w, double *restrict y) {
+    for (int j = 0; j < n; ++j) {
+        const double vj = v[j], wj = w[j], *restrict a = A + (size_t)j * n, *restrict b = B + (size_t)j * n;
+        for (int i = 0; i < n; ++i) y[i] += a[i] * vj + b[i] * wj;
+    }
+}
+
+VECTOR_CLONES static void add_matvec3(int n, const double *restrict A, const double *restrict v,
+                                      const double *restrict B, const double *restrict w, const double *restrict C,
+                                      const double *restrict c, double *restrict y) {
+    for (int j = 0; j < n; ++j) {
+        const double vj = v[j], wj = w[j], cj = c[j];
+        const double *restrict a = A + (size_t)j * n, *restrict b = B + (size_t)j * n, *restrict g = C + (size_t)j * n;
+        for (int i = 0; i < n; ++i) y[i] += a[i] * vj + b[i] * wj + g[i] * cj;
+    }
+}
+
+typedef struct {
+    const double **arg;
+    double **res;
+    casadi_int *iw;
+    double *w;
+} workspace;
+
+static int workspace_alloc(workspace *ws) {
+    work_fn sizes[3] = {ode_work, update_work, outputs_work};
+    casadi_int arg = 0, res = 0, iw = 0, w = 0;
+    for (int i = 0; i < 3; ++i) {
+        casadi_int a, r, n_iw, n_w;
+        if (sizes[i](&a, &r, &n_iw, &n_w)) return 1;
+        arg = a > arg ? a : arg;
+        res = r > res ? r : res;
+        iw = n_iw > iw ? n_iw : iw;
+        w = n_w > w ? n_w : w;
+    }
+    ws->arg = calloc(arg > 6 ? arg : 6, sizeof(double *));
+    ws->res = calloc(res > 4 ? res : 4, sizeof(double *));
+    ws->iw = malloc((iw + 1) * sizeof(casadi_int));
+    ws->w = malloc((w + 1) * sizeof(double));
+    return !(ws->arg && ws->res && ws->iw && ws->w);
+}
+
+static void workspace_free(workspace *ws) {
+    free(ws->arg);
+    free(ws->res);
+    free(ws->iw);
+    free(ws->w);
+}
+
+/* f(arg) -> (out, out2): out2 NULL for a function of one output, or to skip the second */
+static int call(casadi_fn f, workspace *ws, const double *const *arg, int n_arg, double *out, double *out2) {
+    for (int i = 0; i < n_arg; ++i) ws->arg[i] = arg[i];
+    ws->res[0] = out;
+    ws->res[1] = out2;
+    for (int i = 2; i < 4; ++i) ws->res[i] = NULL;
+    return f(ws->arg, ws->res, ws->iw, ws->w, 0);
+}
+
+/* ETD2RK step of x from t with f0 = f(t, x): matrices M = (P1, R, P2) of its length h */
+static int rk_step(const double *M, int nx, double t, double h, double *x, const double *f0, double *a, double *f1,
+                   double *pa, workspace *ws, long *calls) {
+    const size_t nn = (size_t)nx * nx;
+    double t1 = t + h;
+    const double *arg[5] = {&t1, a, NULL, pa, NULL};
+    memcpy(a, x, nx * sizeof(double));
+    add_matvec(nx, M, f0, a);
+    ++calls[1];
+    if (call(ode, ws, arg, 5, f1, NULL)) return 1;
+    add_matvec2(nx, M + nn, f0, M + 2 * nn, f1, x);
+    return 0;
+}
+
+/* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd, history), which it leaves at the end of the
+ * last tick (undefined after a failure); history = (steps in it, x1, x2, f1, f2): 1 + 4 n_x
+ * values, zero at a run's start. `full` holds P1, R, P2, P3 of the step h; `held` flags the
+ * entries of zd that the ode reads; `plan` has one entry per step (-1: smooth), `q` = Q;
+ * `calls` counts the calls of outputs and ode (added to).
+ * Writes, per tick, the held discrete state to zd_log (n_ticks x n_zd, row-major) and per
+ * output sample the states and outputs at its start to x_log and y_log (n_ticks substeps
+ * rows). Returns 0, -1 if out of memory, or 1 + the index of the tick in which a generated
+ * function reported failure (logs complete up to the tick before). */
+int csisynth_etd_chunk(const double *full, const double *fractions, int q, const int *plan, const int *held,
+                       double base_tick, int substeps, int steps, long k0, int n_ticks, double *x, double *zd,
+                       double *history, const double *u, const double *p, double *x_log, double *y_log,
+                       double *zd_log, long *calls) {
+    long n[6];
+    csisynth_sizes(n);
+    const int nx = (int)n[0], nz = (int)n[1], nu = (int)n[2], np = (int)n[3], ny = (int)n[4];
+    const size_t nn = (size_t)nx * nx;
+    const double h = base_tick / (substeps * steps);
+    const double *P1 = full, *P2 = full + 2 * nn, *P3 = full + 3 * nn;
+    workspace ws = {0};
+    double *buf = malloc((size_t)(9 * nx + 2 * nz + np + nu + 1) * sizeof(double));
+    int status = (workspace_alloc(&ws) || !buf) ? -1 : 0;
+    double *f0 = buf, *v1 = f0 + nx, *v2 = v1 + nx, *v3 = v2 + nx;
+    double *x1 = v3 + nx, *x2 = x1 + nx, *f1 = x2 + nx, *f2 = f1 + nx, *x_start = f2 + nx;
+    double *pa = x_start + nx, *znew = pa + np + nz + nu;
+    int level = 0; /* steps in x1, f1, x2, f2 on the same smooth piece as the next step (0 .. 2) */
+    if (!status) {
+        memcpy(pa, p, np * sizeof(double));
+        memcpy(pa + np + nz, u, nu * sizeof(double));
+        level = (int)history[0];
+        memcpy(x1, history + 1, 4 * nx * sizeof(double)); /* x1, x2, f1, f2 lie in this order in buf */
+    }
+    for (int i = 0; i < n_ticks && !status; ++i) {
+        const double tick = (double)(k0 + i), tk = tick * base_tick;
+        const double *up_arg[6] = {&tk, &tick, x, zd, u, p};
+        if (call(update, &ws, up_arg, 6, znew, NULL)) { status = 1 + i; break; }
+        for (int e = 0; e < nz; ++e)
+            if (held[e] && znew[e] != zd[e]) level = 0;
+        memcpy(zd, znew, nz * sizeof(double));
+        memcpy(pa + np, zd, nz * sizeof(double));
+        memcpy(zd_log + (size_t)i * nz, zd, nz * sizeof(double));
+        for (int s = 0; s < substeps && !status; ++s) {
+            const size_t row = (size_t)i * substeps + s;
+            double t = tk + (s * steps) * h;
+            const double *out_arg[5] = {&t, x, zd, u, p}, *f0_arg[5] = {&t, x, NULL, pa, NULL};
+            memcpy(x_log + row * nx, x, nx * sizeof(double));
+            ++calls[0];
+            if (call(outputs, &ws, out_arg, 5, y_log + row * ny, f0)) { status = 1 + i; break; }
+            for (int j = 0; j < steps; ++j) {
+                const int split = plan[row * steps + j];
+                t = tk + (s * steps + j) * h;
+                if (j > 0) {
+                    ++calls[1];
+                    if (call(ode, &ws, f0_arg, 5, f0, NULL)) { status = 1 + i; break; }
+                }
+                if (split > 0) {
+                    const double h1 = h * split / q;
+                    if (rk_step(fractions + (size_t)split * 3 * nn, nx, t, h1, x, f0, v1, v2, pa, &ws, calls)) { status = 1 + i; break; }
+                    t += h1;
+                    ++calls[1];
+                    if (call(ode, &ws, f0_arg, 5, f0, NULL) ||
+                        rk_step(fractions + (size_t)(q - split) * 3 * nn, nx, t, h - h1, x, f0, v1, v2, pa, &ws, calls)) {
+                        status = 1 + i;
+                        break;
+                    }
+                    level = 0;
+                    continue;
+                }
+                if (split == 0) level = 0;
+                memcpy(x_start, x, nx * sizeof(double));
+                if (level == 2) {
+                    for (int e = 0; e < nx; ++e) {
+                        const double d = x[e] - x1[e], D = d - (x1[e] - x2[e]);
+                        const double df = f0[e] - f1[e], D2f = df - (f1[e] - f2[e]);
+                        v1[e] = f0[e] - (d + 0.5 * D) / h;
+                        v2[e] = df + 0.5 * D2f - D / h;
+                        v3[e] = D2f;
+                        x[e] += d + D;
+                    }
+                    add_matvec3(nx, P1, v1, P2, v2, P3, v3, x);
+                } else if (level == 1) {
+                    for (int e = 0; e < nx; ++e) {
+                        const double d = x[e] - x1[e];
+                        v1[e] = f0[e] - d / h;
+                        v2[e] = f0[e] - f1[e];
+                        x[e] += d;
+                    }
+                    add_matvec2(nx, P1, v1, P2, v2, x);
+                } else if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls)) {
+                    status = 1 + i;
+                    break;
+                }
+                double *oldest = x2; /* shift the history: x2, f2 <- x1, f1 <- x_start, f0 */
+                x2 = x1, x1 = x_start, x_start = oldest;
+                oldest = f2;
+                f2 = f1, f1 = oldest;
+                memcpy(f1, f0, nx * sizeof(double));
+                level = level < 2 ? level + 1 : 2;
+            }
+        }
+    }
+    if (!status) {
+        history[0] = level;
+        memcpy(history + 1, x1, nx * sizeof(double));
+        memcpy(history + 1 + nx, x2, nx * sizeof(double));
+        memcpy(history + 1 + 2 * nx, f1, nx * sizeof(double));
+        memcpy(history + 1 + 3 * nx, f2, nx * sizeof(double));
+    }
+    workspace_free(&ws);
+    free(buf);
+    return status;
+}

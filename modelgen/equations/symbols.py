@@ -1,0 +1,63 @@
+"""Labelled CasADi symbols: states, inputs and parameters named ``component.signal``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+
+@dataclass
+class Signal:
+    """A named vector signal of ``size`` scalars, its unit and (for parameters/states) nominal values."""
+
+    label: str
+    size: int
+    unit: str
+    nominal: np.ndarray
+
+    def scalar_labels(self) -> list[str]:
+        return [self.label] if self.size == 1 else [f"{self.label}[{i}]" for i in range(self.size)]
+
+
+@dataclass
+class SymbolTable:
+    """An ordered set of labelled SX symbols that stack into one vector (x, z, u or p)."""
+
+    kind: str
+    signals: list[Signal] = field(default_factory=list)
+    symbols: list[ca.SX] = field(default_factory=list)
+
+    def add(self, label: str, size: int, unit: str, nominal=0.0) -> ca.SX:
+        if any(s.label == label for s in self.signals):
+            raise ValueError(f"duplicate {self.kind} label {label!r}")
+        nominal = np.broadcast_to(np.asarray(nominal, dtype=float).ravel(), (size,)).copy()
+        sym = ca.SX.sym(label, size)
+        self.signals.append(Signal(label, size, unit, nominal))
+        self.symbols.append(sym)
+        return sym
+
+    def scalar(self, label: str, unit: str, nominal: float = 0.0) -> ca.SX:
+        return self.add(label, 1, unit, nominal)
+
+    @property
+    def vector(self) -> ca.SX:
+        return ca.vertcat(*self.symbols) if self.symbols else ca.SX(0, 1)
+
+    @property
+    def size(self) -> int:
+        return sum(s.size for s in self.signals)
+
+    def nominal(self) -> np.ndarray:
+        return np.concatenate([s.nominal for s in self.signals]) if self.signals else np.zeros(0)
+
+    def describe(self) -> list[dict]:
+        """Manifest entries: label, offset, size, unit, nominal."""
+        out, offset = [], 0
+        for s in self.signals:
+            out.append(
+                {"label": s.label, "offset": offset, "size": s.size, "unit": s.unit, "nominal": s.nominal.tolist()}
+            )
+            offset += s.size
+        return out

@@ -1,0 +1,190 @@
+"""The Monte Carlo summary table: HDF5 written run by run, its CSV copy, its statistics.
+
+File layout (one row per run, every dataset of length ``runs``)::
+
+    /runs/run           int64    run index
+    /runs/seed          uint64   the run's seed (see csisynth.batch.montecarlo)
+    /runs/status        S16      pending | completed | failed
+    /runs/<label>       float64  sampled value of each varied label; attribute units
+    /runs/<signal:kind> float64  each metric, NaN until its run completes; attribute units
+    /runs/message       S512     why a run failed ("" otherwise)
+    root attributes     format, model_hash, scenario, settings, dispersions, metrics (JSON),
+                        seed, runs, csisynth_version, start_time
+
+Crash consistency: every dataset is created whole (contiguous, its storage allocated with the
+initial values) and flushed before the first run, so recording a run only rewrites raw data in
+place, never file metadata: a process killed at any moment leaves a readable table holding every
+run recorded before it (a run's metrics are flushed before its status says "completed").
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from csisynth.runtime.results import ResultFileError, csisynth_version
+
+FORMAT = "csisynth-montecarlo/1"
+_STATUS = "S16"
+_MESSAGE_BYTES = 512
+_PERCENTILES = (5, 50, 95)
+
+
+class TableWriter:
+    """Create the table of a batch (``samples[i]``: run i's label -> value) and record runs as they
+    end. A context manager: on exit (normal or not) the file closes and the CSV copy is written."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        seeds: np.ndarray,
+        samples: list[Mapping[str, float]],
+        units: Mapping[str, str],
+        attrs: Mapping[str, Any],
+    ) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        runs = len(seeds)
+        labels = list(samples[0]) if samples else []
+        self._units = dict(units)
+        self._columns: dict[str, np.ndarray] = {
+            "run": np.arange(runs, dtype=np.int64),
+            "seed": np.asarray(seeds, dtype=np.uint64),
+            "status": np.full(runs, b"pending", dtype=_STATUS),
+            **{label: np.array([s[label] for s in samples], dtype=float) for label in labels},
+            **{name: np.full(runs, np.nan) for name in units if name not in labels},
+            "message": np.full(runs, b"", dtype=f"S{_MESSAGE_BYTES}"),
+        }
+        try:
+            self._file = h5py.File(self.path, "w-")
+        except FileExistsError:
+            raise FileExistsError(f"{self.path} already exists") from None
+        self._file.attrs.update(
+            {
+                "format": FORMAT,
+                "runs": runs,
+                "csisynth_version": csisynth_version(),
+                "start_time": datetime.datetime.now(datetime.UTC).isoformat(),
+            }
+        )
+        for key, value in attrs.items():
+            self._file.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value)
+        group = self._file.create_group("runs", track_order=True)
+        self._datasets = {name: group.create_dataset(name, data=values) for name, values in self._columns.items()}
+        for name, unit in self._units.items():
+            self._datasets[name].attrs["units"] = unit
+        self._file.flush()
+
+    def record(self, index: int, status: str, message: str, metrics: Mapping[str, float]) -> None:
+        """Write run ``index``'s metrics, then its status ("completed" or "failed")."""
+        for name, value in metrics.items():
+            self._columns[name][index] = value
+            self._datasets[name][index] = value
+        self._columns["message"][index] = self._datasets["message"][index] = message.encode()[:_MESSAGE_BYTES]
+        self._file.flush()
+        self._columns["status"][index] = self._datasets["status"][index] = status.encode()
+        self._file.flush()
+
+    def close(self) -> None:
+        if self._file is None:
+            return
+        self._file.close()
+        self._file = None
+        write_csv(self._columns, self._units, self.path.with_suffix(".csv"))
+
+    def __enter__(self) -> TableWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_csv(columns: Mapping[str, np.ndarray], units: Mapping[str, str], path: Path) -> None:
+    """One row per run; value columns named ``label [unit]``, floats as the shortest text that reads back."""
+    with open(path, "w", newline="") as f:
+        out = csv.writer(f)
+        out.writerow([f"{name} [{units[name]}]" if name in units else name for name in columns])
+        for row in zip(*columns.values()):
+            out.writerow([_cell(v) for v in row])
+
+
+def _cell(value) -> str:
+    if isinstance(value, bytes):
+        return value.decode(errors="ignore")
+    return repr(float(value)) if isinstance(value, np.floating) else str(value)
+
+
+@dataclass(frozen=True)
+class BatchTable:
+    """A Monte Carlo table read back: columns by name (status and message as str), units, attributes."""
+
+    columns: dict[str, np.ndarray]
+    units: dict[str, str]
+    attrs: dict[str, Any]
+
+    @property
+    def varied(self) -> list[str]:
+        return [d["label"] for d in self.attrs["dispersions"]]
+
+    @property
+    def metrics(self) -> list[str]:
+        return [m["name"] for m in self.attrs["metrics"]]
+
+    @property
+    def completed(self) -> np.ndarray:
+        return self.columns["status"] == "completed"
+
+
+def read_table(path: str | Path) -> BatchTable:
+    """Read a table, complete or left by a killed batch (its unfinished runs "pending")."""
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except (FileNotFoundError, OSError) as exc:
+        raise ResultFileError(f"{path}: not a readable HDF5 file ({exc})") from None
+    with f:
+        if f.attrs.get("format") != FORMAT:
+            raise ResultFileError(f"{path}: not a csisynth Monte Carlo table")
+        columns = {name: ds[()] for name, ds in f["runs"].items()}
+        units = {name: str(ds.attrs["units"]) for name, ds in f["runs"].items() if "units" in ds.attrs}
+        attrs = {key: _attr(key, value) for key, value in f.attrs.items()}
+    for name in ("status", "message"):
+        columns[name] = np.char.decode(columns[name], "utf-8", errors="ignore")  # a cut message may end mid-character
+    return BatchTable(columns, units, attrs)
+
+
+def _attr(key: str, value: Any) -> Any:
+    value = value.item() if isinstance(value, np.generic) else value
+    return json.loads(value) if key in ("dispersions", "metrics", "settings") else value
+
+
+def format_summary(table: BatchTable) -> str:
+    """Runs completed and failed, then mean, std, min, percentiles and max of each metric over the completed runs."""
+    ok = table.completed
+    status = table.columns["status"]
+    lines = [
+        f"{table.attrs['scenario']}: {status.size} runs, {ok.sum()} completed, {(status == 'failed').sum()} failed"
+        + (f", {(status == 'pending').sum()} not run" if (status == "pending").any() else "")
+    ]
+    if not table.metrics:
+        return lines[0]
+    heads = ["mean", "std", "min", *(f"p{p}" for p in _PERCENTILES), "max"]
+    width = max(len(name) for name in table.metrics) + 2
+    lines.append(f"{'metric':{width}}{'unit':>8}" + "".join(f"{h:>12}" for h in heads))
+    for name in table.metrics:
+        v = table.columns[name][ok]
+        stats = (
+            [v.mean(), v.std(ddof=1) if v.size > 1 else np.nan, v.min(), *np.percentile(v, _PERCENTILES), v.max()]
+            if v.size
+            else [np.nan] * len(heads)
+        )
+        lines.append(f"{name:{width}}{table.units[name]:>8}" + "".join(f"{s:12.4g}" for s in stats))
+    return "\n".join(lines)

@@ -1,0 +1,429 @@
+"""`make bench`: the embedded UARS model on the mls-scan scenario, side by side.
+
+  A    csisynth: generated C, the compiled tick loop (csisynth.runtime.run.Stepper), CVODES Adams with
+       the scenario's settings
+  A2   the same with fixed-step RK4, IntegratorSettings.rk_steps (checked for stability
+       first: run only if h lambda lies in RK4's stability region for every eigenvalue
+       lambda of the state Jacobian at the initial state)
+  A3   the exponential integrator etd (csisynth.runtime.exponential): one step per output substep
+       (ETD3 multistep, ETD2RK where the forcing breaks), the Jacobian at the start
+       integrated exactly, no error control; its tick loop is compiled C
+       (modelgen/compiler/tickloop.c) instead of a CasADi map over ticks
+  B    the plain NumPy equations (csisynth.bench.numpy_model) with scipy solve_ivp DOP853, straight
+       through (no block drives the plant: the scenario switches the controller off)
+  C    the CasADi expressions without C codegen: the synthesised System's SX Functions
+       evaluated by CasADi's virtual machine, the same CVODES tick integrator
+
+  L    linear analysis: linearisation and the frequency response of every source -> line of
+       sight channel (against python-control's frequency_response), RMS-jitter gradient
+
+Each variant runs in a fresh process, one after another, so that its memory figure is its
+own: the growth of the peak resident set (ru_maxrss) over the run, setup excluded. A
+variant whose first ticks predict more than its time budget runs the longest whole number
+of ticks that fits; its figures are then compared per simulated second.
+
+CVODES steps and right-hand-side calls come from a second, tick-by-tick pass of A (the
+same integrator, its statistics read after every tick; it reproduces A's final state);
+C is timed on such a pass, which adds one Python call per tick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing
+import os
+import resource
+import time
+from dataclasses import replace
+
+import numpy as np
+
+SCENARIO = "mls-scan"
+ORBITS = 17400.0  # s, three orbits
+PROBE_TICKS = 16  # ticks timed to predict a variant's cost
+TARGET_700 = 0.5  # s wall for 700 s (issue)
+TARGET_RATIO = 50.0  # A faster than B, per simulated second (issue)
+TARGET_ORBITS = 12.0  # s wall for three orbits (issue)
+TARGET_LINEAR = 1.0  # s: linearise + 1000-point Bode of every source -> line-of-sight channel (issue)
+TARGET_GRADIENT = 1.0  # s: gradient of an RMS jitter with respect to 50 parameters (issue)
+BODE_POINTS = 1000
+LABELS = {
+    "A": "A   generated C, Stepper, CVODES Adams",
+    "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
+    "A3": "A3  generated C, C tick loop, ETD (etd)",
+    "B": "B   NumPy + solve_ivp DOP853",
+    "C": "C   CasADi SX VM (no codegen), CVODES Adams",
+}
+
+
+def _load(directory: str | None = None, generated: str = "generated"):
+    """(craft, plant, scenario, x0, u, p) of the embedded model: generated into ``generated``
+    if stale, or loaded from ``directory`` if given (then it must still match the sources)."""
+    from csisynth.modelgen.compiler import codegen
+    from csisynth.modelgen.description import spec
+    from csisynth.modelgen.embedded import default_model
+    from csisynth.runtime.plant import Plant
+    from csisynth.runtime.scenario import load_scenarios
+
+    model = default_model()
+    craft = spec.load(model)
+    plant = Plant(directory or codegen.generate(craft, generated, log=lambda *_: None))
+    if plant.manifest["model_hash"] != codegen.fingerprint(craft):
+        raise RuntimeError("the model or modelgen sources changed during the bench; run it again")
+    scenario = load_scenarios(model.with_name(model.stem + ".scenarios.toml"))[SCENARIO]
+    x0, u, p = scenario.vectors(plant)
+    return craft, plant, scenario, x0, u, p
+
+
+def _expression_plant(plant, craft):
+    """The generated Plant's labels with the synthesised SX Functions in place of the library."""
+    from csisynth.modelgen.compiler import codegen
+    from csisynth.modelgen.compiler.synthesis import synthesise
+
+    functions = {f.name(): f for f in codegen.functions(synthesise(craft))}
+
+    class ExpressionPlant(type(plant)):
+        def function(self, name):
+            return functions[name]
+
+    return ExpressionPlant(plant.directory)
+
+
+def rk4_growth(eigenvalues: np.ndarray, h: float) -> tuple[float, bool]:
+    """|R(h lambda)|, RK4's growth per step, at the fastest eigenvalue, and whether RK4
+    diverges where the system does not (|R| above max(1, |exp(h lambda)|) anywhere)."""
+    z = h * eigenvalues
+    growth = np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
+    fastest = int(np.argmax(np.abs(eigenvalues)))
+    return float(growth[fastest]), bool(np.any(growth > np.maximum(1.0, np.abs(np.exp(z))) * (1 + 1e-9)))
+
+
+def _rk4_steps_per_tick(stepper, x0, u, p) -> int:
+    """RK4 steps the Stepper's tick integrator really takes (its step calls, counted)."""
+    plant = stepper.plant
+    stepper.integrator(x0=x0, p=np.concatenate([[0.0], p, plant.discrete.nominal(), u]))
+    return int(stepper.integrator.stats()["n_call_step"])
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+
+
+def _tick_loop(integrator, plant, x, u, p, n_ticks):
+    """Tick by tick from Python as in Stepper.step (outputs not evaluated), counting CVODES
+    steps and right-hand-side calls. -> (x_final, steps, rhs calls)"""
+    zd = plant.discrete.nominal()
+    steps = rhs = 0
+    for k in range(n_ticks):
+        tk = k * plant.base_tick
+        zd = plant.update(tk, k, x, zd, u, p)
+        x = np.array(integrator(x0=x, p=np.concatenate([[tk], p, zd, u]))["xf"][:, -1]).ravel()
+        stats = integrator.stats()
+        steps += stats["nsteps"]
+        rhs += stats["nfevals"]
+    return x, steps, rhs
+
+
+def _variant(directory: str, name: str, duration: float, budget: float, count: bool) -> dict:
+    """Run one variant in this (fresh) process; ``count``: the counting pass of A."""
+    from csisynth.runtime.run import Stepper
+
+    craft, plant, scenario, x0, u, p = _load(directory)
+    settings = scenario.integrator
+    tick = plant.base_tick
+    zd0 = plant.discrete.nominal()
+    x_probe = x0 + 1e-3
+    if np.any(
+        plant.xdot(0.0, x_probe, plant.update(0.0, 0, x_probe, zd0, u, p), u, p) != plant.xdot(0.0, x_probe, zd0, u, p)
+    ):
+        raise RuntimeError(
+            f"{SCENARIO}: a controller block drives the plant; the NumPy model (B) does not model blocks"
+        )
+    out = {"name": name, "requested": duration, "steps": None, "rhs": None, "note": ""}
+    n_ticks = math.ceil(duration / tick - 1e-9)
+
+    if name == "A2":
+        lam = np.linalg.eigvals(plant.state_jacobian(0.0, x0, zd0, u, p))
+        rho = float(np.max(np.abs(lam)))
+        settings = replace(settings, method="rk4")
+        stepper = Stepper(plant, settings)
+        per_tick = _rk4_steps_per_tick(stepper, x0, u, p)
+        h = tick / per_tick
+        growth, unstable = rk4_growth(lam, h)
+        out["per_tick"] = per_tick
+        out["note"] = (
+            f"{name}: rk_steps_per_tick = {settings.rk_steps_per_tick} gives {per_tick} RK4 steps per "
+            f"tick (counted), h = {h * 1e3:.2f} ms; fastest eigenvalue |lambda| = {rho:.0f} rad/s "
+            f"({rho / (2 * math.pi):.0f} Hz): h |lambda| = {h * rho:.2f}, RK4 growth per step there "
+            f"{growth:.4g}"
+        )
+        if unstable:
+            out["note"] += ": unstable, not run"
+            return out
+    if name == "A3":
+        settings = replace(settings, method="etd")
+        stepper = Stepper(plant, settings)
+        t0 = time.perf_counter()
+        stepper.prepare(x0, zd0, u, p)  # the step matrices for this start (kept for the timed runs)
+        per_tick = settings.log_substeps * settings.etd_steps_per_substep
+        out["per_tick"] = per_tick
+        out["note"] = (
+            f"{name}: {per_tick} steps per tick (h = {tick / per_tick * 1e3:.0f} ms; one right-hand "
+            f"side each, the outputs', more at the restarts of the multistep history and the steps split "
+            f"at pulse ends: RHS calls counted); Jacobian and step matrices made in "
+            f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's integrator set-up"
+        )
+    if name == "B":
+        from scipy.integrate import solve_ivp
+
+        from csisynth.bench.numpy_model import NumpyModel
+
+        model = NumpyModel(craft, plant.states, plant.inputs)
+        max_step = settings.cvodes_options(plant)["max_step_size"]  # a quarter of a stepper pulse
+
+        def run(n, x):
+            sol = solve_ivp(
+                lambda t, y: model.xdot(t, y, u),
+                (0.0, n * tick),
+                x,
+                method="DOP853",
+                rtol=settings.reltol,
+                atol=settings.abstol,
+                max_step=max_step,
+            )
+            if not sol.success:
+                raise RuntimeError(f"solve_ivp: {sol.message}")
+            out["steps"], out["rhs"] = len(sol.t) - 1, sol.nfev
+            return sol.y[:, -1]
+    elif name == "C":
+        stepper = Stepper(_expression_plant(plant, craft), settings)
+
+        def run(n, x):
+            xf, out["steps"], out["rhs"] = _tick_loop(stepper.integrator, stepper.plant, x, u, p, n)
+            return xf
+    else:
+        if name == "A":
+            stepper = Stepper(plant, settings)
+
+        def run(n, x):
+            return stepper.run(n * tick, x0=x, u=u, p=p).x_final
+
+    rss0 = _peak_rss_mb()
+    t0 = time.perf_counter()
+    run(PROBE_TICKS, x0)
+    per_tick_wall = (time.perf_counter() - t0) / PROBE_TICKS
+    if per_tick_wall * n_ticks > budget:
+        n_ticks = max(PROBE_TICKS, int(budget / per_tick_wall))
+    calls = stepper.rhs_calls if name == "A3" else 0
+    t0 = time.perf_counter()
+    out["x_final"] = run(n_ticks, x0)
+    out["wall"] = time.perf_counter() - t0
+    out["rss"] = _peak_rss_mb() - rss0
+    out["duration"] = n_ticks * tick
+    if name in ("A2", "A3"):
+        out["steps"] = n_ticks * out["per_tick"]
+        out["rhs"] = 4 * out["steps"] if name == "A2" else stepper.rhs_calls - calls  # A3: counted
+    if name == "A" and count:
+        x, out["steps"], out["rhs"] = _tick_loop(stepper.integrator, plant, x0, u, p, n_ticks)
+        out["note"] = f"A: the counting pass reproduced A's final state to {np.max(np.abs(x - out['x_final'])):.1e}"
+    return out
+
+
+def _reference(directory: str, duration: float) -> np.ndarray:
+    """A's final state after ``duration`` s (untimed; for variants cut short)."""
+    from csisynth.runtime.run import Stepper
+
+    _, plant, scenario, x0, u, p = _load(directory)
+    return Stepper(plant, scenario.integrator).run(duration, x0=x0, u=u, p=p).x_final
+
+
+def _linear(directory: str) -> dict:
+    """Linear analysis, cold (a fresh process): linearise at the nominal point and the 1000-point
+    frequency response of every default source to every line-of-sight component, against
+    python-control's frequency_response of the same model; the gradient of an RMS jitter with respect
+    to 50 parameters (modal damping and frequencies first), cold and warm."""
+    import control
+
+    from csisynth.analysis import jitter, linear, sensitivity
+    from csisynth.runtime.plant import Plant
+
+    plant = Plant(directory)
+    op = linear.OperatingPoint.nominal(plant)
+    t0 = time.perf_counter()
+    sources, insts = linear.default_sources(plant), linear.instruments(plant)
+    sys = linear.linearize(plant, op, sources, [f"{i}{linear.LOS_ANGLE}" for i in insts])
+    omega = 2 * np.pi * np.logspace(-2, np.log10(20.0), BODE_POINTS)
+    t1 = time.perf_counter()
+    H = linear.frequency_response(sys, omega)
+    t2 = time.perf_counter()
+    H_ref = np.asarray(control.frequency_response(sys, omega).frdata).transpose(2, 0, 1)
+    t3 = time.perf_counter()
+    labels = [lab for lab in plant.parameters.scalar_labels() if ".damping[" in lab or ".frequency[" in lab][:50]
+    args = (plant, op, sources[0], f"{insts[0]}{linear.LOS_ANGLE}[0]", jitter.Weight("rpe", window=2.0))
+    t4 = time.perf_counter()
+    sens = sensitivity.sensitivities(*args, labels)
+    t5 = time.perf_counter()
+    sensitivity.sensitivities(*args[:2], sources[1], *args[3:], labels)
+    t6 = time.perf_counter()
+    return {
+        "linearize": t1 - t0,
+        "response": t2 - t1,
+        "response_ref": t3 - t2,
+        "channels": H.shape[1] * H.shape[2],
+        "states": sys.nstates,
+        "response_diff": float(np.max(np.abs(H - H_ref)) / np.max(np.abs(H_ref))),
+        "gradient_cold": t5 - t4,
+        "gradient_warm": t6 - t5,
+        "parameters": len(labels),
+        "rms": sens.value,
+    }
+
+
+def _in_child(ctx, fn, *args):
+    with ctx.Pool(1) as pool:
+        return pool.apply(fn, args)
+
+
+def _print_table(title: str, rows: list[dict], references: dict, groups: dict, budget: float) -> None:
+    a = next(r for r in rows if r["name"] == "A")
+    a_rate = a["wall"] / a["duration"]
+    print(title)
+    print(
+        f"{'variant':42s} {'sim s':>8s} {'wall s':>8s} {'wall/sim s':>10s} {'x A':>7s} {'steps':>9s} "
+        f"{'RHS calls':>10s} {'peak RSS':>9s} {'|dq|':>8s} {'|dw|rad/s':>9s} {'|dmodal|':>8s}"
+    )
+    for r in rows:
+        if "wall" not in r:
+            print(f"{LABELS[r['name']]:42s} {'not run (unstable, see below)':>40s}")
+            continue
+        rate = r["wall"] / r["duration"]
+        ref = references[r["duration"]]
+        diff = {g: max(float(np.max(np.abs(r["x_final"][s] - ref[s]))) for s in sl) for g, sl in groups.items()}
+        print(
+            f"{LABELS[r['name']]:42s} {r['duration']:8.1f} {r['wall']:8.2f} {rate:10.2e} {rate / a_rate:7.2f} "
+            f"{'-' if r['steps'] is None else r['steps']:>9} {'-' if r['rhs'] is None else r['rhs']:>10} "
+            f"{r['rss']:7.1f}MB {diff['attitude']:8.1e} {diff['rate']:9.1e} {diff['modal']:8.1e}"
+        )
+    for r in rows:
+        if r["note"]:
+            print(f"  {r['note']}")
+        if "wall" in r and r["duration"] < r["requested"] - 1e-9:
+            print(
+                f"  {r['name']}: cut to {r['duration']:.1f} s of {r['requested']:.0f} s by the {budget:.0f} s "
+                f"budget; 'x A' is per simulated second; differences are against A at {r['duration']:.1f} s"
+            )
+    print()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m csisynth.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=700.0, help="s (default 700)")
+    ap.add_argument(
+        "--budget", type=float, default=90.0, help="wall seconds allowed per run before it is cut short (default 90)"
+    )
+    ap.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
+    ap.add_argument("--no-orbits", action="store_true", help="skip the three-orbit runs")
+    args = ap.parse_args(argv)
+
+    t_start = time.perf_counter()
+    ctx = multiprocessing.get_context("spawn")
+    craft, plant, scenario, _, _, _ = _load(generated=args.generated)  # generate once, in the parent
+    directory = str(plant.directory)
+    s, ig = plant.states, scenario.integrator
+    groups = {
+        "attitude": [s.index("bus.quaternion")],
+        "rate": [s.index("bus.rate")],
+        "modal": [s.index(f"{b['name']}.{k}") for b in plant.manifest["flexible_bodies"] for k in ("eta", "eta_dot")],
+    }
+    print(
+        f"csisynth bench: {craft.name} ({s.size} states, "
+        f"{sum(b['modes'] for b in plant.manifest['flexible_bodies'])} modes), scenario {SCENARIO}, "
+        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}, {os.cpu_count()} cores"
+    )
+    print(
+        f"CVODES {ig.method} reltol {ig.reltol:g} abstol {ig.abstol:g}; DOP853 rtol {ig.reltol:g} atol "
+        f"{ig.abstol:g}; controller switched off (acs.enabled = false); |dq|, |dw|, |dmodal|: max difference "
+        f"of the final quaternion, body rates and modal states (eta, eta_dot) from A\n"
+    )
+
+    def run(name, duration, count=False):
+        return _in_child(ctx, _variant, directory, name, duration, args.budget, count)
+
+    short = [run("A", args.duration, count=True)] + [run(n, args.duration) for n in ("A2", "A3", "B", "C")]
+    references = {short[0]["duration"]: short[0]["x_final"]}
+    orbits = []
+    if not args.no_orbits:
+        orbits = [run("A", ORBITS)]
+        # RK4 and etd over A's span, so that A is their reference even when the budget cut A short
+        orbits += [dict(r, requested=ORBITS) for r in (run(n, orbits[0]["duration"]) for n in ("A2", "A3"))]
+        references.setdefault(orbits[0]["duration"], orbits[0]["x_final"])
+    for r in short + orbits:
+        if "wall" in r and r["duration"] not in references:
+            references[r["duration"]] = _in_child(ctx, _reference, directory, r["duration"])
+
+    _print_table(f"{args.duration:.0f} s of {SCENARIO}:", short, references, groups, args.budget)
+    if orbits:
+        _print_table(f"three orbits ({ORBITS:.0f} s), A, RK4 and etd only:", orbits, references, groups, args.budget)
+
+    a, b = short[0], next(r for r in short if r["name"] == "B")
+    a_rate = a["wall"] / a["duration"]
+    ratio = b["wall"] / b["duration"] / a_rate
+
+    def verdict(ok):
+        return "met" if ok else "NOT met"
+
+    def projected(r, duration):
+        return f" (projected from {r['duration']:.1f} s)" if r["duration"] < duration - 1e-9 else ""
+
+    print("targets (issue):")
+    print(
+        f"  A: {args.duration:.0f} s in <= {TARGET_700} s wall: {a_rate * args.duration:.2f} s"
+        f"{projected(a, args.duration)}, {verdict(a_rate * args.duration <= TARGET_700)}"
+    )
+    print(
+        f"  A >= {TARGET_RATIO:.0f}x faster than NumPy (B), per simulated second: {ratio:.1f}x, "
+        f"{verdict(ratio >= TARGET_RATIO)}"
+    )
+    if orbits:
+        wall = orbits[0]["wall"] / orbits[0]["duration"] * ORBITS
+        print(
+            f"  A: three orbits in <= {TARGET_ORBITS} s wall: {wall:.1f} s{projected(orbits[0], ORBITS)}, "
+            f"{verdict(wall <= TARGET_ORBITS)}"
+        )
+    a3 = [(r, args.duration, TARGET_700) for r in short if r["name"] == "A3"]
+    for r, span, target in a3 + [(r, ORBITS, TARGET_ORBITS) for r in orbits if r["name"] == "A3"]:
+        wall = r["wall"] / r["duration"] * span
+        print(
+            f"  A3 (etd, no error control; its differences from A are in the table): {span:.0f} s in <= "
+            f"{target} s wall: {wall:.2f} s{projected(r, span)}, {verdict(wall <= target)}"
+        )
+    lin = _in_child(ctx, _linear, directory)
+    bode = lin["linearize"] + lin["response"]
+    print(f"\nlinear analysis (fresh process, nominal point; {lin['states']} states):")
+    print(
+        f"  linearise {lin['linearize']:.2f} s, {BODE_POINTS}-point response of {lin['channels']} source -> "
+        f"line-of-sight channels {lin['response']:.2f} s; python-control frequency_response of the same "
+        f"model {lin['response_ref']:.2f} s ({lin['response_ref'] / lin['response']:.1f}x; max difference "
+        f"{lin['response_diff']:.1e} of the largest |H|)"
+    )
+    print(
+        f"  RMS-jitter gradient, {lin['parameters']} parameters: {lin['gradient_cold']:.2f} s cold, "
+        f"{lin['gradient_warm']:.2f} s warm (another source)"
+    )
+    print(
+        f"  linearise + Bode of every channel in <= {TARGET_LINEAR} s: {bode:.2f} s, {verdict(bode <= TARGET_LINEAR)}"
+    )
+    print(
+        f"  gradient for 50 parameters in <= {TARGET_GRADIENT} s: {lin['gradient_cold']:.2f} s cold, "
+        f"{verdict(lin['gradient_cold'] <= TARGET_GRADIENT)}"
+    )
+    print(
+        f"\npeak RSS: growth of ru_maxrss over the run, setup excluded; bench wall time "
+        f"{time.perf_counter() - t_start:.0f} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

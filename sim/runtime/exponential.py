@@ -1,0 +1,247 @@
+"""Exponential time differencing for the tick loop (Cox and Matthews 2002; Hochbruck and
+Ostermann 2010).
+
+At the start of a run the plant x' = f(t, x) is split into its Jacobian A there and the
+rest, N(t, x) = f(t, x) - A x. With the step h and P_k = h phi_k(h A), where
+phi_1(z) = (e^z - 1) / z, phi_2(z) = (e^z - 1 - z) / z^2, phi_3(z) = (e^z - 1 - z - z^2/2) / z^3,
+the steps are those of the exponential Adams method that takes N quadratic in time through
+its values at the last three steps (ETD3),
+
+    x_next = e^(hA) x + P1 N_n + P2 (N_n - N_n-1) + (P3 + P2 / 2) (N_n - 2 N_n-1 + N_n-2),
+
+with one right-hand side a step (the outputs' xdot at each output sample). Where the
+history is shorter, ETD2 (the same through N_n and N_n-1) and ETD2RK (two right-hand sides,
+no history: a = e^(hA) x + P1 N(t, x), x_next = a + P2 (N(t + h, a) - N(t, x))) take the
+step. In f alone (e^(hA) = I + P1 A, P2 A = P1 / h - I, P3 A = P2 / h - I / 2), with
+d = x - x1, D = d - (x1 - x2) and the f of the last steps f1, f2:
+
+    ETD3:    x + d + D + P1 (f - (d + D / 2) / h) + P2 (f - f1 + (f - 2 f1 + f2) / 2 - D / h)
+             + P3 (f - 2 f1 + f2)
+    ETD2:    x + d + P1 (f - d / h) + P2 (f - f1)
+    ETD2RK:  a = x + P1 f,  x_next = x + R f + P2 f(t + h, a),  R = P1 - P2 - P2 A P1
+
+The linear dynamics in A (the structural modes up to 16 Hz and the stiff drive modes, up
+to some 80 Hz on UARS) are integrated exactly whatever h; the error is third order in how
+N varies over the steps (the rigid body's nonlinear terms, the drift of A along the run,
+the kinematic drivers' forcing), as long as N is smooth over the step and its history. So
+the history restarts (ETD2RK, then ETD2) at the first step of a run, after an update that
+changed a held input the ode reads, and at the *kinks* of the forcing: the start and the
+end of each kinematic stepper pulse, where the cycloid's acceleration breaks its slope. A
+step with a kink inside is split there (to 1/KINK_RESOLUTION of the step) into two ETD2RK
+steps, and the step after is ETD2RK again. Without that, the chord through a kink leaves
+every pulse a small error in the momentum it exchanges, which adds up into the rigid
+body's drift (measured on mls-scan with ETD2RK alone: 3.8 % of the roll drift at 32-ms
+steps, none left with the kinks on step boundaries).
+
+Breaks that the loop is not told of are carried through the history: an analog delay
+block's interpolated output (its buffer is held, so the history restarts at each update,
+but the slope breaks inside the tick stay) and the saturations of wheels and thrusters;
+there the error is second order, as with ETD2RK alone. The multistep steps extrapolate N
+from the last steps, so h must stay a small fraction of the periods N varies with: at one
+step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
+32 ms UARS's within 0.2 %. There is no error control: `make bench` measures the error
+against CVODES. The matrices depend on the run's parameters and initial state (a Monte
+Carlo dispersion of a modal frequency changes A), so they are computed per run.
+
+The steps run in compiled code: the tick loop of modelgen/compiler/tickloop.c, linked into every
+generated library, called here once per chunk of ticks (:class:`TickLoop`).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+from csisynth.runtime.plant import PlantError
+
+
+class PhiTable:
+    """The step matrices of the steps j h / q, j = 1 .. q, for the Jacobian A.
+
+    U(a) = (e^(aA), a phi_1(aA), a^2 phi_2(aA), a^3 phi_3(aA)) is the first block row of
+    exp(a W), W = [[A, I, 0, 0], [0, 0, I, 0], [0, 0, 0, I], [0, 0, 0, 0]], so U(a + b)
+    follows from U(a) and U(b) by four products (:meth:`_compose`): one matrix exponential
+    for h / q, its doublings up to h, and any j h / q as a product of those."""
+
+    def __init__(self, A: np.ndarray, h: float, q: int):
+        n = A.shape[0]
+        self.A, self.h, self.q = A, h, q
+        W = np.zeros((4 * n, 4 * n))
+        W[:n, :n] = A
+        W[: 3 * n, n:] += np.eye(3 * n)
+        E = scipy.linalg.expm(W * (h / q))
+        self._doublings = [(h / q, tuple(E[:n, k * n : (k + 1) * n] for k in range(4)))]  # U(2^k h / q)
+        while 2 ** len(self._doublings) <= q:
+            a, u = self._doublings[-1]
+            self._doublings.append((2 * a, self._compose(u, u, a)))
+
+    @staticmethod
+    def _compose(u, v, b: float):
+        """U(a + b) from U(a) = u and U(b) = v (the lower block rows of exp(b W) are
+        [I, b I, b^2 I / 2] shifted)."""
+        E, F1, F2, F3 = u
+        return E @ v[0], E @ v[1] + F1, E @ v[2] + b * F1 + F2, E @ v[3] + b * b / 2 * F1 + b * F2 + F3
+
+    def matrices(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(P1, R, P2, P3) of the step a = j h / q: P_k = a phi_k(a A) and R = P1 - P2 - P2 A P1."""
+        total = None
+        for k, (b, v) in enumerate(self._doublings):
+            if j >> k & 1:
+                total = v if total is None else self._compose(total, v, b)
+        a = self.h * j / self.q
+        P1, P2, P3 = total[1], total[2] / a, total[3] / a**2
+        return P1, P1 - P2 - P2 @ self.A @ P1, P2, P3
+
+
+KINK_RESOLUTION = 64  # a step with a kink inside is split at the nearest 64th of it
+
+
+def kink_plan(kinks, t0: float, h: float, n_steps: int) -> np.ndarray:
+    """One entry per step of h from t0 (s): -1 for a smooth step, 0 for a kink at its start,
+    j > 0 for a kink at j / KINK_RESOLUTION of it (the first if several)."""
+    q = KINK_RESOLUTION
+    r = (np.sort(np.asarray(kinks, dtype=float)) - t0) / h
+    i = np.floor(r).astype(np.int64)
+    j = np.rint((r - i) * q).astype(np.int64)
+    i[j == q] += 1
+    j[j == q] = 0
+    keep = (i >= 0) & (i < n_steps)
+    plan = np.full(n_steps, -1, dtype=np.intc)
+    plan[i[keep & (j == 0)]] = 0
+    inside = keep & (j > 0)
+    steps, first = np.unique(i[inside], return_index=True)  # the kinks are sorted: first = earliest
+    plan[steps] = j[inside][first]
+    return plan
+
+
+class TickLoop:
+    """The compiled etd tick loop of one generated library (``csisynth_etd_chunk``).
+
+    ``sizes``: (n_x, n_zd, n_u, n_p, n_y) of the manifest, checked against the library's
+    functions. :meth:`run` integrates whole ticks with step matrices set by :meth:`set_step`."""
+
+    def __init__(self, library: Path, sizes: tuple[int, int, int, int, int], base_tick: float):
+        lib = ctypes.CDLL(str(library))
+        built = (ctypes.c_long * 6)()
+        try:
+            lib.csisynth_sizes(built)
+            self._chunk = lib.csisynth_etd_chunk
+        except AttributeError:
+            raise PlantError(
+                f"{library}: no etd tick loop in this library (made by an older csisynth); regenerate"
+            ) from None
+        if tuple(built) != (*sizes, 2):  # outputs gives (y, xdot)
+            raise PlantError(
+                f"{library}: vector sizes {tuple(built)[:5]} (outputs: {built[5]}) differ from the "
+                f"manifest's {tuple(sizes)} (outputs: 2); regenerate"
+            )
+        vec = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
+        ints = np.ctypeslib.ndpointer(np.intc, flags="C_CONTIGUOUS")
+        self._chunk.argtypes = [
+            vec,
+            vec,
+            ctypes.c_int,
+            ints,
+            ints,
+            ctypes.c_double,
+            ctypes.c_int,
+            ctypes.c_int,
+            ctypes.c_long,
+            ctypes.c_int,
+            vec,
+            vec,
+            vec,
+            vec,
+            vec,
+            vec,
+            vec,
+            vec,
+            np.ctypeslib.ndpointer(ctypes.c_long, flags="C_CONTIGUOUS"),
+        ]
+        self._chunk.restype = ctypes.c_int
+        self.sizes, self.base_tick = sizes, base_tick
+        self._table: PhiTable | None = None
+        self._substeps = self._steps = 0
+        self.calls = np.zeros(2, dtype=ctypes.c_long)  # outputs (with xdot) and ode evaluated so far
+
+    def set_step(self, A: np.ndarray, held, substeps: int, steps: int) -> None:
+        """Step matrices for the Jacobian A: ``steps`` steps per output substep, ``substeps``
+        output samples per tick; ``held``: which entries of zd the ode reads, whose change at
+        an update restarts the multistep history."""
+        if A.shape != (self.sizes[0],) * 2:
+            raise ValueError(f"Jacobian of shape {A.shape}, expected {(self.sizes[0],) * 2}")
+        self._held = np.ascontiguousarray(held, dtype=np.intc)
+        if self._held.shape != (self.sizes[1],):
+            raise ValueError(f"held flags of shape {self._held.shape}, expected {(self.sizes[1],)}")
+        self._substeps, self._steps = substeps, steps
+        self._table = PhiTable(A, self.base_tick / (substeps * steps), KINK_RESOLUTION)
+        # column-major, as the loop's matrix-vector products read them
+        self._full = np.ascontiguousarray(np.stack(self._table.matrices(KINK_RESOLUTION)).transpose(0, 2, 1))
+        n = A.shape[0]
+        self._fractions = np.zeros((KINK_RESOLUTION, 3, n, n))  # ETD2RK's of j h / Q, made when needed
+        self._have = np.zeros(KINK_RESOLUTION, dtype=bool)
+
+    def _ensure_fractions(self, plan: np.ndarray) -> None:
+        split = np.unique(plan[plan > 0])
+        for j in np.union1d(split, KINK_RESOLUTION - split):
+            if not self._have[j]:
+                self._fractions[j] = np.stack(self._table.matrices(int(j))[:3]).transpose(0, 2, 1)
+                self._have[j] = True
+
+    def new_history(self) -> np.ndarray:
+        """The multistep history at a run's start (none): the state :meth:`run` carries from
+        chunk to chunk."""
+        return np.zeros(1 + 4 * self.sizes[0])
+
+    def run(self, x, zd, k0: int, n: int, u, p, history, kinks=(), y_log=None):
+        """Ticks k0 .. k0 + n - 1 from (x, zd) and the multistep ``history`` (updated in place;
+        undefined after a failure): (x at the end, zd held in each tick (n, n_zd), states
+        (n m, n_x) and outputs (n m, n_y) at the start of each output substep, written into
+        ``y_log`` if given). ``kinks``: the times (s) where the forcing's rate breaks. Raises
+        RuntimeError if a generated function fails."""
+        if self._table is None:
+            raise RuntimeError("TickLoop.run before set_step")
+        nx, nz, nu, n_p, ny = self.sizes
+        m = self._substeps
+        x, zd = np.array(x, dtype=float).reshape(-1), np.array(zd, dtype=float).reshape(-1)
+        u, p = np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(p, dtype=float)
+        if (x.size, zd.size, u.size, p.size) != (nx, nz, nu, n_p):
+            raise ValueError(f"sizes of x, zd, u, p {(x.size, zd.size, u.size, p.size)}, expected {(nx, nz, nu, n_p)}")
+        if history.shape != (1 + 4 * nx,) or history.dtype != np.float64:
+            raise ValueError(f"history must be a float64 array of {1 + 4 * nx} (TickLoop.new_history)")
+        plan = kink_plan(kinks, k0 * self.base_tick, self._table.h, n * m * self._steps)
+        self._ensure_fractions(plan)
+        x_log, zd_log = np.empty((n * m, nx)), np.empty((n, nz))
+        if y_log is None:
+            y_log = np.empty((n * m, ny))
+        elif y_log.shape != (n * m, ny) or y_log.dtype != np.float64 or not y_log.flags.c_contiguous:
+            raise ValueError(f"y_log must be a C-contiguous float64 array of shape {(n * m, ny)}")
+        status = self._chunk(
+            self._full,
+            self._fractions,
+            KINK_RESOLUTION,
+            plan,
+            self._held,
+            self.base_tick,
+            m,
+            self._steps,
+            k0,
+            n,
+            x,
+            zd,
+            history,
+            u,
+            p,
+            x_log,
+            y_log,
+            zd_log,
+            self.calls,
+        )
+        if status < 0:
+            raise MemoryError("etd tick loop: out of memory for its work arrays")
+        if status:
+            raise RuntimeError(f"a generated function failed in tick {k0 + status - 1}")
+        return x, zd_log, x_log, y_log

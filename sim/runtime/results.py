@@ -1,0 +1,341 @@
+"""Streaming HDF5 storage of simulation results.
+
+File layout::
+
+    /time               float64 (n,), attribute units = "s"
+    /signals/<label>    float64 (n, width), or (n,) for width 1; attribute units
+    /states/<name>      float64 (n, width): the continuous state "x" and the held discrete
+                        state "zd" at every sample; attribute labels (JSON list)
+    /run/<name>         float64 (width,): the run's constant vectors, inputs "u" and
+                        parameters "p"; attribute labels (JSON list)
+    /committed_rows     int64 scalar: rows complete in every dataset
+    root attributes     format, model_hash, scenario, settings (JSON), seed,
+                        csisynth_version, start_time, status
+
+Crash consistency: all objects are created first, then the file switches to
+HDF5 SWMR (single-writer/multiple-reader) mode, in which the library orders its
+metadata writes so the file on disk is always valid for a reader.  Datasets are
+extended one by one, so after a crash their lengths may differ; each append
+therefore flushes the data, then advances ``/committed_rows`` and flushes again.
+Readers take ``/committed_rows`` as the length of the run, so a writer killed at
+any moment leaves a file holding every row of every chunk whose ``append``
+returned.  The status attribute is a fixed-size string rewritten in place at
+close, still in SWMR mode, so a kill at that moment leaves the file readable.
+This covers a killed process (data handed to the OS survives it), not a power
+loss.
+"""
+
+from __future__ import annotations
+
+import datetime
+import difflib
+import importlib.metadata
+import json
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+__all__ = [
+    "FORMAT",
+    "Result",
+    "ResultFileError",
+    "ResultWriter",
+    "RunMetadata",
+    "UnknownSignalError",
+    "csisynth_version",
+    "read_result",
+]
+
+FORMAT = "csisynth-result/1"
+_LABEL = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+_LIBVER = ("v110", "latest")  # v110 is the oldest file format that supports SWMR
+_STATUS_BYTES = 256
+
+
+class ResultFileError(ValueError):
+    """A path that is not a readable csisynth result file."""
+
+
+class UnknownSignalError(KeyError):
+    """A signal label absent from a result."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+@dataclass(frozen=True)
+class RunMetadata:
+    """What identifies a run: model, scenario, solver/run settings and seed."""
+
+    model_hash: str
+    scenario: str
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    seed: int | None = None
+
+
+@dataclass(frozen=True)
+class Result:
+    """A simulation result read back from disk."""
+
+    time: np.ndarray
+    signals: dict[str, np.ndarray]
+    units: dict[str, str]
+    metadata: dict[str, Any]
+    states: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (n, width)
+    vectors: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (width,)
+    labels: dict[str, list[str]] = field(default_factory=dict)  # scalar labels of states and vectors
+
+    def signal(self, label: str) -> np.ndarray:
+        """Return the samples of ``label``; unknown labels name close matches."""
+        try:
+            return self.signals[label]
+        except KeyError:
+            matches = difflib.get_close_matches(label, self.signals, n=3)
+            hint = (
+                f"did you mean {', '.join(matches)}?"
+                if matches
+                else (f"available: {', '.join(self.signals) or 'none'}")
+            )
+            raise UnknownSignalError(f"unknown signal {label!r}; {hint}") from None
+
+
+def validate_label(label: str) -> str:
+    """Return ``label`` if it is dot-separated identifiers, else raise ValueError."""
+    if not isinstance(label, str) or not _LABEL.fullmatch(label):
+        raise ValueError(
+            f"invalid signal label {label!r}: expected identifiers ([A-Za-z_][A-Za-z0-9_]*) separated by dots"
+        )
+    return label
+
+
+class ResultWriter:
+    """Write a run to an HDF5 file chunk by chunk, readable after a crash.
+
+    ``signals`` maps label -> (width, units) in output order; ``states`` maps a
+    state name ("x", "zd") to its scalar labels; ``vectors`` a constant vector's name
+    ("u", "p") to (values, scalar labels).  Use as a context manager: a normal exit
+    records status "completed", an exception records "failed: <exception>" and keeps
+    the data written so far.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        signals: Mapping[str, tuple[int, str]],
+        metadata: RunMetadata,
+        chunk_rows: int = 1024,
+        overwrite: bool = False,
+        states: Mapping[str, list[str]] | None = None,
+        vectors: Mapping[str, tuple[np.ndarray, list[str]]] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        if chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be positive, got {chunk_rows}")
+        self._widths: dict[str, int] = {}
+        units: dict[str, str] = {}
+        for label, (width, unit) in signals.items():
+            validate_label(label)
+            if not isinstance(width, (int, np.integer)) or width < 1:
+                raise ValueError(f"signal {label!r}: width must be a positive integer, got {width!r}")
+            self._widths[label] = int(width)
+            units[label] = str(unit)
+        settings = json.dumps(dict(metadata.settings), sort_keys=True)
+
+        if not overwrite and self.path.exists():
+            raise FileExistsError(f"result file {self.path} already exists; pass overwrite=True to replace it")
+        try:
+            self._file = h5py.File(self.path, "w" if overwrite else "w-", libver=_LIBVER)
+        except FileExistsError:
+            raise FileExistsError(
+                f"result file {self.path} already exists; pass overwrite=True to replace it"
+            ) from None
+
+        attrs = self._file.attrs
+        attrs["format"] = FORMAT
+        attrs["model_hash"] = metadata.model_hash
+        attrs["scenario"] = metadata.scenario
+        attrs["settings"] = settings
+        if metadata.seed is not None:
+            attrs["seed"] = int(metadata.seed)
+        attrs["csisynth_version"] = csisynth_version()
+        attrs["start_time"] = datetime.datetime.now(datetime.UTC).isoformat()
+        attrs.create("status", _status_bytes("running"), dtype=f"S{_STATUS_BYTES}")
+
+        self._time = self._file.create_dataset("time", shape=(0,), maxshape=(None,), chunks=(chunk_rows,), dtype="f8")
+        self._time.attrs["units"] = "s"
+        group = self._file.create_group("signals", track_order=True)
+        self._datasets: dict[str, h5py.Dataset] = {}
+        for label, width in self._widths.items():
+            shape = (0,) if width == 1 else (0, width)
+            ds = group.create_dataset(
+                label, shape=shape, maxshape=(None,) + shape[1:], chunks=(chunk_rows,) + shape[1:], dtype="f8"
+            )
+            ds.attrs["units"] = units[label]
+            self._datasets[label] = ds
+        self._states: dict[str, h5py.Dataset] = {}
+        if states:
+            group = self._file.create_group("states", track_order=True)
+            for name, labels in states.items():
+                ds = group.create_dataset(
+                    name,
+                    shape=(0, len(labels)),
+                    maxshape=(None, len(labels)),
+                    chunks=(chunk_rows, len(labels)) if labels else True,
+                    dtype="f8",
+                )
+                ds.attrs["labels"] = json.dumps(list(labels))
+                self._states[name] = ds
+        if vectors:
+            group = self._file.create_group("run", track_order=True)
+            for name, (values, labels) in vectors.items():
+                group.create_dataset(name, data=np.asarray(values, dtype="f8")).attrs["labels"] = json.dumps(
+                    list(labels)
+                )
+        self._committed = self._file.create_dataset("committed_rows", data=np.int64(0))
+        self._rows = 0
+        self._file.swmr_mode = True
+        self._file.flush()
+
+    @property
+    def rows(self) -> int:
+        """Number of committed rows."""
+        return self._rows
+
+    def append(
+        self, t: np.ndarray, values: Mapping[str, np.ndarray], states: Mapping[str, np.ndarray] | None = None
+    ) -> None:
+        """Append samples at times ``t`` (m,); ``values[label]`` is (m, width),
+        ``states[name]`` (m, width) for every state the file was created with.
+
+        Width-1 signals may also be given as (m,).  Returns once the chunk is
+        committed to the file.
+        """
+        if self._file is None:
+            raise ValueError(f"result file {self.path} is closed")
+        t = np.asarray(t, dtype=np.float64)
+        if t.ndim != 1:
+            raise ValueError(f"time must have shape (m,), got {t.shape}")
+        m = t.shape[0]
+        missing = [label for label in self._widths if label not in values]
+        extra = [label for label in values if label not in self._widths]
+        if missing or extra:
+            raise ValueError(f"append: missing signals {missing}, unexpected signals {extra}")
+        rows = {label: self._checked(label, values[label], m) for label in self._widths}
+        states = states or {}
+        if set(states) != set(self._states):
+            raise ValueError(f"append: states {sorted(states)}, expected {sorted(self._states)}")
+        for name, ds in self._states.items():
+            if np.shape(states[name]) != (m, ds.shape[1]):
+                raise ValueError(f"state {name!r}: expected shape {(m, ds.shape[1])}, got {np.shape(states[name])}")
+        if m == 0:
+            return
+
+        start, stop = self._rows, self._rows + m
+        for ds, data in [
+            (self._time, t),
+            *((self._datasets[k], v) for k, v in rows.items()),
+            *((ds, states[k]) for k, ds in self._states.items()),
+        ]:
+            ds.resize(stop, axis=0)
+            ds[start:stop] = data
+        self._file.flush()
+        self._committed[()] = stop
+        self._file.flush()
+        self._rows = stop
+
+    def _checked(self, label: str, value: np.ndarray, m: int) -> np.ndarray:
+        width = self._widths[label]
+        array = np.asarray(value, dtype=np.float64)
+        if width == 1 and array.shape == (m, 1):
+            array = array[:, 0]
+        expected = (m,) if width == 1 else (m, width)
+        if array.shape != expected:
+            raise ValueError(f"signal {label!r}: expected shape {expected}, got {array.shape}")
+        return array
+
+    def close(self, status: str = "completed") -> None:
+        """Close the file and record ``status`` ("completed" or "failed: <reason>")."""
+        if status != "completed" and not status.startswith("failed: "):
+            raise ValueError(f"status must be 'completed' or 'failed: <reason>', got {status!r}")
+        if self._file is None:
+            return
+        self._file.attrs.modify("status", _status_bytes(status))
+        self._file.close()
+        self._file = None
+
+    def __enter__(self) -> ResultWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close("completed" if exc is None else f"failed: {_one_line(exc)}")
+
+
+def read_result(path: str | Path) -> Result:
+    """Read a result file, complete or left behind by a crashed writer."""
+    path = Path(path)
+    if not path.is_file():
+        raise ResultFileError(f"{path}: no such result file")
+    try:
+        f = h5py.File(path, "r", swmr=True)
+    except OSError as exc:
+        if "not already open for SWMR writing" in str(exc):
+            raise ResultFileError(
+                f"{path}: left open by a writer that stopped while creating it, before any data was committed"
+            ) from None
+        raise ResultFileError(f"{path}: not a readable HDF5 file ({_one_line(exc)})") from None
+    with f:
+        if f.attrs.get("format") != FORMAT:
+            raise ResultFileError(f"{path}: not a csisynth result file")
+        try:
+            rows = int(f["committed_rows"][()])
+            time = _committed(path, f["time"], rows)
+            group = f["signals"]
+            signals = {label: _committed(path, group[label], rows) for label in group}
+            units = {label: str(group[label].attrs["units"]) for label in group}
+            states = {name: _committed(path, ds, rows) for name, ds in f.get("states", {}).items()}
+            vectors = {name: ds[()] for name, ds in f.get("run", {}).items()}
+            labels = {
+                name: json.loads(ds.attrs["labels"])
+                for name, ds in [*f.get("states", {}).items(), *f.get("run", {}).items()]
+            }
+        except KeyError as exc:
+            raise ResultFileError(f"{path}: incomplete csisynth result file ({_one_line(exc)})") from None
+        metadata = {key: _python(value) for key, value in f.attrs.items() if key != "format"}
+    metadata["settings"] = json.loads(metadata["settings"])
+    metadata.setdefault("seed", None)
+    return Result(
+        time=time, signals=signals, units=units, metadata=metadata, states=states, vectors=vectors, labels=labels
+    )
+
+
+def _committed(path: Path, ds: h5py.Dataset, rows: int) -> np.ndarray:
+    if ds.shape[0] < rows:
+        raise ResultFileError(f"{path}: dataset {ds.name} holds {ds.shape[0]} rows, fewer than the {rows} committed")
+    return ds[:rows]
+
+
+def _python(value: Any) -> Any:
+    value = value.item() if isinstance(value, np.generic) else value
+    return value.decode("utf-8", errors="ignore") if isinstance(value, bytes) else value
+
+
+def _status_bytes(status: str) -> np.bytes_:
+    return np.bytes_(status.encode("utf-8")[:_STATUS_BYTES])
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
+def csisynth_version() -> str:
+    """The installed csisynth version (stored with every result)."""
+    try:
+        return importlib.metadata.version("csisynth")
+    except importlib.metadata.PackageNotFoundError:
+        return "0+unknown"

@@ -1,0 +1,353 @@
+"""Multirate simulation: an integrator between sampling instants, discrete updates at each instant.
+
+Time is kept as integer ticks of the base period; tick k starts at t_k = k * base_tick.
+At each tick the discrete blocks due at k update (in dependency order, inside the
+generated ``update``), their outputs are held, and the integrator (CVODES, RK4 or the
+exponential etd) integrates to t_{k+1}. The
+whole tick loop of a chunk runs outside Python (CVODES and RK4: a ``Function.mapaccum``
+over ticks in CasADi's virtual machine, calling the generated C; etd: the C loop of
+modelgen/compiler/tickloop.c), so Python runs only between chunks (for streaming results and
+progress), never per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from csisynth.runtime import exponential
+from csisynth.runtime.plant import Plant, PlantError
+
+
+def tick_count(duration: float, base_tick: float) -> int:
+    """The whole ticks of a run of ``duration`` s: to the first tick boundary at or after it, one at least."""
+    return max(1, math.ceil(duration / base_tick - 1e-9))
+
+
+def sample_times(k0: int, n: int, substeps: int, base_tick: float) -> np.ndarray:
+    """The times (s) of the output samples of ticks k0 .. k0 + n - 1, ``substeps`` per tick."""
+    return (np.repeat(np.arange(k0, k0 + n), substeps) + np.tile(np.arange(substeps) / substeps, n)) * base_tick
+
+
+def pulse_kinks(plant: Plant, p, t_a: float, t_b: float) -> np.ndarray:
+    """The times in [t_a, t_b) (s) where a kinematic stepper pulse starts or ends (its cycloid's
+    acceleration breaks its slope there), for the drivers whose schedule is switched on in p."""
+    out = []
+    for d in plant.drivers:
+        scale = f"{d['label']}.scale"
+        if d["kind"] != "steps" or p[plant.parameters.scalar_index(scale)] == 0:
+            continue
+        starts = np.asarray(d["times"], dtype=float)
+        ends = starts + d["step_time"]
+        if d["period"] > 0:  # every cycle that can reach into the window (csisynth.modelgen.equations.drivers)
+            first = math.floor((t_a - d["t0"] - ends.max()) / d["period"])
+            cycles = np.arange(first, math.ceil((t_b - d["t0"]) / d["period"]) + 1) * d["period"]
+        else:
+            cycles = np.zeros(1)
+        t = d["t0"] + (cycles[:, None] + np.concatenate([starts, ends])[None, :]).ravel()
+        out.append(t[(t >= t_a) & (t < t_b)])
+    return np.sort(np.concatenate(out)) if out else np.zeros(0)
+
+
+def _held_by_ode(plant: Plant, u, p) -> np.ndarray:
+    """Which entries of the discrete state the ode reads with the inputs u and parameters p
+    (structurally, in the graph with their values folded in: a switched-off block's held
+    outputs drop out): those whose change at an update breaks the forcing."""
+    t, x, zd = ca.SX.sym("t"), ca.SX.sym("x", plant.states.size), ca.SX.sym("zd", plant.discrete.size)
+    xdot = plant.graph("ode")(t, x, ca.SX(0, 1), ca.vertcat(ca.DM(p), zd, ca.DM(u)), ca.SX(0, 1))[0]
+    reads = ca.Function("reads", [t, x, zd], [xdot]).jac_sparsity(0, 2)
+    held = np.zeros(plant.discrete.size, dtype=bool)
+    held[np.unique(np.array(reads.get_col(), dtype=int))] = True
+    return held
+
+
+class SimulationError(RuntimeError):
+    """The integrator failed; the message names the simulated time and the worst states."""
+
+
+@dataclass(frozen=True)
+class IntegratorSettings:
+    """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
+    error control at ``reltol`` / ``abstol``; "rk4": fixed-step Runge-Kutta without error
+    control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`); or "etd":
+    the exponential integrator of :mod:`csisynth.runtime.exponential` (fixed steps, ``etd_steps_per_substep``
+    per output substep, the linear dynamics at the start of the run exact, third order in the
+    rest, no error control; for forcing that is smooth between known breaks, the kinematic
+    pulses' ends and the updates, over steps short against the periods it varies with: it
+    refuses to run with a stepper block switched on, whose rectangular rate pulses its steps
+    would alias).
+    ``max_step`` in s for CVODES (0: a quarter of the shortest stepper pulse).
+    ``log_substeps``: output samples per base tick."""
+
+    method: str = "adams"
+    reltol: float = 1e-8
+    abstol: float = 1e-10
+    max_step: float = 0.0
+    rk_steps_per_tick: int = 0
+    log_substeps: int = 1
+    etd_steps_per_substep: int = 1
+    chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick in a mapaccum)
+    extra: dict = field(default_factory=dict)
+
+    def rk_steps(self, plant: Plant) -> int:
+        """RK4 steps per output substep: eight per period of the highest kept mode and per
+        stepper pulse, and within the stability limit of the fastest eigenvalue at the
+        nominal state (|lambda h| <= 2; RK4 is unstable beyond about 2.8)."""
+        if self.rk_steps_per_tick:
+            total = self.rk_steps_per_tick
+        else:
+            f_max = max((max(b["frequencies_hz"], default=0.0) for b in plant.manifest["flexible_bodies"]), default=0.0)
+            pulses = [d["step_time"] for d in plant.drivers if d["kind"] == "steps"]
+            A = plant.state_jacobian(
+                0.0,
+                plant.states.nominal(),
+                plant.discrete.nominal(),
+                plant.inputs.nominal(),
+                plant.parameters.nominal(),
+            )
+            rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
+            h = min(
+                [
+                    plant.base_tick / 4,
+                    *([1 / (8 * f_max)] if f_max else []),
+                    *(t / 8 for t in pulses),
+                    *([2.0 / rho] if rho > 0 else []),
+                ]
+            )
+            total = math.ceil(plant.base_tick / h - 1e-9)
+        return max(1, math.ceil(total / self.log_substeps))
+
+    def cvodes_options(self, plant: Plant) -> dict:
+        # Adams with functional iteration needs no Jacobian (measured 7x faster than Newton
+        # on a 30-state observatory); BDF keeps Newton with Jacobians from fwd1_ode.
+        iteration = {"nonlinear_solver_iteration": "functional"} if self.method == "adams" else {}
+        opts = {
+            "linear_multistep_method": self.method,
+            "reltol": self.reltol,
+            "abstol": self.abstol,
+            "max_num_steps": 100000,
+            **iteration,
+            **self.extra,
+        }
+        max_step = self.max_step or min(
+            (d["step_time"] / 4 for d in plant.drivers if d["kind"] == "steps"), default=0.0
+        )
+        if max_step:
+            opts["max_step_size"] = max_step
+        return opts
+
+
+@dataclass
+class Trajectory:
+    """Outputs sampled ``log_substeps`` times per tick, final state, final discrete state."""
+
+    time: np.ndarray
+    y: np.ndarray  # (n_samples, n_outputs)
+    x_final: np.ndarray
+    zd_final: np.ndarray
+    plant: Plant
+
+    def signal(self, label: str) -> np.ndarray:
+        """(n,) for a scalar output or an indexed component, (n, size) for a vector."""
+        y = self.y[:, self.plant.outputs.index(label)]
+        return y[:, 0] if y.ndim == 2 and y.shape[1] == 1 else y
+
+
+class Stepper:
+    """The compiled tick loop of one plant and one set of integrator settings. ``differentiable``:
+    the updates and outputs come from the saved CasADi graphs instead of the generated C (which carries
+    first derivatives of the ode only), so the loop can be differentiated; with CVODES the ode too
+    (its sensitivity equations need second derivatives; the CasADi virtual machine runs some 10x
+    slower), while RK4 steps differentiate with the generated first derivatives."""
+
+    def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(), differentiable: bool = False):
+        if differentiable and settings.method == "etd":
+            raise PlantError("integrator.method = 'etd' has no derivatives here: use adams, bdf or rk4")
+        self.plant, self.settings = plant, settings
+        self._etd_key: bytes | None = None  # the run start the etd step matrices were made for
+        self._loops: dict[int, ca.Function] = {}
+        if settings.method == "etd":
+            self.integrator = self.step = None  # the compiled loop of tickloop.c instead
+            sizes = (
+                plant.states.size,
+                plant.discrete.size,
+                plant.inputs.size,
+                plant.parameters.size,
+                plant.outputs.size,
+            )
+            self._etd = exponential.TickLoop(plant.library, sizes, plant.base_tick)
+            return
+        # CVODES's sensitivity equations need second derivatives of the ode: the graph's; RK4 steps
+        # differentiate with the first derivatives that the generated C carries (fwd1_ode)
+        ode_fn = plant.graph("ode") if differentiable and settings.method != "rk4" else plant.ode
+        self._update, self._outputs = (
+            (plant.graph("update"), plant.output_graph) if differentiable else (plant.update_fn, plant.output_fn)
+        )
+        dt, m = plant.base_tick, settings.log_substeps
+        tau, x = ca.MX.sym("tau"), ca.MX.sym("x", plant.states.size)
+        pa = ca.MX.sym("p_aug", 1 + plant.parameters.size + plant.discrete.size + plant.inputs.size)  # [t_k, p, zd, u]
+        ode = ode_fn(pa[0] + tau, x, ca.MX(0, 1), pa[1:], ca.MX(0, 1))[0]
+        dae = ca.Function(
+            "tick_ode",
+            [tau, x, ca.MX(0, 1), pa, ca.MX(0, 1)],
+            [ode, ca.MX(0, 1), ca.MX(0, 1), ca.MX(0, 1)],
+            ca.dyn_in(),
+            ca.dyn_out(),
+        )
+        grid = [dt * (i + 1) / m for i in range(m)]
+        if settings.method == "rk4":
+            # number_of_finite_elements counts the steps over the whole tick, all output times
+            self.integrator = ca.integrator(
+                "tick",
+                "rk",
+                dae,
+                0.0,
+                grid,
+                {"number_of_finite_elements": settings.rk_steps(plant) * m, "error_on_fail": True},
+            )
+        else:
+            self.integrator = ca.integrator(
+                "tick", "cvodes", dae, 0.0, grid, {**settings.cvodes_options(plant), "error_on_fail": True}
+            )
+        self.step = self._tick()
+
+    def _tick(self) -> ca.Function:
+        """The step of one tick: update the discrete blocks, integrate the tick (the states at
+        the m output substeps after t_k), evaluate the outputs at the substeps."""
+        plant, dt, m = self.plant, self.plant.base_tick, self.settings.log_substeps
+        xk, zk = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
+        k, u, p = ca.MX.sym("k"), ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
+        tk = k * dt
+        z_new = self._update(tk, k, xk, zk, u, p)
+        xf = self.integrator(x0=xk, p=ca.vertcat(tk, p, z_new, u))["xf"]
+        x_log = ca.horzcat(xk, xf[:, :-1])
+        t_log = tk + ca.DM([dt * i / m for i in range(m)]).T
+        y_log = self._outputs.map(m)(t_log, x_log, z_new, u, p)
+        return ca.Function(
+            "step",
+            [xk, zk, k, u, p],
+            [xf[:, -1], z_new, y_log, x_log],
+            ["x", "zd", "k", "u", "p"],
+            ["x_next", "zd_next", "y", "x_log"],
+        )
+
+    def prepare(self, x, zd, u, p) -> None:
+        """For etd: the step for a run starting at (x, zd, u, p), its matrices from the
+        Jacobian there (kept while the start repeats); refuses, before any result file is
+        opened, a run it cannot integrate. Called by :meth:`run`."""
+        if self.settings.method != "etd":
+            return
+        key = np.concatenate([x, zd, u, p]).tobytes()
+        if key == self._etd_key:
+            return
+        params = self.plant.parameters
+        switches = set(params.scalar_labels())
+        for b in self.plant.blocks:
+            switch = f"{b['name']}.enabled"
+            if b["kind"] == "stepper" and switch in switches and p[params.scalar_index(switch)] != 0:
+                # its steps would integrate the rectangular rate pulses by their end points: whole
+                # motor steps gained or lost (measured: hundreds in 130 s of HALOE at 8 substeps)
+                raise PlantError(
+                    f"integrator.method = 'etd' cannot follow the pulses of stepper block "
+                    f"{b['name']!r}: switch it off ({switch}=false) or use adams, bdf or rk4"
+                )
+        self._etd.set_step(
+            self.plant.state_jacobian(0.0, x, zd, u, p),
+            _held_by_ode(self.plant, u, p),
+            self.settings.log_substeps,
+            self.settings.etd_steps_per_substep,
+        )
+        self._etd_key = key
+
+    @property
+    def rhs_calls(self) -> int:
+        """For etd: the right-hand sides its loop has evaluated (outputs with xdot, and ode)."""
+        return int(self._etd.calls.sum())
+
+    def loop(self, n: int) -> ca.Function:
+        """The CasADi loop over n ticks (CVODES and RK4; etd has its C loop)."""
+        if self.step is None:
+            raise PlantError("integrator.method = 'etd' has no CasADi tick loop: use adams, bdf or rk4")
+        if n not in self._loops:
+            self._loops[n] = self.step.mapaccum("loop", n, [0, 1], [0, 1])
+        return self._loops[n]
+
+    def run(self, duration: float, x0=None, zd0=None, u=None, p=None, sink=None, progress=None) -> Trajectory:
+        """Simulate whole ticks from t = 0 to the first tick boundary at or after ``duration`` s.
+        ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
+        discrete state, i.e. after the update of the tick); the last row is the final state."""
+        plant, s = self.plant, self.settings
+        n_ticks = tick_count(duration, plant.base_tick)
+        x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
+        zd = plant.discrete.nominal() if zd0 is None else np.asarray(zd0, dtype=float)
+        u = plant.inputs.nominal() if u is None else np.asarray(u, dtype=float)
+        p = plant.parameters.nominal() if p is None else np.asarray(p, dtype=float)
+        self.prepare(x, zd, u, p)
+        m = s.log_substeps
+        times = np.append(sample_times(0, n_ticks, m, plant.base_tick), n_ticks * plant.base_tick)
+        ys = np.empty((times.size, plant.outputs.size))  # filled chunk by chunk
+        history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
+        k0 = 0
+        while k0 < n_ticks:
+            n = min(s.chunk_ticks, n_ticks - k0)
+            rows = slice(k0 * m, (k0 + n) * m)
+            start = None if history is None else history.copy()
+            try:
+                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, ys[rows])
+            except RuntimeError as exc:
+                self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
+            if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
+                self._locate_failure(x, zd, k0, n, u, p, start, sink, "non-finite state")
+            x, zd = x_end, Z[-1]
+            if sink is not None:
+                sink(times[rows], y, XL, np.repeat(Z, m, axis=0))
+            if progress is not None:
+                progress(n)
+            k0 += n
+        ys[-1] = plant.y(times[-1], x, zd, u, p)
+        if sink is not None:
+            sink(times[-1:], ys[-1:], x[None, :], zd[None, :])
+        return Trajectory(times, ys, x, zd, plant)
+
+    def _chunk(self, x, zd, k0: int, n: int, u, p, history=None, y_out=None):
+        """Ticks k0 .. k0 + n - 1 in compiled code: (x at the end, held zd per tick (n, n_zd),
+        states (n m, n_x) and outputs (n m, n_y) at the output substeps; the outputs in
+        ``y_out`` if given; etd's ``history`` updated in place)."""
+        if self.settings.method == "etd":
+            dt = self.plant.base_tick
+            kinks = pulse_kinks(self.plant, p, k0 * dt, (k0 + n) * dt)
+            return self._etd.run(x, zd, k0, n, u, p, history, kinks, y_out)
+        ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
+        X, Z, Y, XL = (np.array(a) for a in self.loop(n)(x, zd, ticks, u, p))
+        if y_out is None:
+            return X[:, -1], Z.T, XL.T, Y.T
+        y_out[:] = Y.T
+        return X[:, -1], Z.T, XL.T, y_out
+
+    def _locate_failure(self, x, zd, k0, n, u, p, history, sink, reason: str):
+        """Re-run a failed chunk tick by tick (the same steps, from etd's ``history`` at the
+        chunk's start), keep the good ticks, and say where it failed."""
+        plant = self.plant
+        for k in range(k0, k0 + n):
+            try:
+                x_next, Z, XL, y = self._chunk(x, zd, k, 1, u, p, history)
+                good = np.isfinite(x_next).all() and np.isfinite(y).all()
+            except RuntimeError:
+                good = False
+            if not good:
+                t = k * plant.base_tick
+                dx = plant.xdot(t, x, zd, u, p)
+                worst = np.argsort(-np.abs(np.nan_to_num(dx, nan=np.inf)))[:3]
+                names = ", ".join(f"{plant.states.scalar_labels()[i]} (rate {dx[i]:.3g})" for i in worst)
+                raise SimulationError(
+                    f"integration failed between t = {t:.6g} s and {t + plant.base_tick:.6g} s "
+                    f"(results kept up to t = {t:.6g} s); fastest states: {names}"
+                ) from None
+            if sink is not None:
+                m = self.settings.log_substeps
+                sink(sample_times(k, 1, m, plant.base_tick), y, XL, np.repeat(Z, m, axis=0))
+            x, zd = x_next, Z[-1]
+        raise SimulationError(f"integration failed in ticks {k0}..{k0 + n} ({reason}) but not when rerun tick by tick")

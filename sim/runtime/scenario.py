@@ -1,0 +1,183 @@
+"""Named scenarios: duration, initial state, inputs, parameter values and integrator settings.
+
+A scenarios file (TOML) holds ``[[scenario]]`` tables::
+
+    [[scenario]]
+    name = "mls-scan"
+    description = "..."
+    duration = 700.0                 # s
+    [scenario.initial]               # state label -> value (SI)
+    "bus.rate" = [0.0, 0.0, 0.0]
+    [scenario.inputs]                # external input label -> constant value
+    [scenario.parameters]            # parameter label -> value
+    [scenario.integrator]            # method, reltol, abstol, max_step, log_substeps
+
+``--set`` overrides use dotted names: ``duration=100``, ``bus.mass=1300`` (a parameter),
+``initial.bus.rate[0]=0.01``, ``inputs.bus.torque[2]=0.1``, ``integrator.reltol=1e-10``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from csisynth.runtime.plant import Plant, PlantError
+from csisynth.runtime.run import IntegratorSettings
+
+MAX_DURATION = 30 * 86400.0  # s; longer runs are almost surely a unit mistake
+
+
+class ScenarioError(ValueError):
+    """A malformed scenario file or override; the message names the file or the key."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    duration: float = 100.0
+    initial: dict = field(default_factory=dict)
+    inputs: dict = field(default_factory=dict)
+    parameters: dict = field(default_factory=dict)
+    integrator: IntegratorSettings = IntegratorSettings()
+
+    def with_overrides(self, overrides: list[str]) -> Scenario:
+        """Apply ``key=value`` strings (see the module docstring)."""
+        s = self
+        for item in overrides:
+            key, sep, raw = item.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ScenarioError(f"--set {item!r}: expected key=value")
+            try:
+                value = json.loads(raw)
+            except json.JSONDecodeError:
+                value = raw.strip()  # a word, such as integrator.method=bdf
+            head, _, rest = key.partition(".")
+            if key == "duration":
+                s = replace(s, duration=_duration(value, f"--set {key}"))
+            elif head in ("initial", "inputs", "parameters") and rest:
+                s = replace(s, **{head: {**getattr(s, head), rest: _numbers(_switch(value), f"--set {key}")}})
+            elif head == "integrator" and rest:
+                s = replace(s, integrator=_integrator({**_settings_dict(s.integrator), rest: value}, f"--set {key}"))
+            else:
+                s = replace(s, parameters={**s.parameters, key: _numbers(_switch(value), f"--set {key}")})
+        return s
+
+    def vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x0, u, p) for ``plant``; unknown labels are errors naming the scenario."""
+        try:
+            return (
+                plant.states.vector(self.initial),
+                plant.inputs.vector(self.inputs),
+                plant.parameters.vector(self.parameters),
+            )
+        except (PlantError, ValueError) as exc:
+            raise ScenarioError(f"scenario {self.name!r}: {exc}") from None
+
+    def checked_vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`vectors`, with the mass matrix checked positive definite at the initial state."""
+        x0, u, p = self.vectors(plant)
+        plant.check_mass_matrix(x0, p)
+        return x0, u, p
+
+
+def _switch(value):
+    """true/false stand for 1/0 (switch parameters such as acs.enabled)."""
+    return float(value) if isinstance(value, bool) else value
+
+
+def _duration(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ScenarioError(f"{where}: duration must be a number of seconds, got {value!r}")
+    if not 0 < value <= MAX_DURATION:
+        raise ScenarioError(f"{where}: duration {value} s is out of range (0, {MAX_DURATION:.0f}]")
+    return float(value)
+
+
+def _numbers(value, where: str):
+    arr = np.asarray(value, dtype=object)
+    if arr.ndim > 1 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in np.ravel(arr)):
+        raise ScenarioError(f"{where}: expected a number or a list of numbers, got {value!r}")
+    if not np.all(np.isfinite(np.asarray(value, dtype=float))):
+        raise ScenarioError(f"{where}: values must be finite")
+    return value
+
+
+def _settings_dict(settings: IntegratorSettings) -> dict:
+    return {f.name: getattr(settings, f.name) for f in fields(settings)}
+
+
+def _integrator(table: dict, where: str) -> IntegratorSettings:
+    known = {f.name for f in fields(IntegratorSettings)} - {"extra"}
+    for key in table:
+        if key not in known and key != "extra":
+            raise ScenarioError(f"{where}: unknown integrator setting {key!r} (known: {', '.join(sorted(known))})")
+    method = table.get("method", "adams")
+    if method not in ("adams", "bdf", "rk4", "etd"):
+        raise ScenarioError(f"{where}: method must be 'adams', 'bdf', 'rk4' or 'etd', got {method!r}")
+    try:
+        settings = IntegratorSettings(**table)
+        if settings.reltol <= 0 or settings.abstol <= 0 or settings.max_step < 0:
+            raise ValueError
+        for whole in (settings.log_substeps, settings.etd_steps_per_substep):
+            if int(whole) != whole or whole < 1:
+                raise ValueError
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{where}: invalid integrator settings {table}") from None
+    return settings
+
+
+def scenarios_file(model: Path) -> Path:
+    """``<model>.scenarios.toml`` beside a model description."""
+    path = model.with_name(model.stem + ".scenarios.toml")
+    if not path.is_file():
+        raise ScenarioError(f"{model}: no scenarios file beside it (expected {path.name})")
+    return path
+
+
+def named_scenario(model: Path, name: str, overrides=(), duration: float | None = None) -> Scenario:
+    """The scenario ``name`` of a model with ``--set`` overrides and an optional duration (s)."""
+    scenarios = load_scenarios(scenarios_file(model))
+    if name not in scenarios:
+        raise ScenarioError(f"unknown scenario {name!r} (known: {', '.join(scenarios)})")
+    sc = scenarios[name].with_overrides(list(overrides or []))
+    return sc if duration is None else sc.with_overrides([f"duration={duration}"])
+
+
+def load_scenarios(path: str | Path) -> dict[str, Scenario]:
+    """All scenarios of a file, by name."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
+    out = {}
+    allowed = {"name", "description", "duration", "initial", "inputs", "parameters", "integrator"}
+    for i, table in enumerate(data.get("scenario", [])):
+        where = f"{path}: scenario[{i}]"
+        if not isinstance(table, dict) or not isinstance(table.get("name"), str):
+            raise ScenarioError(f"{where}.name: missing or not a string")
+        unknown = set(table) - allowed
+        if unknown:
+            raise ScenarioError(f"{where}.{sorted(unknown)[0]}: unknown key")
+        for key in ("initial", "inputs", "parameters"):
+            for label, value in table.get(key, {}).items():
+                table[key][label] = _numbers(_switch(value), f"{where}.{key}.{label}")
+        out[table["name"]] = Scenario(
+            name=table["name"],
+            description=str(table.get("description", "")),
+            duration=_duration(table.get("duration", 100.0), f"{where}.duration"),
+            initial=dict(table.get("initial", {})),
+            inputs=dict(table.get("inputs", {})),
+            parameters=dict(table.get("parameters", {})),
+            integrator=_integrator(table.get("integrator", {}), f"{where}.integrator"),
+        )
+    return out

@@ -1,0 +1,51 @@
+"""One scenario run: initial conditions, checks, the tick loop, results streamed to HDF5."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from tqdm import tqdm
+
+from csisynth.runtime.plant import Plant
+from csisynth.runtime.results import ResultWriter, RunMetadata
+from csisynth.runtime.run import Stepper, Trajectory, tick_count
+from csisynth.runtime.scenario import Scenario
+
+PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar
+
+
+def run_scenario(
+    plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool = False, progress: bool = True, log=print
+) -> Trajectory:
+    """Simulate ``scenario`` and write every plant output to ``out`` as the run goes."""
+    x0, u, p = scenario.checked_vectors(plant)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    signals = {e.label: (e.size, e.unit) for e in plant.outputs.entries}
+    settings = {
+        "duration": scenario.duration,
+        "integrator": dataclasses.asdict(scenario.integrator),
+        "initial": scenario.initial,
+        "inputs": scenario.inputs,
+        "parameters": scenario.parameters,
+    }
+    meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
+    n_ticks = tick_count(scenario.duration, plant.base_tick)
+    stepper = Stepper(plant, scenario.integrator)
+    stepper.prepare(x0, plant.discrete.nominal(), u, p)  # refusals before the result file exists
+    states = {"x": plant.states.scalar_labels(), "zd": plant.discrete.scalar_labels()}
+    vectors = {"u": (u, plant.inputs.scalar_labels()), "p": (p, plant.parameters.scalar_labels())}
+    with (
+        ResultWriter(out, signals, meta, overwrite=overwrite, states=states, vectors=vectors) as writer,
+        tqdm(
+            total=n_ticks, unit="tick", disable=not progress or n_ticks < PROGRESS_MIN_TICKS, desc=scenario.name
+        ) as bar,
+    ):
+
+        def sink(t, y, x, zd):
+            writer.append(t, {e.label: y[:, e.slice] for e in plant.outputs.entries}, {"x": x, "zd": zd})
+
+        traj = stepper.run(scenario.duration, x0=x0, u=u, p=p, sink=sink, progress=bar.update)
+    log(f"{scenario.name}: {scenario.duration:g} s simulated, {len(traj.time)} samples -> {out}")
+    return traj
