@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 MODEL  ?=
 OUT    ?= out
 
-.PHONY: venv generate demo test bench clean
+.PHONY: venv generate demo lint test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,10 @@ generate: $(STAMP)
 
 demo: generate
 	$(BIN)/csi simulate mls-scan --out $(OUT)/mls-scan.h5 --overwrite --plots $(OUT)/mls-scan
+
+lint: $(STAMP)
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
 
 test: generate
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
