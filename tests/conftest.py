@@ -10,6 +10,8 @@ from csisynth.modelgen.compiler import codegen
 from csisynth.modelgen.description import spec
 from csisynth.modelgen.embedded import default_model
 from csisynth.runtime.plant import Plant
+from csisynth.runtime.scenario import named_scenario
+from csisynth.runtime.session import run_scenario
 
 GENERATED = Path(__file__).resolve().parents[1] / "generated"
 
@@ -35,8 +37,6 @@ def uars_plant():
 def uars_result(uars_plant, tmp_path_factory):
     """uars_result(name) -> the result file of the embedded UARS scenario ``name`` at full length,
     simulated once per test session (several tests read the long runs)."""
-    from csisynth.runtime.scenario import named_scenario
-    from csisynth.runtime.session import run_scenario
 
     folder, done = tmp_path_factory.mktemp("uars_runs"), {}
 

@@ -11,6 +11,7 @@ import pytest
 from models import observatory
 
 from csisynth.modelgen.compiler import codegen, synthesis
+from csisynth.modelgen.compiler.codegen import fingerprint
 from csisynth.modelgen.contract.errors import ToolchainError
 from csisynth.runtime.plant import Plant, PlantError
 
@@ -116,7 +117,6 @@ def test_missing_compiler_is_a_clear_error(tmp_path, monkeypatch):
 def test_fingerprint_ignores_last_bit_noise_but_not_changes():
     """Values derived from the modal files differ in their last bits with the BLAS threading;
     the same model must not look changed (it would regenerate for nothing), a real change must."""
-    from csisynth.modelgen.compiler.codegen import fingerprint
 
     craft = observatory()
     boom = craft.flexible_bodies[0]

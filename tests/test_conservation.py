@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from models import observatory
+from scipy.integrate import simpson
 
+from csisynth.modelgen.description.spec import Thruster
 from csisynth.runtime.run import IntegratorSettings, Stepper
 
 # CVODES at reltol 1e-12 keeps the global error of 100 s of motion near 1e-10 relative
@@ -66,11 +70,6 @@ def test_thruster_force_and_moment_change_the_momenta(compile_plant):
     """dP/dt = F and dH/dt = r x F (inertial frame, about the inertial origin) for a thruster
     at a node of the bus; compared over 10 s of tumbling motion by Simpson quadrature of the
     logged force and moment (8 ms samples: quadrature error far below the tolerance)."""
-    from dataclasses import replace
-
-    from scipy.integrate import simpson
-
-    from csisynth.modelgen.description.spec import Thruster
 
     craft = observatory(kinematic=True, damping=0.01)
     craft = replace(craft, thrusters=(Thruster("jet", "bus", "tip_of_bus", (0.0, 0.6, 0.8), max_force=20.0),))

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from csisynth.modelgen.description.spec import RigidBody, Spacecraft
 from csisynth.modelgen.equations.orbit import (
     DEG,
     MU_EARTH,
@@ -14,6 +15,7 @@ from csisynth.modelgen.equations.orbit import (
     shadow_depth,
     sun_direction,
 )
+from csisynth.runtime.run import IntegratorSettings, Stepper
 
 
 def test_uars_orbit_period():
@@ -72,14 +74,12 @@ def test_gravity_gradient_torque_closed_form():
 
 
 def _rigid_orbiter(inertia, gravity_gradient=True):
-    from csisynth.modelgen.description.spec import RigidBody, Spacecraft
 
     bus = RigidBody("bus", 1000.0, (0.0, 0.0, 0.0), inertia)
     return Spacecraft("orbiter", bus, orbit=Orbit(gravity_gradient=gravity_gradient, raan=0.4, latitude_argument=1.0))
 
 
 def test_earth_pointing_is_kept_with_principal_axes_on_the_orbit_axes(compile_plant):
-    from csisynth.runtime.run import IntegratorSettings, Stepper
 
     plant = compile_plant(_rigid_orbiter(((900.0, 0, 0), (0, 1000.0, 0), (0, 0, 500.0))))
     traj = Stepper(plant, IntegratorSettings(reltol=1e-11, abstol=1e-13)).run(1000.0)
@@ -92,7 +92,6 @@ def test_earth_pointing_is_kept_with_principal_axes_on_the_orbit_axes(compile_pl
 @pytest.mark.parametrize("gravity_gradient", [True, False])
 def test_gravity_gradient_pitch_libration(compile_plant, gravity_gradient):
     """Small pitch libration of a rigid body on a circular orbit: w = n sqrt(3 (Jx - Jz) / Jy)."""
-    from csisynth.runtime.run import IntegratorSettings, Stepper
 
     J = (900.0, 1000.0, 500.0)
     plant = compile_plant(_rigid_orbiter(((J[0], 0, 0), (0, J[1], 0), (0, 0, J[2])), gravity_gradient))

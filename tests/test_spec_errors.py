@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from models import lumped_appendage
 
+from csisynth.modelgen.compiler import synthesis
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.description import spec
 from csisynth.modelgen.structure.modal import save_npz
@@ -174,7 +175,6 @@ def test_bad_description(model_dir, case, edit, message):
 
 
 def test_unknown_signal_in_block_wiring(model_dir):
-    from csisynth.modelgen.compiler import synthesis
 
     craft = spec.load(write(model_dir, GOOD.replace('inputs = ["bus.rate[0]"]', 'inputs = ["bus.rates[0]"]')))
     with pytest.raises(ModelError, match=r"block\[0\].inputs: unknown signal 'bus.rates\[0\]'"):

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from csisynth.study.validation import displacements
+from csisynth.runtime.results import read_result
+from csisynth.study.validation import CASES, case_arguments, displacements, dominant_frequency
 
 
 def test_displacements_counts_forward_and_return_motions():
@@ -15,7 +16,6 @@ def test_displacements_counts_forward_and_return_motions():
 
 
 def test_dominant_frequency_finds_a_tone_in_its_band():
-    from csisynth.study.validation import dominant_frequency
 
     t = np.arange(0, 400, 0.032)
     y = np.sin(2 * np.pi * 0.25 * t) + 3 * np.sin(2 * np.pi * 4.0 * t)  # the stronger tone is out of band
@@ -27,8 +27,6 @@ def test_dominant_frequency_finds_a_tone_in_its_band():
 def test_flight_values_of_the_study_within_30_percent(uars_plant, uars_result, case):
     """Full-length runs of the study's MLS and HALOE cases against the flight values (the
     issue's +-30 %). The two array-drive cases are not reached; DATASHEET.md says why."""
-    from csisynth.runtime.results import read_result
-    from csisynth.study.validation import CASES, case_arguments
 
     checks = CASES[case](*case_arguments(case, read_result(uars_result(case)), uars_plant.blocks))
     assert len(checks) >= 1

@@ -4,6 +4,7 @@ rotate body-frame components into the inertial frame."""
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 
 def skew(v) -> ca.SX:
@@ -53,7 +54,6 @@ def dcm_to_euler321(c) -> ca.SX:
 
 def dcm_to_quat(c) -> list[float]:
     """Scalar-first unit quaternion of a numeric body -> inertial DCM (Shepperd's method)."""
-    import numpy as np
 
     c = np.asarray(c, dtype=float)
     tr = np.trace(c)

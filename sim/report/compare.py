@@ -16,9 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import matplotlib.pyplot as plt
 import numpy as np
 
+from csisynth.analysis.jitter import format_table
+from csisynth.analysis.jitter import report as jitter_report
 from csisynth.report.export import resolve
+from csisynth.report.page import display_scale, welch_psd
 from csisynth.runtime.results import Result, UnknownSignalError
 
 if TYPE_CHECKING:
@@ -62,7 +66,6 @@ class Comparison:
 
     def table(self) -> str:
         """Jitter metrics, simulated and flight as columns (angles in arcsec, rates in arcsec/s)."""
-        from csisynth.analysis.jitter import format_table
 
         note = " (values in arcsec/s)" if self.unit == "rad/s" else ""
         title = f"{self.signal} vs {self.column} [{self.unit}]{note}"
@@ -135,7 +138,6 @@ def read_telemetry(
 
 def compare(result: Result, telemetry: Telemetry, mapping: dict[str, str], window: float = 2.0) -> list[Comparison]:
     """Compare each result component ``mapping`` key with its telemetry column."""
-    from csisynth.analysis.jitter import report as jitter_report
 
     if not (math.isfinite(window) and window > 0):
         raise ComparisonError(f"--window {window:g}: must be > 0 s")
@@ -180,9 +182,6 @@ def compare(result: Result, telemetry: Telemetry, mapping: dict[str, str], windo
 
 def write_plots(comparisons: list[Comparison], out_dir: Path | str) -> list[Path]:
     """One PNG per comparison (time histories above, Welch spectra below) into ``out_dir``."""
-    import matplotlib.pyplot as plt
-
-    from csisynth.report.page import display_scale, welch_psd  # also selects the Agg backend
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

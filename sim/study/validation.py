@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
+from scipy.signal import welch
 
 from csisynth.analysis import jitter
 from csisynth.runtime.results import Result
@@ -51,7 +53,6 @@ def mls_scan(result: Result, scan_period: float = 65.536, baseline: float = 20.0
     window's straight-line trend (the flight's 0.29 deg drift alone, quadratic under a
     constant torque, ends at about 3 arcsec/s, 6 arcsec in a 2-s window: more than the whole
     2.5 arcsec jitter reported with it)."""
-    from scipy.ndimage import uniform_filter1d
 
     t = result.time
     roll = result.signal("bus.attitude.roll")
@@ -74,7 +75,6 @@ def mls_scan(result: Result, scan_period: float = 65.536, baseline: float = 20.0
 
 def rate_psd(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSD of ``y`` less its mean, 40-s segments (0.025 Hz) or the whole record: (Hz, PSD)."""
-    from scipy.signal import welch
 
     h = float(np.median(np.diff(t)))
     return welch(y - np.mean(y), fs=1 / h, nperseg=min(len(y), int(round(40.0 / h))))
