@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from csisynth.modelgen.blocks.controllers import check_block_settings
+from csisynth.modelgen.blocks import check_block_settings
 from csisynth.modelgen.compiler.synthesis import synthesise
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 
-from csisynth.modelgen.blocks import controllers
+from csisynth.modelgen.blocks import BlockKind, Clock, build_block
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.description.spec import Spacecraft
 from csisynth.modelgen.equations import eom
@@ -84,14 +84,14 @@ def synthesise(craft: Spacecraft) -> System:
     # the plant-input symbols, replaced below by what drives them
     signals = {label: expr for label, expr, _ in mech.outputs}
     index = {blk.name: i for i, blk in enumerate(craft.blocks)}
-    models: dict[str, controllers.BlockModel] = {}
+    models: dict[str, BlockKind] = {}
     inputs: dict[str, ca.SX] = {}
     block_outputs: list[tuple[str, ca.SX, str]] = []
     for name in _dependency_order(craft, src):
         i, blk = index[name], craft.blocks[index[name]]
         parts = [_resolve(src, f"block[{i}].inputs", r, signals) for r in blk.inputs]
         inp = ca.vertcat(*parts) if parts else ca.SX(0, 1)
-        bm = controllers.make_block(src, f"block[{i}]", blk, int(inp.shape[0]), x, z, p, h)
+        bm = build_block(src, f"block[{i}]", blk, int(inp.shape[0]), x, z, p, h)
         models[name], inputs[name] = bm, inp
         outs = [(f"{name}.output", bm.output(inp, t), ""), *bm.extra_outputs(t)]
         block_outputs += outs
@@ -148,7 +148,7 @@ def synthesise(craft: Spacecraft) -> System:
     args = [t, x.vector, z.vector, u_ext.vector, p.vector]
     z_cur = z.vector
     z_labels = z.describe()
-    clock = controllers.Clock(t, tick, h)
+    clock = Clock(t, tick, h)
     for name, bm in models.items():
         if not bm.sampled:
             continue

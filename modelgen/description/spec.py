@@ -9,8 +9,6 @@ symbols, file names and signal labels.
 
 from __future__ import annotations
 
-import keyword
-import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,19 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from csisynth.modelgen.blocks import Block, check_block_settings
 from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.description.names import check_identifier
 from csisynth.modelgen.equations.orbit import Orbit
 from csisynth.modelgen.structure.modal import ModalData
-
-_IDENT = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,47}\Z")
-# fmt: off
-_C_KEYWORDS = frozenset([
-    "auto", "break", "case", "char", "const", "continue", "default", "do", "double", "else", "enum", "extern",
-    "float", "for", "goto", "if", "inline", "int", "long", "register", "restrict", "return", "short", "signed",
-    "sizeof", "static", "struct", "switch", "typedef", "union", "unsigned", "void", "volatile", "while",
-])
-# fmt: on
-RESERVED = frozenset({"system", "time", "casadi"})
 
 
 @dataclass(frozen=True)
@@ -166,18 +156,6 @@ class Instrument:
 
 
 @dataclass(frozen=True)
-class Block:
-    """A controller block with a sample period (0: continuous). See csisynth.modelgen.blocks.controllers."""
-
-    name: str
-    kind: str
-    period: float
-    inputs: tuple[str, ...]
-    drives: tuple[str, ...]
-    settings: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
 class Spacecraft:
     name: str
     bus: RigidBody
@@ -204,17 +182,6 @@ class Spacecraft:
     def body_nodes(self, name: str) -> tuple[str, ...]:
         b = self.body(name)
         return tuple(b.nodes) if isinstance(b, RigidBody) else b.nodes
-
-
-def check_identifier(source: str, key: str, name: Any) -> str:
-    """Return ``name`` if it is a safe identifier for C symbols and labels, else raise."""
-    if not isinstance(name, str) or not _IDENT.match(name):
-        raise ModelError(
-            source, key, f"expected a name of letters, digits and '_' starting with a letter (at most 48), got {name!r}"
-        )
-    if name in _C_KEYWORDS or keyword.iskeyword(name) or name in RESERVED:
-        raise ModelError(source, key, f"{name!r} is a reserved word; choose another name")
-    return name
 
 
 class _Table:
@@ -541,8 +508,6 @@ def _instrument(t: _Table) -> Instrument:
 
 
 def _block(t: _Table) -> Block:
-    from csisynth.modelgen.blocks.controllers import check_block_settings
-
     name = t.get("name", kind="name")
     kind = t.get("kind", kind="str")
     period = t.get("period", kind="nonnegative")
