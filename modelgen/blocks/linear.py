@@ -7,7 +7,6 @@ from abc import abstractmethod
 
 import casadi as ca
 import numpy as np
-import scipy.signal
 
 from csisynth.modelgen.blocks.base import Block, BlockKind, Clock, Scope, Setting, register
 from csisynth.modelgen.contract.errors import ModelError
@@ -165,6 +164,10 @@ class Siso(LinearBlock):
         num, den, method = self.coefficients()
         suffix = ""
         if method:
+            # scipy.signal costs seconds to import, and every command that reads a description
+            # loads this module: only a discretised block pays for it
+            import scipy.signal  # noqa: PLC0415
+
             nz, dz, _ = scipy.signal.cont2discrete(
                 (np.array(num, float), np.array(den, float)),
                 self.block.period,
