@@ -246,12 +246,11 @@ class BlockKind(ABC):
         sym = scope.params.add(label, arr.size, unit, arr.ravel(order="F"))
         return ca.reshape(sym, arr.shape[0], arr.shape[1])
 
-    def settings_as_parameters(self, scope: Scope, skip: tuple[str, ...] = ()) -> dict[str, ca.SX]:
-        """Every setting given (but ``skip``), in the given order, as a parameter of its unit."""
+    def settings_as_parameters(self, scope: Scope) -> dict[str, ca.SX]:
+        """Every setting given, in the given order, as a parameter ``<block>.<setting>`` of its unit."""
         return {
             key: self.parameter(scope, key, value, self.settings[key].unit)
             for key, value in self.block.settings.items()
-            if key not in skip
         }
 
     def declare_discrete(
