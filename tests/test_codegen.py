@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import casadi as ca
@@ -11,7 +10,9 @@ import pytest
 from models import observatory
 
 from csisynth.modelgen.compiler import codegen, synthesis
+from csisynth.modelgen.contract import toolchain
 from csisynth.modelgen.contract.errors import ToolchainError
+from csisynth.modelgen.contract.manifest import Manifest
 from csisynth.runtime.plant import Plant, PlantError
 
 
@@ -54,10 +55,10 @@ def test_compiled_equals_symbolic(craft, compile_plant):
 def test_manifest_describes_the_system(craft, compile_plant):
     plant = compile_plant(craft)
     m = plant.manifest
-    assert m["casadi_version"] == ca.__version__
-    assert [b["name"] for b in m["flexible_bodies"]] == ["boom", "array"]
-    assert m["flexible_bodies"][0]["modes"] == 3
-    np.testing.assert_allclose(m["flexible_bodies"][0]["frequencies_hz"], craft.flexible_bodies[0].modal.frequency)
+    assert m.casadi_version == ca.__version__
+    assert [b.name for b in m.flexible_bodies] == ["boom", "array"]
+    assert m.flexible_bodies[0].modes == 3
+    np.testing.assert_allclose(m.flexible_bodies[0].frequencies_hz, craft.flexible_bodies[0].modal.frequency)
     assert plant.states.entry("bus.rate").unit == "rad/s"
     assert plant.outputs.entry("system.angular_momentum").size == 3
     assert plant.parameters.entry("boom.damping[0]").unit == "1"
@@ -71,23 +72,22 @@ def test_unchanged_model_is_not_regenerated_changed_one_is(tmp_path):
     small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
     messages = []
     first = codegen.generate(small, tmp_path, log=messages.append)
-    lib = json.loads((first / "manifest.json").read_text())["library"]
+    lib = Manifest.from_json(first / "manifest.json").library
     mtime = (first / lib).stat().st_mtime_ns
     codegen.generate(small, tmp_path, log=messages.append)
     assert "up to date" in messages[-1]
     assert (first / lib).stat().st_mtime_ns == mtime
     heavier = replace(small, bus=replace(small.bus, mass=1300.0))
     codegen.generate(heavier, tmp_path, log=messages.append)
-    lib2 = json.loads((first / "manifest.json").read_text())["library"]
+    lib2 = Manifest.from_json(first / "manifest.json").library
     assert lib2 != lib and not (first / lib).exists()
 
 
 def test_stale_library_is_refused(tmp_path):
     small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
     d = codegen.generate(small, tmp_path, log=lambda *_: None)
-    manifest = json.loads((d / "manifest.json").read_text())
-    manifest["model_hash"] = "0" * 64
-    (d / "manifest.json").write_text(json.dumps(manifest))
+    manifest = Manifest.from_json(d / "manifest.json")
+    replace(manifest, model_hash="0" * 64).to_json(d / "manifest.json")
     with pytest.raises(PlantError, match="not of this manifest"):
         Plant(d)
 
@@ -95,12 +95,11 @@ def test_stale_library_is_refused(tmp_path):
 def test_a_library_built_with_fma_is_refused_on_a_processor_without(tmp_path, monkeypatch):
     small = replace(observatory(), flexible_bodies=(), joints=(), rigid_bodies=(), instruments=())
     d = codegen.generate(small, tmp_path, log=lambda *_: None)
-    manifest = json.loads((d / "manifest.json").read_text())
-    manifest["cflags"] = ["-O2", "-fPIC", "-mfma"]  # as built on a processor with it
-    (d / "manifest.json").write_text(json.dumps(manifest))
-    if codegen.fma_flags():
+    manifest = Manifest.from_json(d / "manifest.json")
+    replace(manifest, cflags=("-O2", "-fPIC", "-mfma")).to_json(d / "manifest.json")  # as built on a processor with it
+    if toolchain.fma_flags():
         Plant(d)  # loads where the processor has it
-    monkeypatch.setattr(codegen, "fma_flags", lambda: ())
+    monkeypatch.setattr(toolchain, "fma_flags", lambda: ())
     with pytest.raises(PlantError, match="fused multiply-add, which this one lacks; regenerate"):
         Plant(d)
 

@@ -219,7 +219,7 @@ def test_command_on_dask_writes_the_table_its_csv_and_the_runs(tmp_path, uars_pl
     assert "%|" not in out.stderr and "mls-scan:" not in out.stderr, out.stderr  # --quiet: no bar, no log lines
     assert "mls-scan: 4 runs, 4 completed, 0 failed" in out.stdout and UARS_METRICS[0] in out.stdout
     t = read_table(tmp_path / "montecarlo.h5")
-    assert t.attrs["model_hash"] == uars_plant.manifest["model_hash"] and t.attrs["scenario"] == "mls-scan"
+    assert t.attrs["model_hash"] == uars_plant.manifest.model_hash and t.attrs["scenario"] == "mls-scan"
     assert [d["spec"] for d in t.attrs["dispersions"]] == UARS_VARY and t.attrs["seed"] == 5
     # the same batch in this process: scheduling on two workers changes nothing, to the bit
     scenario = load_scenarios(UARS.with_name("uars.scenarios.toml"))["mls-scan"].with_overrides(["duration=3"])

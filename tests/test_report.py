@@ -17,6 +17,15 @@ from matplotlib.image import imread
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD
 from csisynth.cli.results import register
+from csisynth.modelgen.contract import (
+    BlockDescriptor,
+    BuildTiming,
+    DriverDescriptor,
+    FlexibleBodyDescriptor,
+    Manifest,
+    SignalEntry,
+    SignalTable,
+)
 from csisynth.report.page import jitter_curve, los_angles, welch_psd
 from csisynth.runtime.results import ResultFileError, ResultWriter, RunMetadata
 
@@ -67,24 +76,27 @@ def write_synthetic(path: Path, validation: list | str | None = None) -> Path:
 def write_manifest(generated: Path) -> None:
     folder = generated / "synthetic"
     folder.mkdir(parents=True)
-    (folder / "manifest.json").write_text(
-        json.dumps(
-            {
-                "system": "synthetic",
-                "model_hash": MODEL_HASH,
-                "source": "synthetic.toml",
-                "base_tick": 0.128,
-                "second_order_terms": False,
-                "states": [{"label": "bus.rate", "size": 3}],
-                "outputs": [{"label": "bus.rate", "size": 3}, {"label": "mls.los", "size": 3}],
-                "flexible_bodies": [
-                    {"name": "solar_array", "modes": 2, "frequencies_hz": [0.25, 1.1], "damping": [0.005, 0.005]}
-                ],
-                "blocks": [{"name": "acs", "kind": "pid", "period": 0.512, "ticks": 4}],
-                "drivers": [{"label": "mls_scan.angle[0]", "kind": "sine"}],
-            }
-        )
-    )
+    Manifest(
+        system="synthetic",
+        model_hash=MODEL_HASH,
+        library="synthetic_0123456789ab.so",
+        casadi_version="3.7.0",
+        csisynth_version="0.1.0",
+        source="synthetic.toml",
+        second_order_terms=False,
+        base_tick=0.128,
+        states=SignalTable("state", (SignalEntry("bus.rate", 0, 3, "rad/s"),)),
+        discrete_states=SignalTable("discrete state", ()),
+        inputs=SignalTable("input", ()),
+        parameters=SignalTable("parameter", ()),
+        outputs=SignalTable("output", (SignalEntry("bus.rate", 0, 3, "rad/s"), SignalEntry("mls.los", 3, 3, "1"))),
+        flexible_bodies=(FlexibleBodyDescriptor("solar_array", 2, (0.25, 1.1), (0.005, 0.005)),),
+        blocks=(BlockDescriptor("acs", "pid", 0.512, 4),),
+        drivers=(DriverDescriptor("mls_scan.angle[0]", "sine", (), 0.0, 0.0, 0.0),),
+        c_bytes=0,
+        cflags=("-O2", "-fPIC"),
+        timing=BuildTiming(0.0, 0.0, 0.0),
+    ).to_json(folder / "manifest.json")
 
 
 def run(*argv) -> int:

@@ -33,8 +33,8 @@ def test_mass_and_inertia_of_the_assembled_observatory(uars):
 
 
 def test_modal_content_as_in_the_study(uars):
-    bodies = {b["name"]: b for b in uars.manifest["flexible_bodies"]}
-    im, array = np.array(bodies["im"]["frequencies_hz"]), np.array(bodies["array"]["frequencies_hz"])
+    bodies = {b.name: b for b in uars.manifest.flexible_bodies}
+    im, array = np.array(bodies["im"].frequencies_hz), np.array(bodies["array"].frequencies_hz)
     assert len(im) == 13 and len(array) == 20
     assert np.all(im < 16.0) and np.all(array < 16.0)
     # 0.8 and 0.9 Hz ZEPS boom modes, 0.25 Hz array mode (calibrated to 1e-12 in the data

@@ -30,49 +30,25 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import hashlib
-import json
 import os
 import shutil
 import subprocess
 import time
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from csisynth.modelgen.compiler.synthesis import System, synthesise
+from csisynth.modelgen.contract.descriptors import BlockDescriptor, FlexibleBodyDescriptor
 from csisynth.modelgen.contract.errors import CompilerNotFound, ToolchainError
+from csisynth.modelgen.contract.manifest import BuildTiming, Manifest, ManifestError
+from csisynth.modelgen.contract.toolchain import CFLAGS, HOT_CFLAGS, HOT_FUNCTIONS, TICK_LOOP_CFLAGS
 from csisynth.modelgen.description.spec import Spacecraft
 
-MANIFEST_VERSION = 1
-
-
-def fma_flags() -> tuple[str, ...]:
-    """-mfma on an x86-64 processor that has fused multiply-add (Linux /proc/cpuinfo): the
-    generated sums of products then take one instruction per term (measured 20 % off the
-    UARS outputs at -O2; results differ from a build without it in the last bits). Part of
-    the model hash, so `generate` rebuilds on a processor without it, and in the manifest,
-    so that a Plant refuses to load such a library there (other architectures fuse by
-    default or lack the flag)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
-    except OSError:
-        return ()
-    return ("-mfma",) if os.uname().machine == "x86_64" and "fma" in flags else ()
-
-
-# -O1 for most generated code: about as fast at run time as -O2 for this straight-line code
-# and about 4x faster to compile; -O2 for the functions every integrator step calls (with
-# fused multiply-add: 10.3 against 12.9 us for the UARS outputs at -O1, measured)
-_FMA = fma_flags()
-CFLAGS = ("-O1", "-fPIC", *_FMA)
-HOT_CFLAGS = ("-O2", "-fPIC", *_FMA)
-HOT_FUNCTIONS = ("ode", "outputs")
-# the etd tick loop, a fixed source linked into every library; its matrix-vector loops
-# need -O3 to vectorise (2.1 against 9 us for 110 x 110, measured)
+# the etd tick loop, a fixed source linked into every library (compiled with TICK_LOOP_CFLAGS)
 TICK_LOOP = Path(__file__).with_name("tickloop.c")
-TICK_LOOP_CFLAGS = ("-O3", "-fPIC")
 
 
 def fingerprint(craft: Spacecraft) -> str:
@@ -166,10 +142,10 @@ def up_to_date(craft: Spacecraft, out_root: Path) -> Path | None:
     if not mf.is_file():
         return None
     try:
-        manifest = json.loads(mf.read_text())
-    except (OSError, json.JSONDecodeError):
+        manifest = Manifest.from_json(mf)
+    except ManifestError:  # of another version or damaged: generated anew
         return None
-    if manifest.get("model_hash") != fingerprint(craft) or not (mf.parent / manifest.get("library", "")).is_file():
+    if manifest.model_hash != fingerprint(craft) or not (mf.parent / manifest.library).is_file():
         return None
     return mf.parent
 
@@ -210,12 +186,9 @@ def _generate(craft: Spacecraft, cc: str, target: Path, log) -> Path:
     lib = compile_library(cc, sources, target / f"{stem}.so")
     t_cc = time.perf_counter() - t0 - t_synth - t_gen
     c_bytes = sum(src.stat().st_size for src in sources.values())
-    manifest = _manifest(
-        craft, system, digest, lib.name, c_bytes, {"synthesis_s": t_synth, "codegen_s": t_gen, "compile_s": t_cc}
+    _manifest(craft, system, digest, lib.name, c_bytes, BuildTiming(t_synth, t_gen, t_cc)).to_json(
+        target / "manifest.json"
     )
-    tmp = target / "manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    tmp.replace(target / "manifest.json")
     log(
         f"{craft.name}: generated {c_bytes / 1e3:.0f} kB of C, "
         f"synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, compile {t_cc:.1f} s -> {lib}"
@@ -272,40 +245,38 @@ def _check(cc: str, what: Path, returncode: int, stderr: str) -> None:
         raise ToolchainError(f"{cc} failed on {what} (exit {returncode}): {first}")
 
 
-def _manifest(craft: Spacecraft, system: System, digest: str, lib: str, c_bytes: int, timing: dict) -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
+def _manifest(craft: Spacecraft, system: System, digest: str, lib: str, c_bytes: int, timing: BuildTiming) -> Manifest:
     try:
         pkg_version = version("csisynth")
     except PackageNotFoundError:
         pkg_version = "0+unknown"
-    return {
-        "manifest_version": MANIFEST_VERSION,
-        "system": system.name,
-        "model_hash": digest,
-        "library": lib,
-        "casadi_version": ca.__version__,
-        "csisynth_version": pkg_version,
-        "source": craft.source,
-        "second_order_terms": craft.second_order_terms,
-        "base_tick": system.base_tick,
-        "states": system.x.describe(),
-        "discrete_states": system.z.describe(),
-        "inputs": system.u.describe(),
-        "parameters": system.p.describe(),
-        "outputs": system.output_table(),
-        "flexible_bodies": [
-            {
-                "name": fb.name,
-                "modes": fb.modal.n_modes,
-                "frequencies_hz": fb.modal.frequency.tolist(),
-                "damping": fb.modal.damping.tolist(),
-            }
+    return Manifest(
+        system=system.name,
+        model_hash=digest,
+        library=lib,
+        casadi_version=ca.__version__,
+        csisynth_version=pkg_version,
+        source=craft.source,
+        second_order_terms=craft.second_order_terms,
+        base_tick=system.base_tick,
+        states=system.x.describe(),
+        discrete_states=system.z.describe(),
+        inputs=system.u.describe(),
+        parameters=system.p.describe(),
+        outputs=system.output_table(),
+        flexible_bodies=tuple(
+            FlexibleBodyDescriptor(
+                fb.name, fb.modal.n_modes, tuple(fb.modal.frequency.tolist()), tuple(fb.modal.damping.tolist())
+            )
             for fb in craft.flexible_bodies
-        ],
-        "blocks": system.blocks,
-        "drivers": system.drivers,
-        "c_bytes": c_bytes,
-        "cflags": list(HOT_CFLAGS),
-        "timing": timing,
-    }
+        ),
+        # the synthesis's block records, typed
+        blocks=tuple(
+            BlockDescriptor(b["name"], b["kind"], float(b["period"]), int(b["ticks"]), tuple(b.get("modes", ())))
+            for b in system.blocks
+        ),
+        drivers=tuple(system.drivers),
+        c_bytes=c_bytes,
+        cflags=HOT_CFLAGS,
+        timing=timing,
+    )

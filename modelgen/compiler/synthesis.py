@@ -10,18 +10,18 @@ their states to x after the mechanical states.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 
 import casadi as ca
 
 from csisynth.modelgen.blocks import controllers
+from csisynth.modelgen.contract.descriptors import DriverDescriptor
 from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.contract.labels import Label, LabelError
+from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
 from csisynth.modelgen.description.spec import Spacecraft
 from csisynth.modelgen.equations import eom
 from csisynth.modelgen.equations.symbols import SymbolTable
-
-_REF = re.compile(r"([A-Za-z][A-Za-z0-9_]*(?:\.[A-Za-z][A-Za-z0-9_]*)*)(?:\[(\d+)\])?\Z")
 
 
 @dataclass
@@ -40,34 +40,42 @@ class System:
     tick: ca.SX
     mass_matrix: ca.SX
     blocks: list[dict] = field(default_factory=list)
-    drivers: list[dict] = field(default_factory=list)
+    drivers: list[DriverDescriptor] = field(default_factory=list)
     base_tick: float = 0.128
 
     @property
     def y(self) -> ca.SX:
         return ca.vertcat(*[e for _, e, _ in self.outputs])
 
-    def output_table(self) -> list[dict]:
-        out, offset = [], 0
+    def output_table(self) -> SignalTable:
+        entries, offset = [], 0
         for label, expr, unit in self.outputs:
-            out.append({"label": label, "offset": offset, "size": int(expr.shape[0]), "unit": unit})
+            entries.append(SignalEntry(label, offset, int(expr.shape[0]), unit))
             offset += int(expr.shape[0])
-        return out
+        return SignalTable("output", tuple(entries))
 
     def args(self):
         return [self.t, self.x.vector, self.z.vector, self.u.vector, self.p.vector]
 
 
+def _label(ref: str) -> Label | None:
+    """The label ``ref``, or None if malformed (which :func:`_resolve` reports)."""
+    try:
+        return Label.parse(ref)
+    except LabelError:
+        return None
+
+
 def _resolve(source: str, key: str, ref: str, signals: dict[str, ca.SX]) -> ca.SX:
-    m = _REF.match(ref)
-    if not m or m.group(1) not in signals:
-        close = [s for s in signals if ref.split("[")[0].split(".")[0] in s][:5]
+    label = _label(ref)
+    if label is None or label.name not in signals:
+        close = [s for s in signals if (label.name if label else ref).split(".")[0] in s][:5]
         hint = f" (known: {', '.join(close)})" if close else ""
         raise ModelError(source, key, f"unknown signal {ref!r}{hint}")
-    sig = signals[m.group(1)]
-    if m.group(2) is None:
+    sig = signals[label.name]
+    if label.index is None:
         return sig
-    i = int(m.group(2))
+    i = label.index
     if i >= sig.shape[0]:
         raise ModelError(source, key, f"{ref!r}: index {i} out of range (size {sig.shape[0]})")
     return sig[i]
@@ -121,7 +129,7 @@ def synthesise(craft: Spacecraft) -> System:
     u_ext = SymbolTable("input")
     ext_sym, ext_val = [], []
     for sig, sym in zip(u.signals, u.symbols):
-        scalars = [sig.label] if sig.size == 1 else [f"{sig.label}[{j}]" for j in range(sig.size)]
+        scalars = sig.scalar_labels()
         if sig.label in driven or all(s in driven for s in scalars):
             continue
         # a partly driven input stays external; its driven components ignore the external value
@@ -168,8 +176,7 @@ def synthesise(craft: Spacecraft) -> System:
         for b in craft.blocks
     ]
     drivers = [
-        {"label": lab, "kind": d.kind, "times": list(d.times), "step_time": d.step_time, "period": d.period, "t0": d.t0}
-        for lab, d in mech.breakpoints
+        DriverDescriptor(lab, d.kind, tuple(d.times), d.step_time, d.period, d.t0) for lab, d in mech.breakpoints
     ]
     return System(craft.name, t, x, z, u_ext, p, xdot, outputs, z_cur, tick, mass_matrix, blocks, drivers, h)
 
@@ -203,15 +210,15 @@ def _aliases(craft: Spacecraft, outputs) -> list[tuple[str, ca.SX, str]]:
         if name in by_label or any(a == name for a, _, _ in out):
             raise ModelError(craft.source, f"output[{i}].name", f"{name!r} names an existing output")
         expr = _resolve(craft.source, f"output[{i}].signal", ref, signals)
-        out.append((name, expr, by_label[ref.split("[")[0]][1]))
+        out.append((name, expr, by_label[Label.parse(ref).name][1]))
     return out
 
 
-def _assign(z_vec: ca.SX, z_labels: list[dict], block: str, value: ca.SX) -> ca.SX:
+def _assign(z_vec: ca.SX, z_labels: SignalTable, block: str, value: ca.SX) -> ca.SX:
     """z_vec with the discrete states of ``block`` (contiguous) replaced by ``value``."""
-    parts = [e for e in z_labels if e["label"].startswith(f"{block}.")]
-    lo = min(e["offset"] for e in parts)
-    hi = max(e["offset"] + e["size"] for e in parts)
+    parts = [e for e in z_labels.entries if e.label.startswith(f"{block}.")]
+    lo = min(e.offset for e in parts)
+    hi = max(e.offset + e.size for e in parts)
     before, after = list(range(lo)), list(range(hi, z_vec.shape[0]))
     # an empty index list would give a 1x0 slice, which vertcat counts as a row
     return ca.vertcat(*([z_vec[before]] if before else []), value, *([z_vec[after]] if after else []))
@@ -222,7 +229,7 @@ def _dependency_order(craft: Spacecraft, src: str) -> list[str]:
     names = {b.name for b in craft.blocks}
     deps = {}
     for b in craft.blocks:
-        refs = {r.split("[")[0].rpartition(".")[0] for r in b.inputs}
+        refs = {label.name.rpartition(".")[0] for r in b.inputs if (label := _label(r))}
         deps[b.name] = refs & names
     order: list[str] = []
     while len(order) < len(deps):

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from csisynth.modelgen.contract.labels import Label
 from csisynth.modelgen.description.spec import FlexibleBody, RigidBody, Spacecraft
 from csisynth.modelgen.equations import drivers
 from csisynth.modelgen.equations import orbit as environment
@@ -151,7 +152,10 @@ class _Builder:
     def _mass_props(self, body: RigidBody):
         m = self.p.scalar(f"{body.name}.mass", "kg", body.mass)
         c = ca.vertcat(
-            *[self.p.scalar(f"{body.name}.center_of_mass[{i}]", "m", body.center_of_mass[i]) for i in range(3)]
+            *[
+                self.p.scalar(str(Label(f"{body.name}.center_of_mass", i)), "m", body.center_of_mass[i])
+                for i in range(3)
+            ]
         )
         return m, c, _param_inertia(self.p, body.name, body.inertia)
 
@@ -531,8 +535,8 @@ def _generalized_forces(b: _Builder, frames, u_all, rows, n_free_coords):
     for fb in craft.flexible_bodies:
         md = fb.modal
         for i in range(md.n_modes):
-            f_i = p.scalar(f"{fb.name}.frequency[{i}]", "Hz", md.frequency[i])
-            z_i = p.scalar(f"{fb.name}.damping[{i}]", "1", md.damping[i])
+            f_i = p.scalar(str(Label(f"{fb.name}.frequency", i)), "Hz", md.frequency[i])
+            z_i = p.scalar(str(Label(f"{fb.name}.damping", i)), "1", md.damping[i])
             w_i = TWO_PI * f_i
             eta, eta_dot = b.eta[fb.name][i], b.eta_dot[fb.name][i]
             Q[rows[k]] += -(w_i**2) * eta - 2 * z_i * w_i * eta_dot

@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from csisynth.modelgen.contract.labels import Label
+from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
+
 
 @dataclass
 class Signal:
@@ -18,7 +21,7 @@ class Signal:
     nominal: np.ndarray
 
     def scalar_labels(self) -> list[str]:
-        return [self.label] if self.size == 1 else [f"{self.label}[{i}]" for i in range(self.size)]
+        return Label.expand(self.label, self.size)
 
 
 @dataclass
@@ -52,12 +55,10 @@ class SymbolTable:
     def nominal(self) -> np.ndarray:
         return np.concatenate([s.nominal for s in self.signals]) if self.signals else np.zeros(0)
 
-    def describe(self) -> list[dict]:
-        """Manifest entries: label, offset, size, unit, nominal."""
-        out, offset = [], 0
+    def describe(self) -> SignalTable:
+        """The layout of the vector, for the manifest."""
+        entries, offset = [], 0
         for s in self.signals:
-            out.append(
-                {"label": s.label, "offset": offset, "size": s.size, "unit": s.unit, "nominal": s.nominal.tolist()}
-            )
+            entries.append(SignalEntry(s.label, offset, s.size, s.unit, tuple(s.nominal.tolist())))
             offset += s.size
-        return out
+        return SignalTable(self.kind, tuple(entries))

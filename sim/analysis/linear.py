@@ -34,6 +34,7 @@ import numpy as np
 from scipy import linalg
 
 from csisynth.analysis import jitter
+from csisynth.modelgen.contract.labels import Label
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.results import Result
 
@@ -79,10 +80,10 @@ class OperatingPoint:
         """The state of a simulation result at its last sample at or before ``t`` (s; a sample within
         1e-9 s counts as at ``t``), with the run's inputs and parameters; the held discrete state is the
         one held after that sample (after its tick's update; at the final sample, the last tick's)."""
-        if result.metadata.get("model_hash") != plant.manifest["model_hash"]:
+        if result.metadata.get("model_hash") != plant.manifest.model_hash:
             raise PlantError(
                 f"the result is of model {result.metadata.get('model_hash')!r}, "
-                f"not of {plant.name} ({plant.manifest['model_hash']})"
+                f"not of {plant.name} ({plant.manifest.model_hash})"
             )
         if "x" not in result.states or "p" not in result.vectors:
             raise PlantError("the result holds no states (written before csisynth kept them): run it again")
@@ -146,16 +147,16 @@ def output_rows(plant: Plant, op: OperatingPoint, labels) -> tuple[list[str], np
     ny = plant.outputs.size
     names, rows = [], []
     for label in labels:
-        base, _, index = label.partition("[")
-        if base.endswith(LOS_ANGLE):
-            los = base[: -len(LOS_ANGLE)] + ".los"
+        ref = Label.parse(label, "output")
+        if ref.name.endswith(LOS_ANGLE):
+            los = ref.name[: -len(LOS_ANGLE)] + ".los"
             sl = plant.outputs.index(los + "_reference" if los + "_reference" in plant.outputs else los)
             S = np.zeros((2, ny))
             S[:, sl] = los_basis(plant.y(op.t, op.x, op.zd, op.u, op.p)[sl])
-            keep = [0, 1] if not index else [int(index.rstrip("]"))] if index.rstrip("]") in ("0", "1") else None
-            if keep is None:
+            if ref.index not in (None, 0, 1):
                 raise PlantError(f"{label!r}: a line-of-sight angle has components [0] and [1]")
-            names += [f"{base}[{k}]" for k in keep]
+            keep = [0, 1] if ref.index is None else [ref.index]
+            names += [str(Label(ref.name, k)) for k in keep]
             rows.append(S[keep])
             continue
         for name, i in _scalars(plant.outputs, label):
@@ -259,7 +260,7 @@ def discretize(sys: control.StateSpace, dt: float) -> control.StateSpace:
 
 def hyper_period(plant: Plant) -> int:
     """Ticks after which every block's gating repeats: lcm of the block periods (1 without blocks)."""
-    return math.lcm(1, *(int(b["ticks"]) for b in plant.blocks))
+    return math.lcm(1, *(b.ticks for b in plant.blocks))
 
 
 def sampled_closed_loop(plant: Plant, op: OperatingPoint, inputs=None, outputs=None) -> control.StateSpace:

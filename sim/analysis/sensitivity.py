@@ -59,6 +59,7 @@ import numpy as np
 from scipy import linalg, special
 
 from csisynth.analysis import jitter, linear
+from csisynth.modelgen.contract.labels import Label
 from csisynth.runtime.plant import Plant, PlantError
 
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(8)
@@ -329,7 +330,7 @@ def _chain(plant, op, input, output, weight, q, rigid_tol) -> tuple[Chain, _Moda
     """σ(p) for ``input`` (an external input or a held discrete state) and one scalar ``output``
     (an output component or ``<inst>.los_angle[i]``) at ``op`` (module doc), and its modal form at op.p."""
     (_,), ((kind, col),) = _one(linear.input_columns(plant, [input]), input)
-    names, S = linear.output_rows(plant, op, [output.partition("[")[0]])
+    names, S = linear.output_rows(plant, op, [Label.parse(output, "output").name])
     if output not in names:
         raise PlantError(f"{output!r}: give one scalar output (one of {', '.join(names)})")
     row = S[names.index(output)]

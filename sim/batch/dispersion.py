@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from csisynth.runtime.plant import Entry, Plant, PlantError, Table
+from csisynth.modelgen.contract.tables import SignalTable
+from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.scenario import Scenario, ScenarioError
 
 
@@ -75,7 +76,7 @@ def parse_dispersion(text: str) -> Dispersion:
     return Dispersion(label, kind, spread, relative, text)
 
 
-def _target(plant: Plant, scenario: Scenario, label: str) -> tuple[Table, np.ndarray, str]:
+def _target(plant: Plant, scenario: Scenario, label: str) -> tuple[SignalTable, np.ndarray, str]:
     """The table, the scenario's vector and the key in it that an override ``label`` sets."""
     head, _, rest = label.partition(".")
     if label == "duration" or head == "integrator":
@@ -88,13 +89,8 @@ def _target(plant: Plant, scenario: Scenario, label: str) -> tuple[Table, np.nda
     }.get(head, (plant.parameters, p, label))
 
 
-def entry(table: Table, label: str) -> Entry:
-    """The entry (unit, size) that ``label`` or ``label[i]`` belongs to."""
-    return table.by_label.get(label) or table.entry(label.partition("[")[0])
-
-
-def scalar_index(table: Table, label: str, where: str) -> int:
-    """`Table.scalar_index`, its errors one line starting with ``where`` (the option as given)."""
+def scalar_index(table: SignalTable, label: str, where: str) -> int:
+    """`SignalTable.scalar_index`, its errors one line starting with ``where`` (the option as given)."""
     try:
         return table.scalar_index(label)
     except PlantError as exc:
@@ -119,7 +115,7 @@ def resolve_dispersion(d: Dispersion, plant: Plant, scenario: Scenario) -> tuple
     nominal = float(vector[i])
     if d.relative and nominal == 0.0:
         raise ScenarioError(f"--vary {d.text!r}: the nominal value is 0; give an absolute spread")
-    return Dispersion(d.label, d.kind, d.spread, d.relative, d.text, nominal), entry(table, key).unit
+    return Dispersion(d.label, d.kind, d.spread, d.relative, d.text, nominal), table.owner(key).unit
 
 
 def run_seeds(seed: int, runs: int) -> np.ndarray:

@@ -24,7 +24,6 @@ from csisynth.analysis import jitter
 from csisynth.batch.dispersion import (
     Dispersion,
     draw,
-    entry,
     resolve_dispersion,
     run_seeds,
     scalar_index,
@@ -88,7 +87,7 @@ def check_metric(m: Metric, plant: Plant, scenario: Scenario) -> str:
             m.value(time, np.zeros_like(time))
         except ValueError as exc:
             raise ScenarioError(f"--metric {m.name}: {exc}") from None
-    return entry(plant.outputs, m.signal).unit
+    return plant.outputs.owner(m.signal).unit
 
 
 # --------------------------------------------------------------------------- runs
@@ -118,7 +117,7 @@ _PLANTS: dict[tuple[str, str], Plant] = {}  # one compiled plant per process and
 def _plant(directory: str, model_hash: str) -> Plant:
     if (directory, model_hash) not in _PLANTS:
         plant = Plant(directory)
-        if plant.manifest["model_hash"] != model_hash:
+        if plant.manifest.model_hash != model_hash:
             raise PlantError(f"{directory}: regenerated during the batch (model hash changed)")
         _PLANTS[directory, model_hash] = plant
     return _PLANTS[directory, model_hash]
@@ -216,7 +215,7 @@ def run_batch(
     out = Path(out).resolve()
     _clear(out, overwrite)
     attrs = {
-        "model_hash": plant.manifest["model_hash"],
+        "model_hash": plant.manifest.model_hash,
         "scenario": scenario.name,
         "seed": seed,
         "dispersions": [{"label": d.label, "spec": d.text, "nominal": d.nominal} for d in dispersions],
@@ -229,7 +228,7 @@ def run_batch(
             "integrator": dataclasses.asdict(scenario.integrator),
         },
     }
-    batch = Batch(str(plant.directory), plant.manifest["model_hash"], tuple(metrics), str(out) if keep_runs else None)
+    batch = Batch(str(plant.directory), plant.manifest.model_hash, tuple(metrics), str(out) if keep_runs else None)
     log(
         f"{scenario.name}: {runs} runs "
         + (f"on {min(workers, runs)} dask workers" if workers > 1 else "in this process")

@@ -69,7 +69,7 @@ def _load(directory: str | None = None, generated: str = "generated"):
     model = default_model()
     craft = spec.load(model)
     plant = Plant(directory or codegen.generate(craft, generated, log=lambda *_: None))
-    if plant.manifest["model_hash"] != codegen.fingerprint(craft):
+    if plant.manifest.model_hash != codegen.fingerprint(craft):
         raise RuntimeError("the model or modelgen sources changed during the bench; run it again")
     scenario = load_scenarios(model.with_name(model.stem + ".scenarios.toml"))[SCENARIO]
     x0, u, p = scenario.vectors(plant)
@@ -334,11 +334,11 @@ def main(argv=None) -> int:
     groups = {
         "attitude": [s.index("bus.quaternion")],
         "rate": [s.index("bus.rate")],
-        "modal": [s.index(f"{b['name']}.{k}") for b in plant.manifest["flexible_bodies"] for k in ("eta", "eta_dot")],
+        "modal": [s.index(f"{b.name}.{k}") for b in plant.manifest.flexible_bodies for k in ("eta", "eta_dot")],
     }
     print(
         f"csisynth bench: {craft.name} ({s.size} states, "
-        f"{sum(b['modes'] for b in plant.manifest['flexible_bodies'])} modes), scenario {SCENARIO}, "
+        f"{sum(b.modes for b in plant.manifest.flexible_bodies)} modes), scenario {SCENARIO}, "
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}, {os.cpu_count()} cores"
     )
     print(

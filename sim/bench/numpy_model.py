@@ -40,8 +40,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
+    from csisynth.modelgen.contract.tables import SignalTable
     from csisynth.modelgen.description.spec import Driver, Spacecraft
-    from csisynth.runtime.plant import Table
 
 TWO_PI = 2 * math.pi
 
@@ -163,7 +163,7 @@ class _Body:
 class NumpyModel:
     """xdot(t, x, u) of a spacecraft, with the state and input layout of its generated Plant."""
 
-    def __init__(self, craft: Spacecraft, states: Table, inputs: Table):
+    def __init__(self, craft: Spacecraft, states: SignalTable, inputs: SignalTable):
         if craft.second_order_terms:
             raise ValueError("the NumPy model covers second_order_terms = false only")
         self.n_states = states.size

@@ -11,6 +11,7 @@ import numpy as np
 
 from csisynth.cli.commands import add_command
 from csisynth.cli.tune import METRIC_CHOICES, metric_args
+from csisynth.modelgen.contract.labels import Label
 from csisynth.runtime.plant import PlantError
 
 
@@ -168,7 +169,7 @@ def cmd_jitter(args) -> int:
 
     res = read_result(args.result)
     y = np.asarray(res.signal(args.signal), float)
-    cols = {args.signal: y} if y.ndim == 1 else {f"{args.signal}[{i}]": y[:, i] for i in range(y.shape[1])}
+    cols = {args.signal: y} if y.ndim == 1 else dict(zip(Label.expand(args.signal, y.shape[1]), y.T))
     try:
         reports = {k: jitter.report(res.time, v, args.window, args.ts) for k, v in cols.items()}
     except ValueError as exc:

@@ -9,18 +9,16 @@ with the shortest text that reads back to the same float64.
 from __future__ import annotations
 
 import csv
-import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from csisynth.modelgen.contract.labels import Label, LabelError
 from csisynth.runtime.results import Result, UnknownSignalError
 
 __all__ = ["Component", "column_name", "components", "export_csv", "resolve"]
-
-_REF = re.compile(r"(?P<label>[^\[\]\s]+)(\[(?P<index>\d+)\])?")
 
 
 @dataclass(frozen=True)
@@ -34,25 +32,26 @@ class Component:
 
     @property
     def name(self) -> str:
-        return self.label if self.index is None else f"{self.label}[{self.index}]"
+        return str(Label(self.label, self.index))
 
 
 def resolve(result: Result, ref: str) -> list[Component]:
     """The scalar components named by ``ref``: ``label`` (all of them) or ``label[index]``."""
-    m = _REF.fullmatch(ref.strip())
-    if not m:
-        raise UnknownSignalError(f"invalid signal reference {ref!r}: expected LABEL or LABEL[INDEX]")
-    label = m["label"]
+    try:
+        parsed = Label.parse(ref.strip())
+    except LabelError as exc:
+        raise UnknownSignalError(str(exc)) from None
+    label = parsed.name
     data = result.signal(label)
     unit = result.units[label]
     if data.ndim == 1:
-        if m["index"] not in (None, "0"):
+        if parsed.index not in (None, 0):
             raise UnknownSignalError(f"{ref!r}: signal {label!r} is a scalar; drop the index")
         return [Component(label, None, unit, data)]
     width = data.shape[1]
-    if m["index"] is None:
+    if parsed.index is None:
         return [Component(label, i, unit, data[:, i]) for i in range(width)]
-    i = int(m["index"])
+    i = parsed.index
     if i >= width:
         raise UnknownSignalError(
             f"{ref!r}: index out of range (signal {label!r} has {width} components, 0..{width - 1})"

@@ -25,6 +25,8 @@ import numpy as np  # noqa: E402
 from scipy import signal as sps  # noqa: E402
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD, peak_to_peak  # noqa: E402
+from csisynth.modelgen.contract.labels import Label  # noqa: E402
+from csisynth.modelgen.contract.manifest import Manifest, ManifestError  # noqa: E402
 from csisynth.runtime.results import Result, ResultFileError, read_result  # noqa: E402
 
 __all__ = ["display_scale", "find_manifest", "jitter_curve", "los_angles", "uniform", "welch_psd", "write_report"]
@@ -126,7 +128,7 @@ def _loglog(curves: list[tuple[str, np.ndarray, np.ndarray]], xlabel: str, ylabe
 
 def _component_names(result: Result, label: str) -> list[str]:
     data = result.signals[label]
-    return [label] if data.ndim == 1 else [f"{label}[{i}]" for i in range(data.shape[1])]
+    return [label] if data.ndim == 1 else Label.expand(label, data.shape[1])
 
 
 def _figures(result: Result) -> list[tuple[str, str]]:
@@ -181,14 +183,15 @@ def _figures(result: Result) -> list[tuple[str, str]]:
 # --------------------------------------------------------------------------- tables
 
 
-def find_manifest(model_hash: str, generated: Path | str = "generated") -> dict | None:
-    """The manifest ``generated/*/manifest.json`` of the model with ``model_hash``, if any."""
+def find_manifest(model_hash: str, generated: Path | str = "generated") -> Manifest | None:
+    """The manifest ``generated/*/manifest.json`` of the model with ``model_hash``, if any
+    (manifests of another version or damaged are passed over)."""
     for path in sorted(Path(generated).glob("*/manifest.json")):
         try:
-            manifest = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
+            manifest = Manifest.from_json(path)
+        except ManifestError:
             continue
-        if manifest.get("model_hash") == model_hash:
+        if manifest.model_hash == model_hash:
             return manifest
     return None
 
@@ -219,7 +222,7 @@ def _table(header: list[str], rows: list[list]) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-def _summary(result: Result, manifest: dict | None, generated: Path) -> str:
+def _summary(result: Result, manifest: Manifest | None, generated: Path) -> str:
     meta, settings = result.metadata, result.metadata.get("settings", {})
     t = result.time
     rows = [
@@ -238,26 +241,22 @@ def _summary(result: Result, manifest: dict | None, generated: Path) -> str:
     if manifest is None:
         parts.append(f"<p>No generated manifest with this model hash under {html.escape(str(generated))}/.</p>")
         return "".join(parts)
-    blocks = manifest.get("blocks", [])
-    periods = sorted(({manifest.get("base_tick")} | {b["period"] for b in blocks}) - {None})
+    blocks = manifest.blocks
+    periods = sorted({manifest.base_tick} | {b.period for b in blocks})
     parts.append(
         _table(
             ["model", ""],
             [
-                ["system", manifest.get("system", "")],
-                ["source", manifest.get("source", "")],
-                ["base tick [s]", manifest.get("base_tick", "")],
+                ["system", manifest.system],
+                ["source", manifest.source],
+                ["base tick [s]", manifest.base_tick],
                 ["sample periods [s]", ", ".join(f"{p:g}" for p in periods)],
-                [
-                    "states / outputs",
-                    f"{sum(s['size'] for s in manifest.get('states', []))} / "
-                    f"{sum(s['size'] for s in manifest.get('outputs', []))}",
-                ],
-                ["second-order terms", manifest.get("second_order_terms", "")],
+                ["states / outputs", f"{manifest.states.size} / {manifest.outputs.size}"],
+                ["second-order terms", manifest.second_order_terms],
             ],
         )
     )
-    bodies = manifest.get("flexible_bodies", [])
+    bodies = manifest.flexible_bodies
     if bodies:
         parts.append(
             "<h3>Flexible bodies</h3>"
@@ -265,10 +264,10 @@ def _summary(result: Result, manifest: dict | None, generated: Path) -> str:
                 ["body", "modes", "frequencies [Hz]", "damping"],
                 [
                     [
-                        b["name"],
-                        b["modes"],
-                        ", ".join(f"{f:.4g}" for f in b["frequencies_hz"]),
-                        ", ".join(f"{z:.3g}" for z in sorted(set(b["damping"]))),
+                        b.name,
+                        b.modes,
+                        ", ".join(f"{f:.4g}" for f in b.frequencies_hz),
+                        ", ".join(f"{z:.3g}" for z in sorted(set(b.damping))),
                     ]
                     for b in bodies
                 ],
@@ -279,12 +278,13 @@ def _summary(result: Result, manifest: dict | None, generated: Path) -> str:
             "<h3>Controller blocks</h3>"
             + _table(
                 ["block", "kind", "period [s]", "ticks"],
-                [[b["name"], b["kind"], float(b["period"]), b.get("ticks", "")] for b in blocks],
+                [[b.name, b.kind, b.period, b.ticks] for b in blocks],
             )
         )
-    drivers = manifest.get("drivers", [])
-    if drivers:
-        parts.append("<h3>Joint drivers</h3>" + _table(["drive", "kind"], [[d["label"], d["kind"]] for d in drivers]))
+    if manifest.drivers:
+        parts.append(
+            "<h3>Joint drivers</h3>" + _table(["drive", "kind"], [[d.label, d.kind] for d in manifest.drivers])
+        )
     return "".join(parts)
 
 

@@ -31,7 +31,6 @@ import datetime
 import difflib
 import importlib.metadata
 import json
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +38,8 @@ from typing import Any
 
 import h5py
 import numpy as np
+
+from csisynth.modelgen.contract.labels import Label
 
 __all__ = [
     "FORMAT",
@@ -52,7 +53,6 @@ __all__ = [
 ]
 
 FORMAT = "csisynth-result/1"
-_LABEL = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 _LIBVER = ("v110", "latest")  # v110 is the oldest file format that supports SWMR
 _STATUS_BYTES = 256
 
@@ -104,15 +104,6 @@ class Result:
             raise UnknownSignalError(f"unknown signal {label!r}; {hint}") from None
 
 
-def validate_label(label: str) -> str:
-    """Return ``label`` if it is dot-separated identifiers, else raise ValueError."""
-    if not isinstance(label, str) or not _LABEL.fullmatch(label):
-        raise ValueError(
-            f"invalid signal label {label!r}: expected identifiers ([A-Za-z_][A-Za-z0-9_]*) separated by dots"
-        )
-    return label
-
-
 class ResultWriter:
     """Write a run to an HDF5 file chunk by chunk, readable after a crash.
 
@@ -139,7 +130,7 @@ class ResultWriter:
         self._widths: dict[str, int] = {}
         units: dict[str, str] = {}
         for label, (width, unit) in signals.items():
-            validate_label(label)
+            Label.check_name(label)
             if not isinstance(width, (int, np.integer)) or width < 1:
                 raise ValueError(f"signal {label!r}: width must be a positive integer, got {width!r}")
             self._widths[label] = int(width)

@@ -37,17 +37,16 @@ def pulse_kinks(plant: Plant, p, t_a: float, t_b: float) -> np.ndarray:
     acceleration breaks its slope there), for the drivers whose schedule is switched on in p."""
     out = []
     for d in plant.drivers:
-        scale = f"{d['label']}.scale"
-        if d["kind"] != "steps" or p[plant.parameters.scalar_index(scale)] == 0:
+        if d.kind != "steps" or p[plant.parameters.scalar_index(d.scale)] == 0:
             continue
-        starts = np.asarray(d["times"], dtype=float)
-        ends = starts + d["step_time"]
-        if d["period"] > 0:  # every cycle that can reach into the window (csisynth.modelgen.equations.drivers)
-            first = math.floor((t_a - d["t0"] - ends.max()) / d["period"])
-            cycles = np.arange(first, math.ceil((t_b - d["t0"]) / d["period"]) + 1) * d["period"]
+        starts = np.asarray(d.times, dtype=float)
+        ends = starts + d.step_time
+        if d.period > 0:  # every cycle that can reach into the window (csisynth.modelgen.equations.drivers)
+            first = math.floor((t_a - d.t0 - ends.max()) / d.period)
+            cycles = np.arange(first, math.ceil((t_b - d.t0) / d.period) + 1) * d.period
         else:
             cycles = np.zeros(1)
-        t = d["t0"] + (cycles[:, None] + np.concatenate([starts, ends])[None, :]).ravel()
+        t = d.t0 + (cycles[:, None] + np.concatenate([starts, ends])[None, :]).ravel()
         out.append(t[(t >= t_a) & (t < t_b)])
     return np.sort(np.concatenate(out)) if out else np.zeros(0)
 
@@ -99,8 +98,8 @@ class IntegratorSettings:
         if self.rk_steps_per_tick:
             total = self.rk_steps_per_tick
         else:
-            f_max = max((max(b["frequencies_hz"], default=0.0) for b in plant.manifest["flexible_bodies"]), default=0.0)
-            pulses = [d["step_time"] for d in plant.drivers if d["kind"] == "steps"]
+            f_max = max((max(b.frequencies_hz, default=0.0) for b in plant.manifest.flexible_bodies), default=0.0)
+            pulses = [d.step_time for d in plant.drivers if d.kind == "steps"]
             A = plant.state_jacobian(
                 0.0,
                 plant.states.nominal(),
@@ -132,9 +131,7 @@ class IntegratorSettings:
             **iteration,
             **self.extra,
         }
-        max_step = self.max_step or min(
-            (d["step_time"] / 4 for d in plant.drivers if d["kind"] == "steps"), default=0.0
-        )
+        max_step = self.max_step or min((d.step_time / 4 for d in plant.drivers if d.kind == "steps"), default=0.0)
         if max_step:
             opts["max_step_size"] = max_step
         return opts
@@ -246,13 +243,13 @@ class Stepper:
         params = self.plant.parameters
         switches = set(params.scalar_labels())
         for b in self.plant.blocks:
-            switch = f"{b['name']}.enabled"
-            if b["kind"] == "stepper" and switch in switches and p[params.scalar_index(switch)] != 0:
+            switch = b.switch
+            if b.kind == "stepper" and switch in switches and p[params.scalar_index(switch)] != 0:
                 # its steps would integrate the rectangular rate pulses by their end points: whole
                 # motor steps gained or lost (measured: hundreds in 130 s of HALOE at 8 substeps)
                 raise PlantError(
                     f"integrator.method = 'etd' cannot follow the pulses of stepper block "
-                    f"{b['name']!r}: switch it off ({switch}=false) or use adams, bdf or rk4"
+                    f"{b.name!r}: switch it off ({switch}=false) or use adams, bdf or rk4"
                 )
         self._etd.set_step(
             self.plant.state_jacobian(0.0, x, zd, u, p),

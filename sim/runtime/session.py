@@ -30,7 +30,7 @@ def run_scenario(
         "inputs": scenario.inputs,
         "parameters": scenario.parameters,
     }
-    meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
+    meta = RunMetadata(model_hash=plant.manifest.model_hash, scenario=scenario.name, settings=settings)
     n_ticks = tick_count(scenario.duration, plant.base_tick)
     stepper = Stepper(plant, scenario.integrator)
     stepper.prepare(x0, plant.discrete.nominal(), u, p)  # refusals before the result file exists

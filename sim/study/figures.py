@@ -9,6 +9,7 @@ study (deg, arcsec, arcsec/s, Hz).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -18,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from csisynth.analysis import jitter  # noqa: E402
+from csisynth.modelgen.contract.descriptors import BlockDescriptor  # noqa: E402
 from csisynth.runtime.results import Result  # noqa: E402
 from csisynth.study.validation import ARCSEC, DEG, rate_psd, tracking_samples  # noqa: E402
 
@@ -69,7 +71,7 @@ def mls_scan(result: Result, out: Path) -> list[Path]:
     ]
 
 
-def haloe_sunrise(result: Result, blocks: list[dict], out: Path) -> list[Path]:
+def haloe_sunrise(result: Result, blocks: Sequence[BlockDescriptor], out: Path) -> list[Path]:
     t = result.time
     files = [
         _time_plot(

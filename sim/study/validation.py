@@ -6,12 +6,14 @@ reported from flight telemetry. Values are compared in the study's display units
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from csisynth.analysis import jitter
+from csisynth.modelgen.contract.descriptors import BlockDescriptor
 from csisynth.runtime.results import Result
 
 ARCSEC = 180 / np.pi * 3600
@@ -108,13 +110,13 @@ def sad_steady(result: Result) -> list[Check]:
     ]
 
 
-def mode_names(blocks: list[dict], block: str) -> list[str]:
+def mode_names(blocks: Sequence[BlockDescriptor], block: str) -> list[str]:
     """The modes of the mode_logic block ``block``, in the order of its ``.mode`` index
     (``blocks``: the plant's block table)."""
-    return next(b["modes"] for b in blocks if b["name"] == block)
+    return list(next(b.modes for b in blocks if b.name == block))
 
 
-def tracking_samples(result: Result, blocks: list[dict]) -> np.ndarray:
+def tracking_samples(result: Result, blocks: Sequence[BlockDescriptor]) -> np.ndarray:
     """The longest stretch of samples in which HALOE tracks the sun on its fine sensor (the
     modes of ``haloe_control`` named *_track; ``blocks``: the plant's block table, which
     lists them), as a mask: one continuous record for a spectrum."""
@@ -129,7 +131,7 @@ def tracking_samples(result: Result, blocks: list[dict]) -> np.ndarray:
     return mask
 
 
-def haloe_sunrise(result: Result, blocks: list[dict]) -> list[Check]:
+def haloe_sunrise(result: Result, blocks: Sequence[BlockDescriptor]) -> list[Check]:
     """HALOE sun tracking (study: Figs. 7-8): the spectral peak of the pitch response while
     HALOE tracks the sun on its fine sensor (the modes of ``haloe_control`` named *_track*)."""
     t, rate = result.time, result.signal("bus.rate.pitch")
@@ -144,7 +146,7 @@ CASES = {"mls-scan": mls_scan, "sad-start": sad_start, "sad-steady": sad_steady,
 NEEDS_BLOCKS = {"haloe-sunrise"}  # cases that read the model's block table (plant.blocks)
 
 
-def case_arguments(case: str, result: Result, blocks: list[dict]) -> tuple:
+def case_arguments(case: str, result: Result, blocks: Sequence[BlockDescriptor]) -> tuple:
     """The arguments of a case's reduction (and of its figures): the result, and the block
     table for the cases that read it."""
     return (result, blocks) if case in NEEDS_BLOCKS else (result,)

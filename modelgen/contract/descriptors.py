@@ -1,0 +1,93 @@
+"""What the compiler records about the model for the runtime: blocks, kinematic drivers, flexible bodies."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["BlockDescriptor", "DriverDescriptor", "FlexibleBodyDescriptor"]
+
+
+@dataclass(frozen=True)
+class BlockDescriptor:
+    """One controller block of the synthesised system.
+
+    Parameters
+    ----------
+    name : str
+        The block's name (its signals are ``<name>.<signal>``).
+    kind : str
+        The block kind (``"gain"``, ``"pid"``, ``"stepper"``, ``"mode_logic"`` ...).
+    period : float
+        Sampling period, s (0: a continuous block).
+    ticks : int
+        Sampling period in base ticks (period / base_tick; 0 for a continuous block).
+    modes : tuple of str
+        Mode names of a ``mode_logic`` block, in the order of its mode index; empty otherwise.
+    """
+
+    name: str
+    kind: str
+    period: float
+    ticks: int
+    modes: tuple[str, ...] = ()
+
+    @property
+    def switch(self) -> str:
+        """Label of the parameter that switches the block's commands to the plant (1 on, 0 off);
+        in the parameter table only for a block that drives plant inputs."""
+        return f"{self.name}.enabled"
+
+
+@dataclass(frozen=True)
+class DriverDescriptor:
+    """One kinematic joint driver (the joint angle a closed-form function of time).
+
+    Parameters
+    ----------
+    label : str
+        The driven joint axis, ``<joint>.axis<i>``.
+    kind : str
+        ``"sine"`` or ``"steps"`` (a schedule of cycloidal stepper pulses).
+    times : tuple of float
+        Start times of the pulses within a cycle, s (steps).
+    step_time : float
+        Duration of one pulse, s (steps).
+    period : float
+        Repetition period of the schedule, s (0: runs once).
+    t0 : float
+        Start of the schedule, s.
+    """
+
+    label: str
+    kind: str
+    times: tuple[float, ...]
+    step_time: float
+    period: float
+    t0: float
+
+    @property
+    def scale(self) -> str:
+        """Label of the parameter that scales a ``steps`` schedule (0 stops it, 1 as described)."""
+        return f"{self.label}.scale"
+
+
+@dataclass(frozen=True)
+class FlexibleBodyDescriptor:
+    """The kept modes of one flexible body.
+
+    Parameters
+    ----------
+    name : str
+        The body's name.
+    modes : int
+        Number of kept elastic modes.
+    frequencies_hz : tuple of float
+        Their natural frequencies, Hz.
+    damping : tuple of float
+        Their damping ratios (1).
+    """
+
+    name: str
+    modes: int
+    frequencies_hz: tuple[float, ...]
+    damping: tuple[float, ...]
