@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, is_dataclass
 from pathlib import Path
 
 import dacite
@@ -39,7 +39,17 @@ class ManifestError(PlantError):
 
 @dataclass(frozen=True)
 class BuildTiming:
-    """Wall times of one generation, s."""
+    """Wall times of one generation.
+
+    Parameters
+    ----------
+    synthesis_s : float
+        Building the equations, s.
+    codegen_s : float
+        Generating the C sources and the serialised graphs, s.
+    compile_s : float
+        Compiling and linking the library, s.
+    """
 
     synthesis_s: float
     codegen_s: float
@@ -178,7 +188,7 @@ def _entry(records: list, i: int, key: str) -> SignalEntry:
 
 def _plain(value):
     """Dataclasses, tuples and scalars as JSON-ready data."""
-    if hasattr(value, "__dataclass_fields__"):
+    if is_dataclass(value):
         return asdict(value)
     if isinstance(value, tuple):
         return [_plain(v) for v in value]
