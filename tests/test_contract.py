@@ -23,6 +23,8 @@ from csisynth.modelgen.contract import (
     SignalEntry,
     SignalTable,
 )
+from csisynth.modelgen.description import spec
+from csisynth.modelgen.embedded import default_model
 
 
 @pytest.mark.parametrize(
@@ -218,3 +220,16 @@ def test_runtime_imports_only_the_contract_from_the_compiler():
     assert [
         m for m in out if m != "csisynth.modelgen.contract" and not m.startswith("csisynth.modelgen.contract.")
     ] == []
+
+
+def test_the_compiled_model_has_the_switches_its_descriptors_name(uars_plant):
+    """The compiler and the runtime agree on the blocks, their switches and the drivers' scales."""
+    craft = spec.load(default_model())
+    assert [(b.name, b.kind, b.period) for b in uars_plant.blocks] == [(b.name, b.kind, b.period) for b in craft.blocks]
+    for b, described in zip(uars_plant.blocks, craft.blocks):
+        assert (b.switch in uars_plant.parameters) == bool(described.drives)  # a switch where it drives the plant
+        assert b.ticks == round(b.period / uars_plant.base_tick)
+        assert b.modes == (tuple(described.settings["modes"]) if b.kind == "mode_logic" else ())
+    steps = [d for d in uars_plant.drivers if d.kind == "steps"]
+    assert steps and all(d.scale in uars_plant.parameters for d in steps)
+    assert any(b.switch in uars_plant.parameters for b in uars_plant.blocks)

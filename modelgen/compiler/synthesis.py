@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 
 from csisynth.modelgen.blocks import controllers
-from csisynth.modelgen.contract.descriptors import DriverDescriptor
+from csisynth.modelgen.contract.descriptors import DriverDescriptor, block_switch
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.contract.labels import Label, LabelError
 from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
@@ -116,7 +116,7 @@ def synthesise(craft: Spacecraft) -> System:
         if targets and width != out.shape[0]:
             raise ModelError(src, f"block[{i}].drives", f"{width} plant inputs driven by {out.shape[0]} block outputs")
         # <block>.enabled (1 or 0) switches the block's commands to the plant
-        enabled = p.scalar(f"{blk.name}.enabled", "1", 1.0) if targets else None
+        enabled = p.scalar(block_switch(blk.name), "1", 1.0) if targets else None
         k = 0
         for ref, sym in targets:
             if ref in driven:

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["BlockDescriptor", "DriverDescriptor", "FlexibleBodyDescriptor"]
+__all__ = ["BlockDescriptor", "DriverDescriptor", "FlexibleBodyDescriptor", "block_switch", "driver_scale"]
+
+
+def block_switch(block: str) -> str:
+    """Label of the parameter that switches the commands of block ``block`` to the plant (1 on, 0 off)."""
+    return f"{block}.enabled"
+
+
+def driver_scale(axis: str) -> str:
+    """Label of the parameter that scales the ``steps`` schedule driving joint axis ``axis`` (0 stops it)."""
+    return f"{axis}.scale"
 
 
 @dataclass(frozen=True)
@@ -33,9 +43,9 @@ class BlockDescriptor:
 
     @property
     def switch(self) -> str:
-        """Label of the parameter that switches the block's commands to the plant (1 on, 0 off);
+        """Label of the parameter that switches the block's commands to the plant (:func:`block_switch`);
         in the parameter table only for a block that drives plant inputs."""
-        return f"{self.name}.enabled"
+        return block_switch(self.name)
 
 
 @dataclass(frozen=True)
@@ -67,8 +77,8 @@ class DriverDescriptor:
 
     @property
     def scale(self) -> str:
-        """Label of the parameter that scales a ``steps`` schedule (0 stops it, 1 as described)."""
-        return f"{self.label}.scale"
+        """Label of the parameter that scales a ``steps`` schedule (:func:`driver_scale`)."""
+        return driver_scale(self.label)
 
 
 @dataclass(frozen=True)

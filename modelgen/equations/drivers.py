@@ -15,6 +15,7 @@ import math
 
 import casadi as ca
 
+from csisynth.modelgen.contract.descriptors import driver_scale
 from csisynth.modelgen.description.spec import Driver, pulses_overlap
 from csisynth.modelgen.equations.symbols import SymbolTable
 
@@ -50,7 +51,7 @@ def profile(driver: Driver, t, label: str, params: SymbolTable):
         w = 2 * math.pi * freq
         arg = w * t + driver.phase
         return amp * ca.sin(arg), amp * w * ca.cos(arg), -amp * w * w * ca.sin(arg)
-    scale = params.scalar(f"{label}.scale", "1", 1.0)  # 0 stops the schedule, 1 as described
+    scale = params.scalar(driver_scale(label), "1", 1.0)  # 0 stops the schedule, 1 as described
     tau = t - driver.t0
     if driver.period > 0:
         cycles = ca.floor(tau / driver.period)
