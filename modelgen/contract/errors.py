@@ -1,7 +1,32 @@
-"""Errors a user can cause, each printed as one line by the command line."""
+"""The two kinds of failure, and the classes of the compiler's own.
+
+Every mistake a user can make (a malformed file, an unknown name, a bad command line, an output
+that exists) is a `UserError`: the command line prints its message as one line and exits 2. A
+solver or compiler that fails on valid input is a `RunFailure`: one line and exit 1. Each module
+defines its own classes (``PlantError``, ``ScenarioError``, ``SimulationError``, ...) on one of the
+two bases; nothing else is caught.
+"""
+
+__all__ = ["CompilerNotFound", "ModelError", "OutputExists", "RunFailure", "ToolchainError", "UsageError", "UserError"]
 
 
-class ModelError(ValueError):
+class UserError(ValueError):
+    """A mistake of the user's: the message, one line, names the file, field or value at fault."""
+
+
+class RunFailure(RuntimeError):
+    """A solver or the compiler failed on valid input: the message says where."""
+
+
+class UsageError(UserError):
+    """A command line (or API call) whose arguments do not fit together: names the option."""
+
+
+class OutputExists(UserError, FileExistsError):
+    """An output file or folder exists and replacing it was not asked for."""
+
+
+class ModelError(UserError):
     """A spacecraft description is malformed: names the file, the key path and the problem."""
 
     def __init__(self, source: str, key: str, problem: str):
@@ -10,9 +35,9 @@ class ModelError(ValueError):
         super().__init__(f"{where}: {problem}")
 
 
-class ToolchainError(RuntimeError):
+class ToolchainError(RunFailure):
     """The C compiler is missing or failed."""
 
 
-class CompilerNotFound(ToolchainError):
-    """No C compiler on this machine: a set-up problem the user fixes."""
+class CompilerNotFound(ToolchainError, UserError):
+    """No C compiler on this machine: a set-up problem the user fixes (exit 2)."""

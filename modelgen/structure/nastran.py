@@ -30,6 +30,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
+from csisynth.modelgen.contract.errors import UserError
 from csisynth.modelgen.structure import fe as structure
 from csisynth.modelgen.structure.fe import FEModel, Modes
 from csisynth.modelgen.structure.modal import ModalData
@@ -40,7 +41,7 @@ _SUFFIXES = (".op2", ".op4", ".pch")
 _TINY = 1e-99
 
 
-class NastranError(ValueError):
+class NastranError(UserError):
     """A NASTRAN file cannot give modal data; the message names the file and the problem."""
 
 

@@ -37,8 +37,11 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 __all__ = [
     "ARCSEC_PER_RAD",
+    "METRIC_CHOICES",
     "NEEDS_TS",
+    "PEAKS",
     "REPORT_METRICS",
+    "WEIGHTED",
     "JitterReport",
     "Stat",
     "Weight",
@@ -49,6 +52,7 @@ __all__ = [
     "peak_to_peak",
     "peak_to_peak_about_trend",
     "report",
+    "report_metric",
     "rms_from_frequency_response",
     "rms_from_psd",
     "rms_from_state_space",
@@ -56,6 +60,7 @@ __all__ = [
     "rms_of_sinusoids",
     "rpe",
     "stability",
+    "weight_of",
     "window_mean",
     "windowed_peak_to_peak",
     "windowed_peak_to_peak_about_trend",
@@ -461,6 +466,29 @@ def report(t, y, window: float, ts: float | None = None) -> JitterReport:
 
 REPORT_METRICS = tuple(f.name for f in fields(JitterReport) if f.name not in ("window", "ts"))
 NEEDS_TS = ("stability_rms", "pde_rms")  # report metrics that need ts
+
+# the error indices a user names (csi --metric, the API's metric=): the RMS indices, which have a
+# frequency-domain Weight as well, and the peaks of the report, which are time-domain only
+WEIGHTED = tuple(_NEEDS)
+PEAKS = tuple(m for m in REPORT_METRICS if not m.endswith("_rms"))
+METRIC_CHOICES = WEIGHTED + PEAKS
+
+
+def report_metric(metric: str) -> str:
+    """The `JitterReport` field of a metric choice: ``rpe`` -> ``rpe_rms``, a peak as it is."""
+    if metric not in METRIC_CHOICES:
+        raise ValueError(f"unknown metric {metric!r} (known: {', '.join(METRIC_CHOICES)})")
+    return f"{metric}_rms" if metric in WEIGHTED else metric
+
+
+def weight_of(metric: str, window: float | None = None, ts: float | None = None) -> Weight:
+    """The `Weight` of an RMS metric choice with the window Δt and stability time Ts (s) it needs
+    (the others ignored)."""
+    if metric not in _NEEDS:
+        raise ValueError(f"{metric} is a time-domain peak: it has no frequency-domain weight")
+    given = {"window": window, "ts": ts}
+    return Weight(metric, **{name: given[name] for name in _NEEDS[metric]})
+
 
 _ROWS = [
     ("peak_to_peak", "peak-to-peak in window"),

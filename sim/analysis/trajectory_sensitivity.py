@@ -22,9 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from csisynth.analysis import jitter
+from csisynth.analysis.sensitivity import Sensitivity
+from csisynth.modelgen.contract.errors import UsageError
 from csisynth.runtime import run
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.run import IntegratorSettings, Stepper, tick_count
+from csisynth.runtime.scenario import Scenario
 
 METRICS = jitter.REPORT_METRICS
 _PEAK_STEP = 1e-7  # of the signal's range: piecewise-linear metrics keep their active samples
@@ -171,3 +174,51 @@ def metric_gradient(t, y, dy, metric: str, window: float, ts: float | None = Non
             eps = _PEAK_STEP * max(np.ptp(y), np.max(np.abs(y)), 1e-300) / np.max(np.abs(d))
             grad[j] = (value(y + eps * d) - value(y - eps * d)) / (2 * eps)
     return float(s), grad
+
+
+def scenario_start(plant: Plant, scenario: Scenario, metric: str, window: float, ts: float | None):
+    """(x0, u, p) of ``scenario``, its mass matrix checked, and the `csisynth.analysis.jitter.report`
+    ``metric`` (window Δt, Ts in s) checked against its samples: one-line errors before any run."""
+    x0, u, p = scenario.checked_vectors(plant)
+    check_metric(sample_times(plant, scenario.integrator, scenario.duration), metric, window, ts)
+    return x0, u, p
+
+
+def scenario_sensitivity(
+    plant: Plant,
+    scenario: Scenario,
+    signal: str,
+    parameters,
+    metric: str = "rpe",
+    window: float = 2.0,
+    ts: float | None = None,
+    progress=None,
+) -> Sensitivity:
+    """dσ/dp of a time-domain jitter metric σ of ``signal`` (a scalar output component or
+    ``<instrument>.los_angle[i]``) over a run of ``scenario``, by forward sensitivities.
+
+    ``metric``: a choice of `csisynth.analysis.jitter.METRIC_CHOICES` (``rpe`` is the RMS of the RPE,
+    ``peak_to_peak`` the peak in a window); ``window`` Δt and ``ts`` Ts in s; ``parameters``: scalar
+    parameter labels (one set of sensitivity equations each); ``progress(n)`` after every n ticks.
+    The metric is checked against the run's samples before anything runs."""
+    if not parameters:
+        raise UsageError(
+            "time-domain sensitivities cost one set of sensitivity equations per parameter: name them with --parameter"
+        )
+    if not signal:
+        raise UsageError("--scenario needs --signal (the scalar signal whose jitter to differentiate)")
+    field = jitter.report_metric(metric)
+    x0, u, p = scenario_start(plant, scenario, field, window, ts)
+    sens = signal_sensitivity(
+        plant,
+        signal,
+        list(parameters),
+        scenario.duration,
+        x0=x0,
+        u=u,
+        p=p,
+        settings=scenario.integrator,
+        progress=progress,
+    )
+    value, grad = metric_gradient(sens.time, sens.y, sens.dy, field, window, ts)
+    return Sensitivity.of(value, sens.parameters, grad, sens.values)

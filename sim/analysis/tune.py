@@ -15,6 +15,7 @@ import numpy as np
 from scipy import optimize
 
 from csisynth.analysis import trajectory_sensitivity as sens
+from csisynth.modelgen.contract.errors import UsageError
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.run import IntegratorSettings, Stepper
 
@@ -26,6 +27,19 @@ class Bound:
     label: str
     lower: float
     upper: float
+
+
+def parse_bound(text: str) -> Bound:
+    """``LABEL=LOWER:UPPER`` (parameter units), LOWER < UPPER."""
+    label, sep, rng = text.partition("=")
+    lo, sep2, hi = rng.partition(":")
+    try:
+        bound = Bound(label.strip(), float(lo), float(hi))
+    except ValueError:
+        bound = None
+    if not (sep and sep2 and bound) or not bound.lower < bound.upper:
+        raise UsageError(f"--tune {text!r}: expected LABEL=LOWER:UPPER with LOWER < UPPER")
+    return bound
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,9 @@ from csisynth.batch.dispersion import (
     scalar_target,
 )
 from csisynth.batch.table import TableWriter
+from csisynth.modelgen.contract.errors import OutputExists
 from csisynth.runtime.plant import Plant, PlantError
-from csisynth.runtime.run import SimulationError, Stepper, Trajectory
+from csisynth.runtime.run import SimulationError
 from csisynth.runtime.scenario import Scenario, ScenarioError
 from csisynth.runtime.session import run_scenario
 
@@ -128,21 +129,12 @@ def run_file(folder: str | Path, index: int) -> Path:
     return Path(folder) / f"run-{index:04d}.h5"
 
 
-def _trajectory(plant: Plant, scenario: Scenario) -> Trajectory:
-    """What `run_scenario` simulates, without writing a result file."""
-    x0, u, p = scenario.checked_vectors(plant)
-    return Stepper(plant, scenario.integrator).run(scenario.duration, x0=x0, u=u, p=p)
-
-
 def simulate(batch: Batch, index: int, scenario: Scenario) -> RunOutcome:
     """Run ``scenario`` (one sample) and reduce it to the batch's metrics."""
     plant = _plant(batch.generated, batch.model_hash)
     try:
-        traj = (
-            run_scenario(plant, scenario, run_file(batch.keep, index), progress=False, log=lambda *_: None)
-            if batch.keep
-            else _trajectory(plant, scenario)
-        )
+        out = run_file(batch.keep, index) if batch.keep else None
+        traj = run_scenario(plant, scenario, out, progress=False, log=lambda *_: None)
     except (SimulationError, PlantError) as exc:
         return RunOutcome(index, "failed", str(exc), {})
     return RunOutcome(
@@ -250,7 +242,7 @@ def _clear(out: Path, overwrite: bool) -> None:
         out.glob("run-*.h5")
     )
     if previous and not overwrite:
-        raise FileExistsError(
+        raise OutputExists(
             f"{out} already holds a Monte Carlo batch ({previous[0].name}); use --overwrite to replace it"
         )
     for p in previous:

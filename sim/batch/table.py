@@ -30,6 +30,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from csisynth.modelgen.contract.errors import OutputExists
 from csisynth.runtime.results import ResultFileError, csisynth_version
 
 FORMAT = "csisynth-montecarlo/1"
@@ -66,7 +67,7 @@ class TableWriter:
         try:
             self._file = h5py.File(self.path, "w-")
         except FileExistsError:
-            raise FileExistsError(f"{self.path} already exists") from None
+            raise OutputExists(f"{self.path} already exists") from None
         self._file.attrs.update(
             {
                 "format": FORMAT,

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from csisynth.modelgen.contract.errors import UserError
 from csisynth.report.export import resolve
 from csisynth.runtime.results import Result, UnknownSignalError
 
@@ -32,7 +33,7 @@ __all__ = ["ComparisonError", "Comparison", "Telemetry", "compare", "parse_pairs
 _UNIT_SUFFIX = re.compile(r"\s+\[[^\[\]]*\]$")
 
 
-class ComparisonError(ValueError):
+class ComparisonError(UserError):
     """Telemetry or options that make a comparison impossible; the message names the file, line,
     column or option."""
 

@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from scipy import signal as sps  # noqa: E402
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD, peak_to_peak  # noqa: E402
+from csisynth.modelgen.contract.errors import OutputExists  # noqa: E402
 from csisynth.runtime.results import Result, ResultFileError, read_result  # noqa: E402
 
 __all__ = ["display_scale", "find_manifest", "jitter_curve", "los_angles", "uniform", "welch_psd", "write_report"]
@@ -307,7 +308,7 @@ def write_report(result_path: Path | str, out_dir: Path | str, generated: Path |
     if result.time.size < 2:
         raise ResultFileError(f"{result_path}: {result.time.size} committed samples; a report needs at least 2")
     if out_dir.exists() and not out_dir.is_dir():
-        raise FileExistsError(f"--out {out_dir}: exists and is not a folder")
+        raise OutputExists(f"--out {out_dir}: exists and is not a folder")
     validation = validation_rows(result, result_path)
     title = f"{result.metadata.get('scenario', '')} — {result_path.name}"
     sections = "".join(

@@ -16,11 +16,12 @@ import casadi as ca
 import numpy as np
 
 from csisynth.modelgen.compiler import codegen
+from csisynth.modelgen.contract.errors import UserError
 
 SUPPORTED_MANIFEST = 1
 
 
-class PlantError(ValueError):
+class PlantError(UserError):
     """A user-facing problem with a generated system or a name looked up in it."""
 
 

@@ -40,6 +40,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from csisynth.modelgen.contract.errors import OutputExists, UserError
+
 __all__ = [
     "FORMAT",
     "Result",
@@ -57,11 +59,11 @@ _LIBVER = ("v110", "latest")  # v110 is the oldest file format that supports SWM
 _STATUS_BYTES = 256
 
 
-class ResultFileError(ValueError):
+class ResultFileError(UserError):
     """A path that is not a readable csisynth result file."""
 
 
-class UnknownSignalError(KeyError):
+class UnknownSignalError(UserError, KeyError):
     """A signal label absent from a result."""
 
     def __str__(self) -> str:
@@ -147,11 +149,11 @@ class ResultWriter:
         settings = json.dumps(dict(metadata.settings), sort_keys=True)
 
         if not overwrite and self.path.exists():
-            raise FileExistsError(f"result file {self.path} already exists; pass overwrite=True to replace it")
+            raise OutputExists(f"result file {self.path} already exists; pass overwrite=True to replace it")
         try:
             self._file = h5py.File(self.path, "w" if overwrite else "w-", libver=_LIBVER)
         except FileExistsError:
-            raise FileExistsError(
+            raise OutputExists(
                 f"result file {self.path} already exists; pass overwrite=True to replace it"
             ) from None
 

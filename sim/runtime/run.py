@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from csisynth.modelgen.contract.errors import RunFailure
 from csisynth.runtime import exponential
 from csisynth.runtime.plant import Plant, PlantError
 
@@ -64,7 +65,7 @@ def _held_by_ode(plant: Plant, u, p) -> np.ndarray:
     return held
 
 
-class SimulationError(RuntimeError):
+class SimulationError(RunFailure):
     """The integrator failed; the message names the simulated time and the worst states."""
 
 

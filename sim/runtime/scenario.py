@@ -12,8 +12,11 @@ A scenarios file (TOML) holds ``[[scenario]]`` tables::
     [scenario.parameters]            # parameter label -> value
     [scenario.integrator]            # method, reltol, abstol, max_step, log_substeps
 
-``--set`` overrides use dotted names: ``duration=100``, ``bus.mass=1300`` (a parameter),
-``initial.bus.rate[0]=0.01``, ``inputs.bus.torque[2]=0.1``, ``integrator.reltol=1e-10``.
+Overrides (``csi ... --set KEY=VALUE``, the API's ``overrides=``) have one grammar for every command:
+``duration=100`` (s), ``initial.<state>=...``, ``inputs.<input>=...``, ``parameters.<parameter>=...``
+or just ``<parameter>=...`` (``bus.mass=1300``), and ``integrator.<setting>=...``. VALUE is JSON (a
+number, a list of numbers, true/false for switches) or a word (``integrator.method=bdf``). A command
+that cannot use a section (``duration`` for ``csi bode``) refuses the key (`refuse_sections`).
 """
 
 from __future__ import annotations
@@ -21,19 +24,81 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from csisynth.modelgen.contract.errors import UsageError, UserError
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.run import IntegratorSettings
 
 MAX_DURATION = 30 * 86400.0  # s; longer runs are almost surely a unit mistake
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError):
     """A malformed scenario file or override; the message names the file or the key."""
+
+
+SECTIONS = ("duration", "initial", "inputs", "parameters", "integrator")
+OPERATING_POINT = ("initial", "inputs", "parameters")  # what a linear analysis takes
+
+
+@dataclass(frozen=True)
+class Override:
+    """One override: ``section`` (one of `SECTIONS`), ``name`` within it (a label or an integrator
+    setting; empty for duration) and the value; ``key`` as given."""
+
+    key: str
+    section: str
+    name: str
+    value: Any
+
+
+def parse_override(key: str, value: Any) -> Override:
+    """The `Override` of a key (module doc) and its value (already parsed)."""
+    key = key.strip()
+    head, _, rest = key.partition(".")
+    if key == "duration":
+        return Override(key, "duration", "", value)
+    if head in ("initial", "inputs", "parameters", "integrator") and rest:
+        return Override(key, head, rest, value)
+    if not key:
+        raise ScenarioError(f"--set {key}={value}: expected key=value")
+    return Override(key, "parameters", key, value)
+
+
+def parse_overrides(items: Iterable[str] | Mapping[str, Any] | None) -> list[Override]:
+    """Overrides from ``KEY=VALUE`` strings (VALUE JSON, else a word) or a mapping KEY -> value."""
+    if isinstance(items, Mapping):
+        return [parse_override(k, v) for k, v in items.items()]
+    out = []
+    for item in items or ():
+        key, sep, raw = str(item).partition("=")
+        if not sep or not key.strip():
+            raise ScenarioError(f"--set {item!r}: expected key=value")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw.strip()  # a word, such as integrator.method=bdf
+        out.append(parse_override(key, value))
+    return out
+
+
+def refuse_sections(overrides: Iterable[Override], allowed: Iterable[str], command: str) -> None:
+    """A one-line `UsageError` naming the first override whose section ``command`` cannot use."""
+    allowed = tuple(allowed)
+    for o in overrides:
+        if o.section not in allowed:
+            takes = ", ".join("<parameter>" if s == "parameters" else f"{s}.<...>" for s in allowed)
+            raise UsageError(f"--set {o.key}: {command} cannot use it (it takes {takes or 'no --set'})")
+
+
+def override_value(o: Override):
+    """The checked value of an initial/inputs/parameters override: a finite number or list of numbers."""
+    return _numbers(_switch(o.value), f"--set {o.key}")
 
 
 @dataclass(frozen=True)
@@ -46,27 +111,17 @@ class Scenario:
     parameters: dict = field(default_factory=dict)
     integrator: IntegratorSettings = IntegratorSettings()
 
-    def with_overrides(self, overrides: list[str]) -> Scenario:
-        """Apply ``key=value`` strings (see the module docstring)."""
+    def with_overrides(self, overrides: Iterable[str] | Mapping[str, Any] | None) -> Scenario:
+        """Apply overrides: ``KEY=VALUE`` strings or a mapping KEY -> value (see the module docstring)."""
         s = self
-        for item in overrides:
-            key, sep, raw = item.partition("=")
-            key = key.strip()
-            if not sep or not key:
-                raise ScenarioError(f"--set {item!r}: expected key=value")
-            try:
-                value = json.loads(raw)
-            except json.JSONDecodeError:
-                value = raw.strip()  # a word, such as integrator.method=bdf
-            head, _, rest = key.partition(".")
-            if key == "duration":
-                s = replace(s, duration=_duration(value, f"--set {key}"))
-            elif head in ("initial", "inputs", "parameters") and rest:
-                s = replace(s, **{head: {**getattr(s, head), rest: _numbers(_switch(value), f"--set {key}")}})
-            elif head == "integrator" and rest:
-                s = replace(s, integrator=_integrator({**_settings_dict(s.integrator), rest: value}, f"--set {key}"))
+        for o in parse_overrides(overrides):
+            if o.section == "duration":
+                s = replace(s, duration=_duration(o.value, f"--set {o.key}"))
+            elif o.section == "integrator":
+                table = {**_settings_dict(s.integrator), o.name: o.value}
+                s = replace(s, integrator=_integrator(table, f"--set {o.key}"))
             else:
-                s = replace(s, parameters={**s.parameters, key: _numbers(_switch(value), f"--set {key}")})
+                s = replace(s, **{o.section: {**getattr(s, o.section), o.name: override_value(o)}})
         return s
 
     def vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -146,8 +201,8 @@ def named_scenario(model: Path, name: str, overrides=(), duration: float | None 
     scenarios = load_scenarios(scenarios_file(model))
     if name not in scenarios:
         raise ScenarioError(f"unknown scenario {name!r} (known: {', '.join(scenarios)})")
-    sc = scenarios[name].with_overrides(list(overrides or []))
-    return sc if duration is None else sc.with_overrides([f"duration={duration}"])
+    sc = scenarios[name].with_overrides(overrides)
+    return sc if duration is None else sc.with_overrides({"duration": duration})
 
 
 def load_scenarios(path: str | Path) -> dict[str, Scenario]:

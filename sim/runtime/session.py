@@ -16,10 +16,13 @@ PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar
 
 
 def run_scenario(
-    plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool = False, progress: bool = True, log=print
+    plant: Plant, scenario: Scenario, out: Path | None, *, overwrite: bool = False, progress: bool = True, log=print
 ) -> Trajectory:
-    """Simulate ``scenario`` and write every plant output to ``out`` as the run goes."""
+    """Simulate ``scenario`` and write every plant output to ``out`` as the run goes (``out`` None:
+    no file, the trajectory only)."""
     x0, u, p = scenario.checked_vectors(plant)
+    if out is None:
+        return Stepper(plant, scenario.integrator).run(scenario.duration, x0=x0, u=u, p=p)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     signals = {e.label: (e.size, e.unit) for e in plant.outputs.entries}
