@@ -1,1 +1,52 @@
-"""Simulation runtime: integration driver and result storage."""
+"""csisynth: a symbolic-to-numeric model compiler for flexible multi-payload spacecraft.
+
+The Python API (`csisynth.api`), re-exported here::
+
+    import csisynth as cs
+
+    plant = cs.generate()                               # compile the embedded UARS (once)
+    run = cs.simulate(plant, "mls-scan", duration=20)   # a Trajectory, SI units
+
+The names load on first use (PEP 562), so ``import csisynth`` and ``csi --help`` stay fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = [
+    "FrequencyResponse",
+    "RunFailure",
+    "UsageError",
+    "UserError",
+    "description_path",
+    "frequency_response",
+    "generate",
+    "interaction_table",
+    "jitter",
+    "linearize",
+    "load",
+    "montecarlo",
+    "operating_point",
+    "read_result",
+    "scenario",
+    "scenarios",
+    "sensitivity",
+    "simulate",
+    "tune",
+]
+
+_ERRORS = ("RunFailure", "UsageError", "UserError")
+
+
+def __getattr__(name: str):
+    if name not in __all__:
+        raise AttributeError(f"module 'csisynth' has no attribute {name!r}")
+    module = importlib.import_module("csisynth.modelgen.contract.errors" if name in _ERRORS else "csisynth.api")
+    value = getattr(module, name)
+    globals()[name] = value  # once loaded, an ordinary attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

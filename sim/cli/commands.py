@@ -1,12 +1,37 @@
-"""What every ``csi`` subcommand shares: help, an example, --quiet."""
+"""What the ``csi`` subcommands share: the subparser with its help and example, the arguments that
+recur (model, --set, --duration, signal and metric, the operating point), and the progress log.
+
+Light on purpose: `csisynth.cli.parser` builds every parser from these without importing the
+runtime; a command's module is loaded only when it runs (``target`` ``"module:function"``).
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
+
+__all__ = [
+    "METRIC_HELP",
+    "add_command",
+    "duration_option",
+    "metric_options",
+    "model_options",
+    "operating_point_options",
+    "say",
+    "set_option",
+    "window_options",
+]
+
+# the choices are csisynth.analysis.jitter.METRIC_CHOICES, checked by the API (not imported here)
+METRIC_HELP = "error index: the RMS of ape, mpe, rpe, stability or pde, or a peak: peak_to_peak, ape_max, rpe_peak"
+SET_HELP = (
+    "override: <parameter>=V, initial.<state>=V, inputs.<input>=V, duration=S or integrator.<setting>=V (repeatable)"
+)
 
 
-def add_command(subparsers, name: str, func, help: str, example: str, description: str | None = None):
-    """A subparser with its help, a description, an ``example:`` epilog and ``--quiet``."""
+def add_command(subparsers, name: str, target: str, help: str, example: str, description: str | None = None):
+    """A subparser with its help, a description, an ``example:`` epilog and ``--quiet``; ``target``
+    ``"module:function"`` in `csisynth.cli` runs it."""
     p = subparsers.add_parser(
         name,
         help=help,
@@ -14,6 +39,50 @@ def add_command(subparsers, name: str, func, help: str, example: str, descriptio
         epilog=f"example:\n  {example}",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.set_defaults(func=func)
+    p.set_defaults(target=target)
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
+
+
+def model_options(p, generated: bool = True) -> None:
+    """--model (the TOML description) and --generated (the folder of generated code)."""
+    p.add_argument("--model", help="TOML description (default: the embedded UARS)")
+    if generated:
+        p.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
+
+
+def set_option(p, help: str = SET_HELP) -> None:
+    """--set KEY=VALUE, repeatable: one grammar for every command (csisynth.runtime.scenario)."""
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=help)
+
+
+def duration_option(p, help: str = "simulated time, s") -> None:
+    p.add_argument("--duration", type=float, help=help)
+
+
+def metric_options(p, metric_help: str = METRIC_HELP, ts_help: str = "stability time Ts, s (stability, pde)") -> None:
+    """--metric (default rpe), --window and --ts."""
+    p.add_argument("--metric", default="rpe", help=f"{metric_help} (default rpe)")
+    window_options(p, ts_help)
+
+
+def window_options(p, ts_help: str) -> None:
+    p.add_argument("--window", type=float, default=2.0, help="window Δt, s (default 2)")
+    p.add_argument("--ts", type=float, help=ts_help)
+
+
+def operating_point_options(p) -> None:
+    """The operating point of a linear analysis: --set, --at-result and --time (with --model, --generated)."""
+    model_options(p)
+    set_option(
+        p,
+        "operating point: initial.<state>=V, inputs.<input>=V or <parameter>=V (default nominal; "
+        "with --scenario: any scenario override)",
+    )
+    p.add_argument("--at-result", metavar="RESULT.h5", help="linearise at the state of a simulation result ...")
+    p.add_argument("--time", type=float, help="... at its last sample at or before this time, s")
+
+
+def say(args):
+    """``log(message)`` to stderr, or nothing with --quiet."""
+    return (lambda *_: None) if getattr(args, "quiet", False) else (lambda msg: print(msg, file=sys.stderr))

@@ -1,4 +1,4 @@
-"""Standard plots of a result: attitude, rates, joint angles, modal coordinates."""
+"""Standard plots of a result (attitude, rates, joint angles, modal coordinates) and a Bode plot."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from scipy import signal  # noqa: E402
 
+from csisynth.runtime.plant import PlantError  # noqa: E402
 from csisynth.runtime.results import Result  # noqa: E402
 
 ARCSEC = 180 / np.pi * 3600
@@ -49,3 +51,30 @@ def plot_result(result: Result, out_dir: Path) -> list[Path]:
             name = key.strip(".").replace(".", "_")
             files.append(_figure(result, labels[:6], scale, unit, out_dir / f"{name}.png"))
     return files
+
+
+def plot_bode(omega, h, path, label: str, overlay=None) -> None:
+    """Bode plot (Hz, dB, deg) of the response ``h`` at ``omega`` (rad/s) to a PNG; ``overlay``:
+    (time in s, samples, name) of a simulated signal whose Welch PSD to draw on a second axis."""
+    f = np.asarray(omega) / (2 * np.pi)
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    ax_m.semilogx(f, 20 * np.log10(np.abs(h)), label=label)
+    ax_m.set_ylabel("magnitude [dB]")
+    ax_p.semilogx(f, np.degrees(np.unwrap(np.angle(h))))
+    ax_p.set_ylabel("phase [deg]")
+    ax_p.set_xlabel("frequency [Hz]")
+    if overlay is not None:
+        time, y, name = overlay
+        if y.ndim != 1:
+            raise PlantError(f"--signal {name!r} is a vector; give one component, e.g. {name}[0]")
+        fw, p = signal.welch(y - y.mean(), fs=1 / np.mean(np.diff(time)), nperseg=min(4096, y.size))
+        twin = ax_m.twinx()
+        twin.semilogx(fw[1:], 10 * np.log10(p[1:]), color="C1", alpha=0.7, label=f"Welch PSD of {name}")
+        twin.set_ylabel("PSD [dB re 1 unit²/Hz]")
+        twin.legend(loc="lower left")
+    ax_m.legend(loc="upper right")
+    ax_m.grid(True, which="both", alpha=0.3)
+    ax_p.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,47 @@
+"""``csi modes``: the modal table of every flexible body of a model, or of one modal-data file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from csisynth import api
+from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.description import spec
+from csisynth.modelgen.description.spec import FlexibleBody
+from csisynth.modelgen.structure import modal_io
+from csisynth.modelgen.structure.modal_table import format_modes
+
+__all__ = ["cmd_modes"]
+
+
+def _model_arg(value: str | None) -> Path:
+    return api.description_path(value)
+
+
+def _load_craft(path: Path):
+    return spec.load(path)
+
+
+def cmd_modes(args) -> int:
+    path = _model_arg(args.model)
+    bodies = _load_craft(path).flexible_bodies if path.suffix.lower() == ".toml" else (_modal_file(path, args),)
+    print(format_modes(bodies) if bodies else f"{path}: no flexible bodies")
+    return 0
+
+
+def _modal_file(path: Path, args):
+    """A flexible body straight from a modal-data file (NASTRAN .op2/.op4/.pch or .npz)."""
+    nastran = path.suffix.lower() in modal_io.NASTRAN_SUFFIXES
+    if nastran and not args.attachment:
+        raise ModelError(str(path), "--attachment", "a NASTRAN file needs the grid id it is cantilevered at")
+    grids = {"attachment": args.attachment} if nastran else {}
+    modal = modal_io.load(
+        path,
+        key="modal data",
+        source=str(path),
+        grids=grids,
+        attachment=args.attachment,
+        length_scale=1.0,
+        mass_scale=1.0,
+    )
+    return FlexibleBody(path.stem, modal.truncated(args.max_frequency), str(path))

@@ -1,0 +1,317 @@
+"""The ``csi`` command line: every subcommand's arguments, nothing run.
+
+Each subcommand names its function as ``"module:function"`` in `csisynth.cli`; `csisynth.cli.main`
+imports that module only when the command runs, so ``csi --help`` loads none of the runtime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from csisynth.cli.commands import (
+    add_command,
+    duration_option,
+    metric_options,
+    model_options,
+    operating_point_options,
+    set_option,
+    window_options,
+)
+
+__all__ = ["build_parser"]
+
+EPILOG = """examples:
+  csi generate                              compile the embedded UARS model into generated/
+  csi generate my_craft.toml --out build/   compile your own spacecraft
+  csi modes                                 modal table of every flexible body
+  csi scenarios                             list the named scenarios
+  csi validate                              the reference study's flight values vs simulation
+  csi simulate mls-scan --duration 100 --out out/mls.h5 --set bus.mass=2100
+  csi report out/mls.h5                     an HTML page of a run
+  csi compare out/mls.h5 flight.csv --map bus.rate[0]=roll_rate
+  csi export out/mls.h5 --signals bus.rate --out rates.csv
+  csi montecarlo mls-scan --duration 20 --runs 8 --vary bus.mass=normal:2% --metric bus.rate[0]:rms
+  csi tune all-payloads --duration 30 --signal bus.attitude[0] --tune acs.gain[9]=500:10000
+"""
+
+MONTECARLO = """\
+Run scenario NAME --runs times, each with its own sample of the --vary dispersions, on a local
+dask cluster, and reduce every run to the --metric numbers.
+
+--vary LABEL=DIST (repeatable). LABEL: what --set takes for a scalar parameter (bus.mass),
+initial state (initial.bus.rate[0]) or input (inputs.bus.torque[2]). DIST, in SI units,
+about the nominal (the scenario's value, else the model's):
+  normal:SIGMA     nominal + SIGMA * N(0, 1)
+  normal:SIGMA%    SIGMA per cent of |nominal|
+  uniform:LO:HI    uniform between the absolute bounds LO and HI
+  uniform:HALF%    uniform within nominal +- HALF per cent of |nominal|
+
+--metric SIGNAL[:KIND] (repeatable), SIGNAL a scalar output or component (mls.los_reference[2]).
+KIND: peak (max |y|, default), rms, final, or a jitter metric over --window (see 'csi jitter'):
+peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two need --ts).
+
+Run i's sample depends only on --seed and i (not on --runs or the scheduling). Output in
+--out: montecarlo.h5 (per run: seed, status, sampled values, metrics; written as runs
+complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
+of run NNNN, as 'csi simulate' writes them). Exit 1 if any run failed."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="csi",
+        description="csisynth: flexible multi-payload spacecraft model compiler and jitter analysis",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _model_commands(sub)
+    _linear_commands(sub)
+    _result_commands(sub)
+    _time_domain_commands(sub)
+    return parser
+
+
+def _model_commands(sub) -> None:
+    p = add_command(
+        sub,
+        "generate",
+        "model:cmd_generate",
+        "generate and compile C code for a spacecraft description",
+        "csi generate my_craft.toml --out generated",
+    )
+    p.add_argument("model", nargs="?", help="TOML description (default: the embedded UARS)")
+    p.add_argument("--out", default="generated", help="output folder (default: generated)")
+    p.add_argument("--force", action="store_true", help="regenerate even when up to date")
+
+    p = add_command(
+        sub,
+        "modes",
+        "modes:cmd_modes",
+        "print the modes of every flexible body of a model, or of one modal-data file",
+        "csi modes modelgen/data/uars/solar_array.op4 --attachment 1",
+    )
+    p.add_argument("model", nargs="?", help="TOML description (default: the embedded UARS), or a .op2/.op4/.pch/.npz")
+    p.add_argument("--attachment", type=int, help="for a NASTRAN file: the grid id it is cantilevered at")
+    p.add_argument("--max-frequency", type=float, default=16.0, help="modes kept, Hz (default 16)")
+
+    p = add_command(sub, "scenarios", "model:cmd_scenarios", "list the named scenarios of a model", "csi scenarios")
+    model_options(p, generated=False)
+
+    p = add_command(
+        sub,
+        "simulate",
+        "model:cmd_simulate",
+        "run a named scenario and stream its outputs to HDF5",
+        "csi simulate mls-scan --duration 100 --out out/mls.h5 --set bus.mass=3000",
+    )
+    p.add_argument("name", help="scenario name (see 'csi scenarios')")
+    model_options(p)
+    duration_option(p)
+    p.add_argument("--out", help="result file (default: out/<scenario>.h5)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
+    set_option(p)
+    p.add_argument("--plots", metavar="DIR", help="also write the standard plots (PNG) into DIR")
+
+    p = add_command(
+        sub,
+        "validate",
+        "model:cmd_validate",
+        "run the reference study's cases and compare with its flight values",
+        "csi validate --out out/validate",
+    )
+    model_options(p)
+    p.add_argument("--out", default="out/validate", help="folder for the result files (default: out/validate)")
+    duration_option(p, "shorter runs than the study's, s (for a quick look)")
+
+
+def _linear_commands(sub) -> None:
+    p = add_command(
+        sub,
+        "linearize",
+        "linear:cmd_linearize",
+        "linearise at the nominal operating point (or a result's state) and list the modes",
+        "csi linearize --sampled --output mls.los_angle",
+    )
+    operating_point_options(p)
+    p.add_argument("--input", action="append", help="input label (repeatable; default all)")
+    p.add_argument("--output", action="append", help="output label, or <instrument>.los_angle (default all)")
+    p.add_argument("--sampled", action="store_true", help="the sampled closed loop (lifted over a hyper-period)")
+    p.add_argument("--top", type=int, default=3, help="participating states listed per mode (default 3)")
+
+    p = add_command(
+        sub,
+        "bode",
+        "linear:cmd_bode",
+        "frequency response of the linearised plant from one input to one output",
+        "csi bode --input bus.torque[2] --output mls.los_angle[0] --fmax 20 --plot bode.png",
+    )
+    operating_point_options(p)
+    p.add_argument("--input", required=True, help="input label (or a held discrete state)")
+    p.add_argument("--output", required=True, help="output label, or <instrument>.los_angle[i]")
+    p.add_argument("--fmin", type=float, default=0.01, help="lowest frequency, Hz (default 0.01)")
+    p.add_argument("--fmax", type=float, default=20.0, help="highest frequency, Hz (default 20)")
+    p.add_argument("--n", type=int, default=2000, help="log-spaced points (default 2000)")
+    p.add_argument("--delay", type=float, default=0.0, help="transport delay, s (exact e^(-jωτ))")
+    p.add_argument("--plot", metavar="FILE.png", help="Bode plot (Hz, dB)")
+    p.add_argument("--csv", metavar="FILE", help="omega [rad/s], magnitude, phase [rad]")
+    p.add_argument("--result", metavar="R.h5", help="overlay the Welch PSD of a simulated signal")
+    p.add_argument("--signal", help="the simulated signal for --result")
+
+    p = add_command(
+        sub,
+        "jitter",
+        "linear:cmd_jitter",
+        "jitter metrics of a simulated signal, or the linear interaction table",
+        "csi jitter out/mls-scan.h5 --signal mls.los_reference --window 2",
+    )
+    p.add_argument("result", nargs="?", metavar="RESULT.h5", help="result file of 'csi simulate'")
+    p.add_argument("--signal", help="signal label (a vector gives one column per component)")
+    window_options(p, "stability time Ts, s (adds stability and PDE)")
+    p.add_argument("--matrix", action="store_true", help="source x line-of-sight table from the linear model")
+    p.add_argument("--source", action="append", help="with --matrix: a disturbance input (default: drives, wheels)")
+    p.add_argument("--instrument", action="append", help="with --matrix: an instrument (default all)")
+    p.add_argument("--plot", metavar="FILE.png", help="with --matrix: heat map")
+    operating_point_options(p)
+
+    p = add_command(
+        sub,
+        "sensitivity",
+        "linear:cmd_sensitivity",
+        "rank parameters by their effect on an instrument's jitter: RMS under "
+        "white noise on the linear model (AD), or a scenario's time-domain metric (forward sensitivities)",
+        "csi sensitivity --input haloe_gimbal.axis0.motor_rate --output haloe.los_angle[0] --metric rpe\n"
+        "  csi sensitivity --scenario mls-scan --duration 60 --signal bus.attitude[0] --metric peak_to_peak "
+        "--parameter im.damping[0] --parameter im.frequency[0]",
+    )
+    operating_point_options(p)
+    p.add_argument("--input", help="linear model: white-noise input (unit intensity)")
+    p.add_argument("--output", help="linear model: scalar output, e.g. <instrument>.los_angle[0]")
+    p.add_argument("--scenario", help="time domain: the scenario to run (--set then overrides its settings)")
+    p.add_argument("--signal", help="time domain: scalar signal, an output component or <instrument>.los_angle[i]")
+    duration_option(p, "time domain: simulated time, s")
+    metric_options(p, "error index: RMS of ape/mpe/rpe/stability/pde, or (time domain) a peak")
+    p.add_argument(
+        "--parameter", action="append", help="scalar parameter label (repeatable; linear model default: all)"
+    )
+    p.add_argument("--top", type=int, default=10, help="rows shown (default 10)")
+
+
+def _result_commands(sub) -> None:
+    p = add_command(
+        sub,
+        "report",
+        "results:cmd_report",
+        "write an HTML page with the plots and the model summary of a run",
+        "csi report out/mls-scan.h5 --out out/mls-report",
+        "Write RESULT's report.html (one self-contained page: attitude, rates, lines of sight, gimbal "
+        "angles, jitter against window length, rate spectra, model summary, validation table).",
+    )
+    p.add_argument("result", help="result file (HDF5) of 'csi simulate'")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: <result>-report beside the result)")
+    p.add_argument(
+        "--generated", default="generated", help="folder searched for the model's manifest (default: generated)"
+    )
+
+    p = add_command(
+        sub,
+        "compare",
+        "results:cmd_compare",
+        "compare flight telemetry (CSV) with a simulation",
+        "csi compare out/mls-scan.h5 flight.csv --map bus.rate[0]=gyro_x --scale gyro_x=4.8481e-6",
+        "Overlay telemetry columns on result signals over their common time span, with Welch spectra, "
+        "and print the jitter metrics of both. Telemetry: CSV with a header row and a time column "
+        "in s; values in SI unless scaled with --scale.",
+    )
+    p.add_argument("result", help="result file (HDF5) of 'csi simulate'")
+    p.add_argument("telemetry", help="telemetry CSV file")
+    p.add_argument(
+        "--map",
+        action="append",
+        required=True,
+        metavar="LABEL=COLUMN",
+        help="pair a scalar result signal (bus.rate[0]) with a telemetry column; repeatable",
+    )
+    p.add_argument(
+        "--scale",
+        action="append",
+        metavar="COLUMN=FACTOR",
+        help="multiply a telemetry column (or the time column) by FACTOR to get SI units; repeatable",
+    )
+    p.add_argument("--time-column", default="time", help="telemetry time column, s (default: time)")
+    p.add_argument("--window", type=float, default=2.0, help="jitter window, s (default: 2)")
+    p.add_argument("--out", metavar="DIR", help="plots and jitter.txt (default: <result>-compare beside the result)")
+
+    p = add_command(
+        sub,
+        "export",
+        "results:cmd_export",
+        "write result signals to CSV",
+        "csi export out/mls-scan.h5 --signals bus.rate mls.los[2] --out rates.csv",
+        "Write time and one column per scalar component, named with the unit: "
+        "'time [s]', 'bus.rate[0] [rad/s]', ... (SI values).",
+    )
+    p.add_argument("result", help="result file (HDF5) of 'csi simulate'")
+    p.add_argument("--signals", nargs="+", metavar="LABEL", help="signals (LABEL or LABEL[INDEX]; default: all)")
+    p.add_argument("--out", metavar="FILE.csv", help="output file, '-' for stdout (default: <result>.csv beside it)")
+
+
+def _time_domain_commands(sub) -> None:
+    p = add_command(
+        sub,
+        "tune",
+        "tune:cmd_tune",
+        "tune gains (any parameters) to minimise a signal's jitter in a "
+        "scenario, by gradients from forward sensitivities",
+        "csi tune all-payloads --duration 30 --signal bus.attitude[0] --metric rpe "
+        "--tune acs.gain[9]=500:10000   # the roll rate gain",
+    )
+    p.add_argument("scenario", help="scenario name (see 'csi scenarios')")
+    model_options(p)
+    p.add_argument("--signal", required=True, help="scalar signal: an output component or <instrument>.los_angle[i]")
+    metric_options(p)
+    p.add_argument(
+        "--tune",
+        action="append",
+        required=True,
+        metavar="LABEL=LOWER:UPPER",
+        help="a tuned scalar parameter and its range (repeatable)",
+    )
+    duration_option(p, "simulated time of each run, s")
+    set_option(p)
+    p.add_argument("--max-iter", type=int, default=30, help="optimiser iterations (default 30)")
+
+    p = add_command(
+        sub,
+        "montecarlo",
+        "batch:cmd_montecarlo",
+        "run a scenario many times with dispersed parameters and initial states (dask)",
+        "csi montecarlo mls-scan --duration 60 --runs 200 --vary bus.mass=normal:2% "
+        "--vary initial.bus.rate[0]=uniform:-1e-5:1e-5 --metric mls.los_reference[2]:rpe_rms --out out/mc",
+        MONTECARLO,
+    )
+    p.add_argument("name", help="scenario name (see 'csi scenarios')")
+    model_options(p)
+    duration_option(p, "simulated time of every run, s")
+    set_option(p, "override a setting for every run (as 'csi simulate --set')")
+    p.add_argument(
+        "--vary",
+        action="append",
+        required=True,
+        metavar="LABEL=DIST",
+        help="disperse a parameter, initial state or input (see above); repeatable",
+    )
+    p.add_argument("--metric", action="append", metavar="SIGNAL[:KIND]", help="a number per run; repeatable")
+    window_options(p, "stability time Ts, s (stability_rms, pde_rms)")
+    p.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count(),
+        help="dask worker processes (default: one per CPU); 0 or 1: all runs in this process",
+    )
+    p.add_argument("--out", metavar="DIR", help="output folder (default: out/<scenario>-montecarlo)")
+    p.add_argument("--keep-runs", action="store_true", help="also write every run's outputs (run-NNNN.h5)")
+    p.add_argument("--overwrite", action="store_true", help="replace a previous batch in DIR")
