@@ -3,7 +3,6 @@ rendered by a real browser (headless Chromium)."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -16,7 +15,7 @@ import pytest
 from matplotlib.image import imread
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD
-from csisynth.cli.results import register
+from csisynth.cli.main import main
 from csisynth.report.page import jitter_curve, los_angles, welch_psd
 from csisynth.runtime.results import ResultFileError, ResultWriter, RunMetadata
 
@@ -88,11 +87,8 @@ def write_manifest(generated: Path) -> None:
 
 
 def run(*argv) -> int:
-    """Parse and run a results subcommand as `csi` would."""
-    parser = argparse.ArgumentParser(prog="csi")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args([str(a) for a in argv])
-    return args.func(args)
+    """Run a results subcommand as `csi` would (with --debug, so that its errors propagate)."""
+    return main(["--debug", *map(str, argv)])
 
 
 @pytest.fixture(scope="module")
