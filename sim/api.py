@@ -244,6 +244,13 @@ def simulate(
     return run_scenario(plant, sc, out, overwrite=overwrite, progress=progress, log=log or _quiet)
 
 
+def _metric(metric: str) -> str:
+    """The `JitterReport` field of a metric choice; an unknown one is a one-line error."""
+    if metric not in jitter_metrics.METRIC_CHOICES:
+        raise UsageError(f"--metric {metric}: unknown (known: {', '.join(jitter_metrics.METRIC_CHOICES)})")
+    return jitter_metrics.report_metric(metric)
+
+
 def _result(result: str | Path | Result) -> Result:
     return result if isinstance(result, Result) else read_result(result)
 
@@ -548,6 +555,7 @@ def sensitivity(
         ``value`` σ (signal units), ``labels``, ``derivative`` (σ units per parameter unit),
         ``elasticity``; ``ranked()`` and ``format()``.
     """
+    _metric(metric)
     if scenario is not None:
         sc = _scenario(scenario, model, overrides, duration)
         total = tick_count(sc.duration, plant.base_tick)
@@ -627,7 +635,7 @@ def tune(
     items = bounds.items() if isinstance(bounds, Mapping) else bounds
     parsed = [_bound(b) for b in items]
     sc = _scenario(scenario, model, overrides, duration)
-    field = jitter_metrics.report_metric(metric)
+    field = _metric(metric)
     x0, u, p = trajectory_sensitivity.scenario_start(plant, sc, field, window, ts)
     with tqdm(desc="tune", unit="run", disable=not progress) as bar:
         return tuning.tune(

@@ -131,7 +131,7 @@ def test_overrides_as_strings_and_as_a_mapping_are_one_grammar(plant):
     [
         (["duration=5"], "--set duration: bode cannot use it"),
         (["integrator.method=rk4"], "--set integrator.method: bode cannot use it"),
-        (["bus.rate[0]=1e-4"], "unknown parameter 'bus.rate[0]'; did you mean"),
+        (["bus.mas=2000"], "--set bus.mas: unknown parameter 'bus.mas'; did you mean bus.mass"),
         (["bus.rate[0]=1e-4"], "(a state: set initial.bus.rate[0])"),
         (["initial.bus.rat=1"], "--set initial.bus.rat: unknown state 'bus.rat'"),
         (["bus.mass=heavy"], "--set bus.mass: expected a number or a list of numbers"),

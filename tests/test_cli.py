@@ -143,7 +143,18 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     # the flexible correction is of order (f / 0.34 Hz)^2 < 3.5e-3 on this band
     J = np.array(UARS_INERTIA_ABOUT_COM)
     np.testing.assert_allclose(mag, np.linalg.inv(J)[0, 0] / omega**2, rtol=5e-3)
-    at = csi("linearize", "--at-result", tmp_path / "r.h5", "--time", "3", "--output", "mls.los_angle", "--quiet")
+    at = csi(
+        "linearize",
+        "--at-result",
+        tmp_path / "r.h5",
+        "--time",
+        "3",
+        "--set",
+        "initial.bus.rate[0]=1e-5",  # the --set of every command: a state of the operating point
+        "--output",
+        "mls.los_angle",
+        "--quiet",
+    )
     assert at.returncode == 0, at.stderr
     assert "continuous" in at.stdout and "damping" in at.stdout
 
@@ -234,6 +245,18 @@ BAD = [
         "'etd' has no derivatives",
     ),
     (("simulate", "mls-scan", "--set", "bus.mass=-2000", "--duration", "1"), "mass matrix not positive definite"),
+    (
+        ("bode", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--set", "duration=5"),
+        "--set duration: bode cannot use it",
+    ),
+    (
+        ("sensitivity", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--set", "integrator.method=rk4"),
+        "--set integrator.method: sensitivity cannot use it",
+    ),
+    (("linearize", "--set", "bus.rate[0]=1e-4"), "(a state: set initial.bus.rate[0])"),
+    (("jitter", "nothere.h5", "--signal", "bus.rate", "--set", "bus.mass=1"), "the jitter of a result takes none"),
+    (("sensitivity", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--metric", "rms"), "unknown (known:"),
+    (("bode", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--fmin", "3", "--fmax", "2"), "0 < --fmin"),
     (("generate", "nothere.toml"), "nothere.toml: cannot read the file"),
     (("modes", "nothere.toml"), "nothere.toml: cannot read the file"),
     (("scenarios", "--model", "nothere.toml"), "no scenarios file"),
@@ -287,6 +310,17 @@ def test_bad_model_files_give_one_line_and_exit_2(tmp_path, edit, message):
 def test_missing_compiler_is_a_user_error(tmp_path):
     out = csi("generate", "--out", tmp_path / "gen", env={"CC": "no-such-cc", "PATH": str(tmp_path)})
     assert out.returncode == 2 and "no C compiler found" in out.stderr
+
+
+def test_help_imports_almost_nothing():
+    """csi --help builds every parser without loading a command's module (nor CasADi, NumPy)."""
+    code = "import sys; from csisynth.cli.main import main\ntry: main(['--help'])\nexcept SystemExit: pass\n"
+    code += "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('casadi', 'numpy', 'csisynth'))))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    loaded = set(out.stdout.strip().splitlines()[-1].split())
+    light = {"csisynth", "csisynth.cli", "csisynth.cli.main", "csisynth.cli.parser", "csisynth.cli.commands"}
+    assert loaded <= light | {"csisynth.modelgen", "csisynth.modelgen.contract", "csisynth.modelgen.contract.errors"}
+    assert "csisynth.cli.parser" in loaded, loaded
 
 
 def test_debug_shows_the_traceback():

@@ -35,6 +35,22 @@ from csisynth.modelgen.contract.errors import UsageError, UserError
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.run import IntegratorSettings
 
+__all__ = [
+    "MAX_DURATION",
+    "OPERATING_POINT",
+    "SECTIONS",
+    "Override",
+    "Scenario",
+    "ScenarioError",
+    "load_scenarios",
+    "named_scenario",
+    "override_value",
+    "parse_override",
+    "parse_overrides",
+    "refuse_sections",
+    "scenarios_file",
+]
+
 MAX_DURATION = 30 * 86400.0  # s; longer runs are almost surely a unit mistake
 
 
@@ -63,7 +79,7 @@ def parse_override(key: str, value: Any) -> Override:
     head, _, rest = key.partition(".")
     if key == "duration":
         return Override(key, "duration", "", value)
-    if head in ("initial", "inputs", "parameters", "integrator") and rest:
+    if head in SECTIONS and head != "duration" and rest:
         return Override(key, head, rest, value)
     if not key:
         raise ScenarioError(f"--set {key}={value}: expected key=value")
