@@ -153,9 +153,7 @@ class ResultWriter:
         try:
             self._file = h5py.File(self.path, "w" if overwrite else "w-", libver=_LIBVER)
         except FileExistsError:
-            raise OutputExists(
-                f"result file {self.path} already exists; pass overwrite=True to replace it"
-            ) from None
+            raise OutputExists(f"result file {self.path} already exists; pass overwrite=True to replace it") from None
 
         attrs = self._file.attrs
         attrs["format"] = FORMAT
