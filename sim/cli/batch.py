@@ -7,7 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from csisynth import api
+from csisynth.api import batch as batch_api
+from csisynth.api import models
 from csisynth.batch.montecarlo import TABLE
 from csisynth.batch.table import format_summary
 from csisynth.cli.commands import say
@@ -17,9 +18,9 @@ __all__ = ["cmd_montecarlo"]
 
 
 def cmd_montecarlo(args) -> int:
-    plant = api.generate(args.model, args.generated, log=say(args))
+    plant = models.generate(args.model, args.generated, log=say(args))
     out = Path(args.out or f"out/{args.name}-montecarlo")
-    table = api.montecarlo(
+    table = batch_api.montecarlo(
         plant,
         args.name,
         args.vary,

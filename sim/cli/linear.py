@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from csisynth import api
 from csisynth.analysis import jitter, linear
+from csisynth.api import linear as linear_api
+from csisynth.api import metrics, models
 from csisynth.cli.commands import say
 from csisynth.modelgen.contract.errors import UsageError
 from csisynth.report.plots import plot_bode
@@ -21,12 +22,12 @@ def _point(args) -> dict:
 
 
 def _plant(args):
-    return api.generate(args.model, args.generated, log=say(args))
+    return models.generate(args.model, args.generated, log=say(args))
 
 
 def cmd_linearize(args) -> int:
     plant = _plant(args)
-    sys = api.linearize(plant, args.input, args.output, sampled=args.sampled, **_point(args))
+    sys = linear_api.linearize(plant, args.input, args.output, sampled=args.sampled, **_point(args))
     kind = f"sampled, dt = {sys.dt:g} s" if args.sampled else "continuous"
     print(f"{plant.name}: {kind}; {sys.nstates} states, {sys.ninputs} inputs, {sys.noutputs} outputs")
     print(linear.format_modes(linear.modes(sys, top=args.top)))
@@ -37,7 +38,7 @@ def cmd_bode(args) -> int:
     if args.result and not args.signal:
         raise UsageError("--result needs --signal (the simulated signal whose PSD to overlay)")
     plant = _plant(args)
-    fr = api.frequency_response(
+    fr = linear_api.frequency_response(
         plant, args.input, args.output, fmin=args.fmin, fmax=args.fmax, n=args.n, delay=args.delay, **_point(args)
     )
     if args.csv:
@@ -51,7 +52,7 @@ def cmd_bode(args) -> int:
     if args.plot:
         overlay = None
         if args.result:
-            res = api.read_result(args.result)
+            res = models.read_result(args.result)
             overlay = (res.time, np.asarray(res.signal(args.signal), float), args.signal)
         plot_bode(fr.omega, fr.response, args.plot, f"{args.input} -> {args.output}", overlay)
     if not (args.csv or args.plot):
@@ -63,7 +64,7 @@ def cmd_bode(args) -> int:
 def cmd_jitter(args) -> int:
     if args.matrix:
         plant = _plant(args)
-        table = api.interaction_table(plant, args.source, args.instrument, args.window, **_point(args))
+        table = linear_api.interaction_table(plant, args.source, args.instrument, args.window, **_point(args))
         print(table.format())
         if args.plot:
             linear.plot_interaction(table, args.plot)
@@ -72,13 +73,13 @@ def cmd_jitter(args) -> int:
         raise UsageError("give RESULT.h5 and --signal (or --matrix for the linear interaction table)")
     if args.set or args.at_result:
         raise UsageError(f"--{'set' if args.set else 'at-result'}: the jitter of a result takes none (only --matrix)")
-    print(jitter.format_table(api.jitter(args.result, args.signal, args.window, args.ts)))
+    print(jitter.format_table(metrics.jitter(args.result, args.signal, args.window, args.ts)))
     return 0
 
 
 def cmd_sensitivity(args) -> int:
     if args.scenario:
-        s = api.sensitivity(
+        s = metrics.sensitivity(
             _plant(args),
             scenario=args.scenario,
             signal=args.signal,
@@ -96,7 +97,7 @@ def cmd_sensitivity(args) -> int:
             "forward sensitivities"
         )
     else:
-        s = api.sensitivity(
+        s = metrics.sensitivity(
             _plant(args),
             input=args.input,
             output=args.output,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from csisynth import api
+from csisynth.api.models import description_path
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.description import spec
 from csisynth.modelgen.description.spec import FlexibleBody
@@ -15,7 +15,7 @@ __all__ = ["cmd_modes"]
 
 
 def _model_arg(value: str | None) -> Path:
-    return api.description_path(value)
+    return description_path(value)
 
 
 def _load_craft(path: Path):

@@ -102,7 +102,7 @@ def _model_commands(sub) -> None:
     p = add_command(
         sub,
         "simulate",
-        "model:cmd_simulate",
+        "run:cmd_simulate",
         "run a named scenario and stream its outputs to HDF5",
         "csi simulate mls-scan --duration 100 --out out/mls.h5 --set bus.mass=3000",
     )
@@ -117,7 +117,7 @@ def _model_commands(sub) -> None:
     p = add_command(
         sub,
         "validate",
-        "model:cmd_validate",
+        "study:cmd_validate",
         "run the reference study's cases and compare with its flight values",
         "csi validate --out out/validate",
     )

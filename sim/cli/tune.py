@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from csisynth import api
 from csisynth.analysis.jitter import report_metric
+from csisynth.api import metrics, models
 from csisynth.cli.commands import say
 
 __all__ = ["cmd_tune"]
 
 
 def cmd_tune(args) -> int:
-    plant = api.generate(args.model, args.generated, log=say(args))
-    result = api.tune(
+    plant = models.generate(args.model, args.generated, log=say(args))
+    result = metrics.tune(
         plant,
         args.scenario,
         args.signal,

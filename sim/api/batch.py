@@ -1,0 +1,95 @@
+"""Monte Carlo: a scenario run many times with dispersions, reduced to metrics."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+from csisynth.api import models
+from csisynth.api.models import Overrides
+from csisynth.batch import montecarlo as batch
+from csisynth.batch.dispersion import Dispersion, parse_dispersion
+from csisynth.batch.table import BatchTable, read_table
+from csisynth.modelgen.contract.errors import UsageError
+from csisynth.runtime.plant import Plant
+from csisynth.runtime.scenario import Scenario
+
+__all__ = [
+    "montecarlo",
+]
+
+
+def montecarlo(
+    plant: Plant,
+    scenario: str | Scenario,
+    vary: Iterable[str | Dispersion],
+    metrics: Iterable[str] = (),
+    out: str | Path = "out/montecarlo",
+    *,
+    runs: int = 100,
+    seed: int = 0,
+    workers: int = 1,
+    window: float = 2.0,
+    ts: float | None = None,
+    duration: float | None = None,
+    overrides: Overrides = None,
+    model: str | Path | None = None,
+    keep_runs: bool = False,
+    overwrite: bool = False,
+    progress: bool = False,
+    log=None,
+) -> BatchTable:
+    """Run a scenario many times with dispersed parameters, initial states or inputs, and reduce each
+    run to metrics (a local dask cluster with ``workers`` > 1: call it under
+    ``if __name__ == "__main__":`` in a script).
+
+    Parameters
+    ----------
+    plant : Plant
+    scenario : str or Scenario
+        The scenario (with ``duration``, ``overrides``, ``model``).
+    vary : iterable of str or Dispersion
+        ``LABEL=DIST``: LABEL a scalar parameter (``bus.mass``), ``initial.<state>`` or
+        ``inputs.<input>``; DIST ``normal:SIGMA``, ``normal:SIGMA%``, ``uniform:LO:HI`` or
+        ``uniform:HALF%`` (SI units, per cent of |nominal|).
+    metrics : iterable of str
+        ``SIGNAL[:KIND]``: KIND ``peak`` (default), ``rms``, ``final`` or a jitter metric over
+        ``window`` (``rpe_rms``, ``peak_to_peak``, ...; ``stability_rms``, ``pde_rms`` need ``ts``).
+    out : str or Path
+        Folder of ``montecarlo.h5`` (and its CSV copy, and ``run-NNNN.h5`` with ``keep_runs``).
+    runs, seed : int
+        Number of runs and root seed (run i's sample depends only on seed and i).
+    workers : int
+        Dask worker processes; 0 or 1: every run in this process.
+    window, ts : float
+        Jitter window and stability time, s.
+    keep_runs, overwrite, progress : bool
+        Write every run's result file; replace a previous batch in ``out``; a progress bar.
+    log : callable, optional
+        ``log(message)`` for progress messages (default: silent).
+
+    Returns
+    -------
+    BatchTable
+        One row per run: seed, status ("completed", "failed"), sampled values, metrics.
+    """
+    dispersions = [parse_dispersion(d) if isinstance(d, str) else d for d in vary]
+    parsed = [batch.parse_metric(m, window, ts) for m in metrics]
+    if not parsed and not keep_runs:
+        raise UsageError("nothing to record: give --metric SIGNAL[:KIND] or --keep-runs")
+    sc = models.scenario(scenario, model, overrides, duration)
+    path = batch.run_batch(
+        plant,
+        sc,
+        dispersions,
+        parsed,
+        Path(out),
+        runs=runs,
+        seed=seed,
+        workers=workers,
+        keep_runs=keep_runs,
+        overwrite=overwrite,
+        progress=progress,
+        log=log or models.silent,
+    )
+    return read_table(path)

@@ -1,0 +1,234 @@
+"""Linear analysis at an operating point: linearisation, frequency response, the interaction table."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import control
+import numpy as np
+
+from csisynth.analysis import linear
+from csisynth.analysis.linear import InteractionTable, OperatingPoint
+from csisynth.api.models import Overrides
+from csisynth.modelgen.contract.errors import UsageError
+from csisynth.runtime.plant import Plant
+from csisynth.runtime.results import Result, read_result
+from csisynth.runtime.scenario import OPERATING_POINT, override_value, parse_overrides, refuse_sections
+
+__all__ = [
+    "FrequencyResponse",
+    "frequency_response",
+    "interaction_table",
+    "linearize",
+    "operating_point",
+]
+
+
+def _result(result: str | Path | Result) -> Result:
+    return result if isinstance(result, Result) else read_result(result)
+
+
+def operating_point(
+    plant: Plant,
+    overrides: Overrides = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
+    command: str = "a linear analysis",
+) -> OperatingPoint:
+    """The operating point of a linear analysis.
+
+    Parameters
+    ----------
+    plant : Plant
+    overrides : iterable of str or mapping, optional
+        ``initial.<state>``, ``inputs.<input>`` and parameter values (module doc); other keys are
+        refused, naming ``command``.
+    result : str, Path or Result, optional
+        Start from the state of a simulation result (its run's inputs and parameters) ...
+    time : float, optional
+        ... at its last sample at or before this time, s.
+    command : str
+        What the point is for, in error messages.
+
+    Returns
+    -------
+    OperatingPoint
+        Nominal vectors (or the result's) with the overrides set.
+    """
+    if result is not None:
+        if time is None:
+            raise UsageError("--at-result needs --time T (s): the instant to linearise at")
+        op = OperatingPoint.from_result(plant, _result(result), time)
+    elif time is not None:
+        raise UsageError("--time needs --at-result RESULT.h5")
+    else:
+        op = OperatingPoint.nominal(plant)
+    sets = parse_overrides(overrides)
+    refuse_sections(sets, OPERATING_POINT, command)
+    tables = {"initial": plant.states, "inputs": plant.inputs, "parameters": plant.parameters}
+    values: dict[str, dict[str, Any]] = {section: {} for section in tables}
+    for o in sets:
+        table = tables[o.section]
+        if o.name not in table:
+            state = o.section == "parameters" and o.name in plant.states
+            hint = f" (a state: set initial.{o.name})" if state else ""
+            raise UsageError(f"--set {o.key}: {table.unknown(o.name)}{hint}")
+        values[o.section][o.name] = override_value(o)
+    return replace(
+        op,
+        x=plant.states.vector(values["initial"], op.x),
+        u=plant.inputs.vector(values["inputs"], op.u),
+        p=plant.parameters.vector(values["parameters"], op.p),
+    )
+
+
+def _labels(labels: str | Iterable[str] | None) -> list[str] | None:
+    return [labels] if isinstance(labels, str) else None if labels is None else list(labels)
+
+
+def linearize(
+    plant: Plant,
+    inputs: str | Iterable[str] | None = None,
+    outputs: str | Iterable[str] | None = None,
+    *,
+    sampled: bool = False,
+    overrides: Overrides = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
+) -> control.StateSpace:
+    """Linearise the plant at an operating point (exact Jacobians by AD).
+
+    Parameters
+    ----------
+    plant : Plant
+    inputs : str or list of str, optional
+        Input labels (``bus.torque[0]``), or held discrete states (``acs.output[1]``) of the
+        continuous plant; default all. With ``sampled``: external inputs only.
+    outputs : str or list of str, optional
+        Output labels, or ``<instrument>.los_angle`` (two small angles, rad); default all.
+    sampled : bool
+        The sampled closed loop under the plant's blocks (discrete, dt = the base tick, or lifted
+        over the blocks' hyper-period) instead of the continuous plant.
+    overrides, result, time
+        The operating point (`operating_point`); default nominal.
+
+    Returns
+    -------
+    control.StateSpace
+        Labelled states, inputs and outputs; python-control reserves ".", so every "." of a label is
+        "/" (``bus/torque[0]``). SI units.
+    """
+    op = operating_point(plant, overrides, result, time, "linearize")
+    build = linear.sampled_closed_loop if sampled else linear.linearize
+    return build(plant, op, _labels(inputs), _labels(outputs))
+
+
+@dataclass(frozen=True)
+class FrequencyResponse:
+    """H(jω) from one input to one output of the linearised plant: ``omega`` (rad/s), ``response``
+    (complex, output unit per input unit)."""
+
+    input: str
+    output: str
+    omega: np.ndarray
+    response: np.ndarray
+
+    @property
+    def frequency(self) -> np.ndarray:
+        """Hz."""
+        return self.omega / (2 * np.pi)
+
+    @property
+    def magnitude(self) -> np.ndarray:
+        """|H|, output unit per input unit."""
+        return np.abs(self.response)
+
+    @property
+    def phase(self) -> np.ndarray:
+        """arg H, rad (wrapped to (-π, π])."""
+        return np.angle(self.response)
+
+
+def frequency_response(
+    plant: Plant,
+    input: str,
+    output: str,
+    *,
+    fmin: float = 0.01,
+    fmax: float = 20.0,
+    n: int = 2000,
+    omega=None,
+    delay: float = 0.0,
+    overrides: Overrides = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
+) -> FrequencyResponse:
+    """Frequency response of the linearised continuous plant from one input to one output.
+
+    Parameters
+    ----------
+    plant : Plant
+    input : str
+        An input label (or a held discrete state), e.g. ``bus.torque[2]``.
+    output : str
+        A scalar output label, or ``<instrument>.los_angle[i]``.
+    fmin, fmax : float
+        Band, Hz (0 < fmin < fmax).
+    n : int
+        Log-spaced frequencies over the band (n >= 2).
+    omega : array_like, optional
+        Angular frequencies, rad/s, instead of the band.
+    delay : float
+        A transport delay, s (an exact factor exp(-jω delay)).
+    overrides, result, time
+        The operating point (`operating_point`); default nominal.
+
+    Returns
+    -------
+    FrequencyResponse
+    """
+    if omega is None:
+        if not (0 < fmin < fmax) or n < 2:
+            raise UsageError("need 0 < --fmin < --fmax and --n >= 2")
+        omega = 2 * np.pi * np.logspace(np.log10(fmin), np.log10(fmax), n)
+    omega = np.asarray(omega, float)
+    op = operating_point(plant, overrides, result, time, "bode")
+    sys = linear.linearize(plant, op, [input], [output])
+    return FrequencyResponse(input, output, omega, linear.bode(sys, input, output, omega, delay=delay))
+
+
+def interaction_table(
+    plant: Plant,
+    sources: Iterable[str] | None = None,
+    instruments: Iterable[str] | None = None,
+    window: float = 2.0,
+    *,
+    overrides: Overrides = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
+) -> InteractionTable:
+    """Which source shakes which instrument: APE and RPE rms of every line-of-sight angle under unit
+    white noise at each source, flexible modes of the linearised plant (exact, Lyapunov).
+
+    Parameters
+    ----------
+    plant : Plant
+    sources : list of str, optional
+        Disturbance inputs (default: the drives, wheels and held block outputs).
+    instruments : list of str, optional
+        Instruments (``<instrument>.los`` outputs; default all).
+    window : float
+        RPE window Δt, s.
+    overrides, result, time
+        The operating point (`operating_point`); default nominal.
+
+    Returns
+    -------
+    InteractionTable
+        RMS in rad per unit white-noise intensity (input unit² s).
+    """
+    op = operating_point(plant, overrides, result, time, "jitter --matrix")
+    return linear.interaction_table(plant, op, _labels(sources), _labels(instruments), window=window)
