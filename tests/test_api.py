@@ -89,6 +89,9 @@ def test_the_readme_shows_the_example_script():
 def test_import_is_lazy_and_the_names_are_the_api():
     code = "import sys, csisynth; assert 'csisynth.api' not in sys.modules and 'casadi' not in sys.modules"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60).returncode == 0
+    # a run needs no python-control (nor its SciPy signal and matplotlib): csi simulate starts faster
+    code = "import sys, csisynth as cs; cs.simulate; assert 'control' not in sys.modules, 'control'"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60).returncode == 0
     for name in cs.__all__:
         assert callable(getattr(cs, name)), name
         assert getattr(cs, name).__doc__, name
