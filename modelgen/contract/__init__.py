@@ -8,9 +8,9 @@ records about blocks, drivers and flexible bodies (descriptors), the toolchain f
 
 from csisynth.modelgen.contract import toolchain
 from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, FlexibleBodyDescriptor
+from csisynth.modelgen.contract.errors import PlantError
 from csisynth.modelgen.contract.labels import Label, LabelError
 from csisynth.modelgen.contract.manifest import MANIFEST_VERSION, BuildTiming, Manifest, ManifestError
-from csisynth.modelgen.contract.plant_error import PlantError
 from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
 
 __all__ = [

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from csisynth.modelgen.contract.errors import PlantError
 from csisynth.modelgen.contract.labels import Label
-from csisynth.modelgen.contract.plant_error import PlantError
 
 __all__ = ["SignalEntry", "SignalTable"]
 

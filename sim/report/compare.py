@@ -21,6 +21,7 @@ import numpy as np
 
 from csisynth.analysis.jitter import format_table
 from csisynth.analysis.jitter import report as jitter_report
+from csisynth.modelgen.contract.errors import UserError
 from csisynth.report.export import resolve
 from csisynth.report.page import display_scale, welch_psd
 from csisynth.runtime.results import Result, UnknownSignalError
@@ -36,7 +37,7 @@ __all__ = ["ComparisonError", "Comparison", "Telemetry", "compare", "parse_pairs
 _UNIT_SUFFIX = re.compile(r"\s+\[[^\[\]]*\]$")
 
 
-class ComparisonError(ValueError):
+class ComparisonError(UserError):
     """Telemetry or options that make a comparison impossible; the message names the file, line,
     column or option."""
 

@@ -13,8 +13,8 @@ import casadi as ca
 import numpy as np
 
 from csisynth.modelgen.contract import toolchain
+from csisynth.modelgen.contract.errors import PlantError
 from csisynth.modelgen.contract.manifest import Manifest
-from csisynth.modelgen.contract.plant_error import PlantError
 from csisynth.modelgen.contract.tables import SignalTable
 
 __all__ = ["Plant", "PlantError"]
