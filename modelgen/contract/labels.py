@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from csisynth.modelgen.contract.plant_error import PlantError
+from csisynth.modelgen.contract.errors import PlantError
 
 __all__ = ["Label", "LabelError"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import dacite
 
 from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, FlexibleBodyDescriptor
-from csisynth.modelgen.contract.plant_error import PlantError
+from csisynth.modelgen.contract.errors import PlantError
 from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
 
 __all__ = ["MANIFEST_VERSION", "BuildTiming", "Manifest", "ManifestError"]
