@@ -94,8 +94,9 @@ def test_op2_round_trip_in_single_precision(frame, tmp_path):
 
 
 def known_modes(model: FEModel) -> Modes:
-    """Two hand-made shapes exactly representable in float32 (any vectors: the reader does not
-    check that they are eigenvectors): mode 1 moves only the tip in z, mode 2 the elbow in x and rz."""
+    """Two hand-made shapes exactly representable in float32 (any mass-orthogonal vectors: without
+    a stiffness matrix the reader cannot check that they are eigenvectors): mode 1 moves only the
+    tip in z, mode 2 the elbow in x and rz."""
     shapes = np.zeros((model.mass.shape[0], 2))
     shapes[model.dofs(70)[2], 0] = 0.5
     shapes[model.dofs(40)[[0, 5]], 1] = [0.25, -0.125]
@@ -105,9 +106,10 @@ def known_modes(model: FEModel) -> Modes:
 @pytest.mark.parametrize("suffix, writer", [(".op2", nastran.write_op2), (".pch", nastran.write_punch)])
 def test_reading_a_file_of_known_content(suffix, writer, tmp_path):
     model = l_frame()
-    nastran.write_op4(tmp_path / "known.op4", model)
+    write_matrices(tmp_path / "known.op4", model, KGG=None)
     writer(tmp_path / f"known{suffix}", model, known_modes(model))
     data = load(tmp_path / f"known{suffix}")
+    assert data.node_residual_flexibility is None  # no stiffness, no residual flexibility
     assert np.allclose(data.frequency, [1.5, 4.0], rtol=1e-7)  # eigenvalues in float32 for OP2
     tip, elbow = model.dofs(70), model.dofs(40)
     mass_tip = model.mass[tip[2], tip[2]]  # generalised mass of mode 1 = 0.25 M_zz(tip)
@@ -180,7 +182,7 @@ def test_missing_matrix(tmp_path):
 
 def test_unknown_grid_id(tmp_path):
     write_matrices(tmp_path / "a.op4", l_frame())
-    expect_error(tmp_path / "a.op4", "node 'tip' grid 99 is not in GRIDS", nodes={**NODES, "tip": 99})
+    expect_error(tmp_path / "a.op4", "node 'tip' grid 99 is not in the model's grids", nodes={**NODES, "tip": 99})
 
 
 def test_non_symmetric_mass(tmp_path):
@@ -191,14 +193,20 @@ def test_non_symmetric_mass(tmp_path):
     expect_error(tmp_path / "a.op4", "MGG is not symmetric")
 
 
-def test_mass_not_positive_definite(tmp_path):
+def test_shapes_that_are_not_eigenvectors_are_refused(tmp_path):
+    model = l_frame()
+    nastran.write_op4(tmp_path / "known.op4", model)
+    nastran.write_punch(tmp_path / "known.pch", model, known_modes(model))
+    expect_error(tmp_path / "known.pch", r"not eigenvectors of KGG and MGG: mode \d \(\d+ Hz\)")
+
+
+def test_mass_not_positive_semi_definite(tmp_path):
     model = l_frame()
     m = model.mass.copy()
     tip = model.dofs(70)
-    m[tip, :] = 0.0
-    m[:, tip] = 0.0  # the tip grid massless
+    m[tip[0], tip[0]] = -1.0
     write_matrices(tmp_path / "a.op4", model, MGG=m)
-    expect_error(tmp_path / "a.op4", "MGG with grid 10 clamped is not positive definite")
+    expect_error(tmp_path / "a.op4", "MGG is not positive semi-definite")
 
 
 def test_stiffness_not_free_free(tmp_path):
@@ -228,7 +236,7 @@ def test_unknown_extension(tmp_path):
 def test_punch_without_matrices(frame, tmp_path):
     model, modes, _ = frame
     nastran.write_punch(tmp_path / "a.pch", model, modes)
-    expect_error(tmp_path / "a.pch", "needs MGG, KGG and GRIDS from an OP4 file")
+    expect_error(tmp_path / "a.pch", "no grid geometry: name the input deck with 'deck'")
 
 
 def test_punch_with_scalar_points(frame, tmp_path):

@@ -47,19 +47,23 @@ class FEModel:
     grid_ids     (g,)       node ids, ascending
     coordinates  (g, 3)     node positions in the model frame, m
     mass         (6g, 6g)   mass matrix, SI
-    stiffness    (6g, 6g)   stiffness matrix, SI
+    stiffness    (6g, 6g)   stiffness matrix, SI; None when only the modes and the mass are known
+                            (no residual flexibility then)
     node_names   name -> node id of the output nodes (the attachment included)
     attachment   name of the node where the body is cantilevered
     units_note   provenance text passed on to :class:`ModalData`
+    clamped_grids  further node ids clamped with the attachment node (a multi-grid interface that
+                   moves as one rigid body with the attachment node)
     """
 
     grid_ids: np.ndarray
     coordinates: np.ndarray
     mass: np.ndarray
-    stiffness: np.ndarray
+    stiffness: np.ndarray | None
     node_names: dict[str, int]
     attachment: str
     units_note: str = field(default="SI")
+    clamped_grids: tuple[int, ...] = ()
 
     def index(self, grid_id: int) -> int:
         """Position of a node id in ``grid_ids``; ValueError for an unknown id."""
@@ -77,9 +81,15 @@ class FEModel:
         return self.node_names[self.attachment]
 
     @property
+    def interface_grids(self) -> tuple[int, ...]:
+        """The clamped nodes: the attachment node first, then ``clamped_grids``."""
+        return (self.attachment_grid, *(g for g in self.clamped_grids if g != self.attachment_grid))
+
+    @property
     def free_dofs(self) -> np.ndarray:
-        """Rows left when the attachment node is clamped."""
-        return np.setdiff1d(np.arange(self.mass.shape[0]), self.dofs(self.attachment_grid))
+        """Rows left when the interface nodes are clamped."""
+        clamped = np.concatenate([self.dofs(g) for g in self.interface_grids])
+        return np.setdiff1d(np.arange(self.mass.shape[0]), clamped)
 
     @property
     def positions(self) -> np.ndarray:
@@ -242,22 +252,43 @@ class FEModelBuilder:
 
 
 def cantilever_modes(model: FEModel, max_frequency_hz: float | None = None) -> Modes:
-    """Modes with the attachment node clamped, at or below ``max_frequency_hz`` (all if None).
+    """Modes with the interface nodes clamped, at or below ``max_frequency_hz`` (all if None).
 
-    Shapes are mass-normalised (scipy.linalg.eigh) and signed so that each mode's largest
-    component is positive, which makes the result reproducible.
+    Massless DOF (zero rows of a lumped, positive semi-definite mass matrix) are condensed out
+    statically, which is exact for them: K_00 x_0 + K_0m x_m = 0. Shapes are mass-normalised
+    (scipy.linalg.eigh) and signed so that each mode's largest component is positive, which makes
+    the result reproducible.
     """
+    if model.stiffness is None:
+        raise ValueError("no stiffness matrix: the modes cannot be computed")
     free = model.free_dofs
     K = model.stiffness[np.ix_(free, free)]
     M = model.mass[np.ix_(free, free)]
+    massless = ~np.any(M != 0.0, axis=1)
+    m, z = np.flatnonzero(~massless), np.flatnonzero(massless)
+    recover = np.zeros((z.size, m.size))
+    K_mm = K[np.ix_(m, m)]
+    if z.size:
+        try:
+            recover = -scipy.linalg.solve(K[np.ix_(z, z)], K[np.ix_(z, m)], assume_a="sym")
+        except np.linalg.LinAlgError:
+            raise ValueError("the massless DOF have no stiffness of their own (mechanism)") from None
+        K_mm = K_mm + K[np.ix_(m, z)] @ recover
+        K_mm = 0.5 * (K_mm + K_mm.T)
     # All eigenpairs (LAPACK sygvd): the bisection driver behind subset_by_value loses the lowest
     # eigenvalues when the stiffnesses span many decades (a soft boom on a stiff truss).
-    eigenvalues, vectors = scipy.linalg.eigh(K, M)
+    try:
+        eigenvalues, vectors_m = scipy.linalg.eigh(K_mm, M[np.ix_(m, m)])
+    except np.linalg.LinAlgError:
+        raise ValueError("the mass matrix of the DOF that carry mass is not positive definite") from None
     if eigenvalues[0] <= 0.0:
         raise ValueError(f"non-positive eigenvalue {eigenvalues[0]:.3g}: the clamped model has a mechanism")
     if max_frequency_hz is not None:
         keep = eigenvalues <= (2.0 * np.pi * max_frequency_hz) ** 2
-        eigenvalues, vectors = eigenvalues[keep], vectors[:, keep]
+        eigenvalues, vectors_m = eigenvalues[keep], vectors_m[:, keep]
+    vectors = np.zeros((free.size, eigenvalues.size))
+    vectors[m] = vectors_m
+    vectors[z] = recover @ vectors_m
     largest = vectors[np.argmax(np.abs(vectors), axis=0), np.arange(vectors.shape[1])]
     shapes = np.zeros((model.mass.shape[0], eigenvalues.size))
     shapes[free] = vectors * np.sign(largest)
@@ -275,8 +306,14 @@ def mass_normalised(mass: np.ndarray, shapes: np.ndarray) -> np.ndarray:
 def rigid_body_modes(model: FEModel) -> np.ndarray:
     """R (6g, 6): node motions for unit translations x, y, z and unit rotations about
     x, y, z of the attachment point (translation of node i under rotation: theta x r_i)."""
-    R = np.zeros((model.mass.shape[0], 6))
-    for i, r in enumerate(model.positions):
+    return rigid_body_motions(model.positions)
+
+
+def rigid_body_motions(positions: np.ndarray) -> np.ndarray:
+    """R (6g, 6) of nodes at ``positions`` (g, 3) relative to the reference point, m: unit
+    translations x, y, z and unit rotations about x, y, z of that point."""
+    R = np.zeros((6 * len(positions), 6))
+    for i, r in enumerate(positions):
         R[6 * i : 6 * i + 3, 0:3] = np.eye(3)
         R[6 * i : 6 * i + 3, 3:6] = -skew(r)
         R[6 * i + 3 : 6 * i + 6, 3:6] = np.eye(3)
@@ -303,14 +340,17 @@ def nodal_translational_masses(model: FEModel) -> np.ndarray:
 
 def residual_flexibility(model: FEModel, modes: Modes, grid_ids) -> np.ndarray:
     """Static compliance of the modes not kept, at each node (k, 6, 6), SI:
-    (K_ff^-1 - Phi diag(omega^-2) Phi^T) restricted to the node's 6 DOF. Zero at the attachment."""
+    (K_ff^-1 - Phi diag(omega^-2) Phi^T) restricted to the node's 6 DOF. Zero at the clamped
+    interface nodes. None when the model has no stiffness matrix."""
+    if model.stiffness is None:
+        return None
     free = model.free_dofs
     factor = scipy.linalg.cho_factor(model.stiffness[np.ix_(free, free)])
     out = np.zeros((len(grid_ids), 6, 6))
     where = {dof: i for i, dof in enumerate(free)}
     for k, grid_id in enumerate(grid_ids):
         dofs = model.dofs(grid_id)
-        if grid_id == model.attachment_grid:
+        if grid_id in model.interface_grids:
             continue
         unit = np.zeros((free.size, 6))
         unit[[where[d] for d in dofs], np.arange(6)] = 1.0

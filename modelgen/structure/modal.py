@@ -52,6 +52,8 @@ class ModalData:
                                    each node (translations then rotations), SI
     second_order         optional :class:`SecondOrderInvariants`
     units_note           free text kept for the data sheet (source units, origin)
+    sources              lines for the data sheet: which file gave which ingredient and the
+                         consistency checks it passed (``csi modes`` prints them)
     """
 
     frequency: np.ndarray
@@ -68,6 +70,7 @@ class ModalData:
     node_residual_flexibility: np.ndarray | None = None
     second_order: SecondOrderInvariants | None = None
     units_note: str = field(default="SI")
+    sources: tuple[str, ...] = ()
 
     @property
     def n_modes(self) -> int:
@@ -131,6 +134,7 @@ class ModalData:
             node_residual_flexibility=residual,
             second_order=so,
             units_note=self.units_note,
+            sources=self.sources,
         )
 
 
@@ -180,6 +184,7 @@ def save_npz(path, data: ModalData) -> None:
     arrays["mass"] = np.array(data.mass)
     arrays["node_names"] = np.array(data.node_names, dtype=str)
     arrays["units_note"] = np.array(data.units_note)
+    arrays["sources"] = np.array(data.sources, dtype=str)
     if data.node_residual_flexibility is not None:
         arrays["node_residual_flexibility"] = data.node_residual_flexibility
     if data.second_order is not None:
@@ -206,6 +211,7 @@ def load_npz(path) -> ModalData:
             ),
             second_order=second,
             units_note=str(f["units_note"]) if "units_note" in f else "SI",
+            sources=tuple(str(s) for s in f["sources"]) if "sources" in f else (),
         )
 
 

@@ -1,0 +1,312 @@
+"""Geometry, constraints and lumped mass of a NASTRAN model, from its input deck or OP2 geometry.
+
+Both an input deck read with pyNastran's BDF reader and an OP2 read with pyNastran's geometry
+reader (GEOM1/GEOM2/GEOM3/EPT/MPT tables written with ``PARAM,POST,-1``) are pyNastran ``BDF``
+objects; :func:`geometry` and :func:`lumped_mass` take either.
+
+Frames: positions are in the basic frame (each GRID's CP resolved by pyNastran). Results and
+g-set matrices are in each grid's displacement system CD (the NASTRAN "global" frame); the
+3 x 3 ``displacement_axes`` of a grid have the CD unit vectors at the grid as rows, in basic,
+so u_basic = axes^T u_cd (rectangular, cylindrical and spherical CD systems).
+
+Units are the file's (any consistent set with seconds); ``PARAM,WTMASS`` is applied to the
+mass. Every problem is a :class:`DeckError` naming the file and the card.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cpylog import SimpleLogger
+from pyNastran.bdf.bdf import BDF
+
+from csisynth.modelgen.structure.modal import skew
+
+
+class DeckError(ValueError):
+    """A NASTRAN deck or its geometry cannot be used; the message names the file and the card."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Grids of a NASTRAN model in the basic frame (file length units).
+
+    source             the file the geometry was read from
+    grid_ids           (g,) GRID ids, ascending (the g-set order)
+    coordinates        (g, 3) positions in basic
+    displacement_axes  (g, 3, 3) rows: the grid's CD unit vectors at the grid, in basic
+    constraints        grid id -> constrained components (e.g. "123456") of the run's SPC set and
+                       the GRID PS fields
+    wtmass             PARAM,WTMASS (1.0 when absent)
+    """
+
+    source: Path
+    grid_ids: np.ndarray
+    coordinates: np.ndarray
+    displacement_axes: np.ndarray
+    constraints: dict[int, str]
+    wtmass: float
+
+    @property
+    def clamped(self) -> tuple[int, ...]:
+        """Grids constrained in all six components, ascending."""
+        return tuple(g for g in sorted(self.constraints) if set("123456") <= set(self.constraints[g]))
+
+    def to_basic(self) -> np.ndarray:
+        """T (6g, 6g), block diagonal: u_basic = T u_cd for g-set vectors."""
+        g = self.grid_ids.size
+        T = np.zeros((6 * g, 6 * g))
+        for i, axes in enumerate(self.displacement_axes):
+            T[6 * i : 6 * i + 3, 6 * i : 6 * i + 3] = axes.T
+            T[6 * i + 3 : 6 * i + 6, 6 * i + 3 : 6 * i + 6] = axes.T
+        return T
+
+
+def quiet_log() -> SimpleLogger:
+    """A pyNastran logger that reports errors only."""
+    return SimpleLogger(level="error")
+
+
+# --- reading the deck ---------------------------------------------------------------------
+
+_INCLUDE = re.compile(r"^\s*INCLUDE\s+(.*)$", re.IGNORECASE)
+
+
+def _includes(path: Path, root: Path, seen: set[Path]) -> None:
+    """Check every INCLUDE of ``path`` (recursively): relative to the deck's folder, inside it, present."""
+    lines = path.read_text(errors="replace").splitlines()
+    i = 0
+    while i < len(lines):
+        match = _INCLUDE.match(lines[i])
+        i += 1
+        if not match:
+            continue
+        text = match.group(1).strip()
+        while text.count("'") == 1 and i < len(lines):  # a quoted name continued on the next lines
+            text += lines[i].strip()
+            i += 1
+        name = text.strip().strip("'").strip()
+        target = (root / name).resolve()
+        if Path(name).is_absolute() or not target.is_relative_to(root):
+            raise DeckError(f"{path}: INCLUDE {name!r} escapes the deck's folder {root}; copy the file beside the deck")
+        if not target.is_file():
+            raise DeckError(f"{path}: INCLUDE {name!r}: file not found ({target})")
+        if target not in seen:
+            seen.add(target)
+            _includes(target, root, seen)
+
+
+def read_deck(path) -> BDF:
+    """The input deck at ``path`` (with its INCLUDE files, which must lie in the deck's folder)."""
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise DeckError(f"{path}: file not found")
+    _includes(path, path.parent, {path})
+    model = BDF(log=quiet_log(), debug=None)
+    try:
+        model.read_bdf(str(path), xref=True, punch=not _has_bulk_marker(path), encoding="latin-1")
+    except Exception as exc:  # pyNastran raises many types on a malformed deck
+        raise DeckError(f"{path}: not a readable NASTRAN deck ({one_line(exc)})") from None
+    return model
+
+
+def _has_bulk_marker(path: Path) -> bool:
+    """True for a complete deck (executive and case control, then BEGIN BULK)."""
+    text = path.read_text(errors="replace").upper()
+    return re.search(r"^\s*BEGIN\s+(BULK|SUPER)", text, re.MULTILINE) is not None
+
+
+def one_line(exc: Exception) -> str:
+    """An exception as one line: its type and the first line of its message."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"
+
+
+# --- geometry ------------------------------------------------------------------------------
+
+
+def _cd_axes(coord, xyz: np.ndarray) -> np.ndarray:
+    """Rows: unit vectors of the displacement system ``coord`` at basic point ``xyz``, in basic."""
+    beta = coord.beta()  # rows: the system's rectangular axes in basic
+    if coord.type.endswith("R"):
+        return beta
+    x, y, z = beta @ (xyz - coord.origin)
+    phi = np.arctan2(y, x)
+    if coord.type.endswith("C"):  # (r, theta, z)
+        local = np.array([[np.cos(phi), np.sin(phi), 0.0], [-np.sin(phi), np.cos(phi), 0.0], [0.0, 0.0, 1.0]])
+    else:  # spherical (r, theta from z, phi about z)
+        theta = np.arctan2(np.hypot(x, y), z)
+        st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+        local = np.array([[st * cp, st * sp, ct], [ct * cp, ct * sp, -st], [-sp, cp, 0.0]])
+    return local @ beta
+
+
+def _param(model: BDF, name: str, default):
+    card = model.params.get(name)
+    return default if card is None else card.values[0]
+
+
+def _spc_id(model: BDF, source: Path) -> int | None:
+    """The SPC set of the run: the one named in case control, or the only one in the model."""
+    ids = set()
+    case = getattr(model, "case_control_deck", None)
+    if case is not None:
+        for subcase in case.subcases.values():
+            if subcase.has_parameter("SPC"):
+                ids.add(int(subcase.get_parameter("SPC")[0]))
+    if not ids and len(model.spcs) + len(model.spcadds) == 1:
+        ids = set(model.spcs) | set(model.spcadds)
+    if len(ids) > 1:
+        raise DeckError(f"{source}: several SPC sets {sorted(ids)} in case control; expected one SOL 103 subcase")
+    return next(iter(ids), None)
+
+
+def geometry(model: BDF, source) -> Geometry:
+    """Grids, displacement systems, SPC set and WTMASS of a pyNastran model read from ``source``."""
+    source = Path(source)
+    if not model.nodes:
+        raise DeckError(f"{source}: no GRID cards")
+    if model.spoints or model.epoints:
+        raise DeckError(f"{source}: SPOINT/EPOINT scalar points are not supported (GRIDs only)")
+    ids = np.array(sorted(model.nodes), dtype=int)
+    xyz = np.zeros((ids.size, 3))
+    axes = np.zeros((ids.size, 3, 3))
+    for i, nid in enumerate(ids):
+        grid = model.nodes[nid]
+        try:
+            xyz[i] = grid.get_position()
+            axes[i] = np.eye(3) if grid.cd in (0, -1) else _cd_axes(model.coords[grid.cd], xyz[i])
+        except (KeyError, AttributeError, RuntimeError) as exc:
+            raise DeckError(
+                f"{source}: GRID {nid}: coordinate system CP {grid.cp} / CD {grid.cd} ({one_line(exc)})"
+            ) from None
+    constraints: dict[int, str] = {}
+    for nid in ids:
+        ps = str(model.nodes[nid].ps or "").strip()
+        if ps and ps != "0":
+            constraints[int(nid)] = ps
+    spc = _spc_id(model, source)
+    if spc is not None:
+        try:
+            by_component = model.get_SPCx_node_ids_c1(spc, stop_on_failure=True)
+        except Exception as exc:  # noqa: BLE001  (pyNastran raises several types for unknown SPC forms)
+            raise DeckError(f"{source}: SPC set {spc}: {one_line(exc)}") from None
+        for component, nids in by_component.items():
+            for nid in nids:
+                constraints[int(nid)] = "".join(sorted(set(constraints.get(int(nid), "")) | set(str(component))))
+    wtmass = float(_param(model, "WTMASS", 1.0))
+    if not wtmass > 0.0:
+        raise DeckError(f"{source}: PARAM,WTMASS,{wtmass:g} is not positive")
+    return Geometry(source, ids, xyz, axes, constraints, wtmass)
+
+
+# --- lumped mass -----------------------------------------------------------------------------
+
+# Elements whose lumped (default) mass NASTRAN splits equally between their grids, translations
+# only: half per end for line elements, a third per corner of a triangle, a quarter per corner of
+# a parallelogram quadrilateral (for other quadrilaterals NASTRAN's split is not an equal one).
+_LINE = frozenset({"CROD", "CONROD", "CTUBE", "CBAR", "CBEAM"})
+_SURFACE = frozenset({"CTRIA3", "CQUAD4", "CSHEAR"})
+_MASSLESS = frozenset({"CELAS1", "CELAS2", "CELAS3", "CELAS4", "CBUSH", "CDAMP1", "CDAMP2", "CVISC", "CGAP"})
+_UNSUPPORTED_MASS = ("NSM", "NSM1", "NSML", "NSML1", "NSMADD")
+
+
+def _conm2_inertia(i) -> np.ndarray:
+    """The inertia tensor of CONM2 fields I11, I21, I22, I31, I32, I33 (products enter negated)."""
+    i11, i21, i22, i31, i32, i33 = (float(v) for v in i)
+    return np.array([[i11, -i21, -i31], [-i21, i22, -i32], [-i31, -i32, i33]])
+
+
+def _translational(rows: np.ndarray, mass: float, M: np.ndarray) -> None:
+    M[rows[:3], rows[:3]] += mass
+
+
+def lumped_mass(model: BDF, geo: Geometry) -> np.ndarray:
+    """The g-set lumped mass matrix (6g, 6g) in the basic frame, file units times WTMASS.
+
+    CONM2 (offset, inertia, CID), CONM1 (6 x 6 in CID), CMASS1/CMASS2 (components in the
+    grid's CD system), and the lumped mass of CROD/CONROD/CTUBE/CBAR/CBEAM and CTRIA3/CQUAD4/CSHEAR
+    from pyNastran's element ``Mass()`` (property, material and the property's non-structural mass).
+    Refused with a :class:`DeckError`: PARAM,COUPMASS > 0 (coupled mass), NSM cards, element types
+    not in these lists, quadrilaterals that are not parallelograms, CBAR/CBEAM offsets.
+    """
+    src = geo.source
+    if int(_param(model, "COUPMASS", -1)) > 0:
+        raise DeckError(
+            f"{src}: PARAM,COUPMASS asks for coupled mass, which csisynth does not assemble; give the run's MGG "
+            f"with 'matrices' (OUTPUT4 or PARAM,EXTOUT,DMIGPCH)"
+        )
+    for name in _UNSUPPORTED_MASS:
+        if model.card_count.get(name):
+            raise DeckError(f"{src}: {name} cards are not assembled by csisynth; give the run's MGG with 'matrices'")
+    row = {int(g): 6 * i for i, g in enumerate(geo.grid_ids)}
+    n = 6 * geo.grid_ids.size
+    M = np.zeros((n, n))
+
+    def dofs(nid: int, card: str) -> np.ndarray:
+        if nid not in row:
+            raise DeckError(f"{src}: {card} references grid {nid}, which is not a GRID of the model")
+        return row[nid] + np.arange(6)
+
+    for eid, elem in sorted(model.elements.items()):
+        kind = elem.type
+        if kind in _MASSLESS:
+            continue
+        label = f"{kind} {eid}"
+        if kind not in _LINE | _SURFACE:
+            raise DeckError(f"{src}: {label}: its lumped mass is not assembled by csisynth; give MGG with 'matrices'")
+        nids = [int(nid) for nid in elem.node_ids if nid is not None]
+        if kind in ("CBAR", "CBEAM") and (np.any(elem.wa) or np.any(elem.wb)):
+            raise DeckError(f"{src}: {label}: offsets WA/WB are not supported for the lumped mass; give MGG")
+        if kind == "CQUAD4":
+            corner = np.array([model.nodes[nid].get_position() for nid in nids])
+            diagonal = np.linalg.norm(corner[2] - corner[0])
+            if np.linalg.norm(corner[0] + corner[2] - corner[1] - corner[3]) > 1e-9 * diagonal:
+                raise DeckError(
+                    f"{src}: {label} is not a parallelogram; its lumped mass split is not an equal one: give MGG"
+                )
+        try:
+            mass = float(elem.Mass())
+        except Exception as exc:  # noqa: BLE001  (pyNastran raises several types for missing properties)
+            raise DeckError(f"{src}: {label}: no mass from its property/material ({one_line(exc)})") from None
+        for nid in nids:
+            _translational(dofs(nid, label), mass / len(nids), M)
+
+    for eid, elem in sorted(model.masses.items()):
+        label = f"{elem.type} {eid}"
+        if elem.type == "CONM2":
+            r = dofs(int(elem.nid), label)
+            beta = np.eye(3) if elem.Cid() in (0, -1) else model.coords[elem.Cid()].beta()
+            grid_xyz = geo.coordinates[row[int(elem.nid)] // 6]
+            offset = elem.X - grid_xyz if elem.Cid() == -1 else beta.T @ elem.X
+            inertia = beta.T @ _conm2_inertia(elem.I) @ beta
+            T = np.hstack([np.eye(3), -skew(offset)])  # velocity of the mass centre from the grid's
+            block = elem.mass * T.T @ T
+            block[3:, 3:] += inertia
+            M[np.ix_(r, r)] += block
+        elif elem.type == "CONM1":
+            r = dofs(int(elem.nid), label)
+            cid = int(elem.Cid())
+            beta = np.eye(3) if cid == 0 else model.coords[cid].beta()
+            if cid and not model.coords[cid].type.endswith("R"):
+                raise DeckError(f"{src}: {label}: CID {cid} is not rectangular")
+            B = np.kron(np.eye(2), beta)
+            M[np.ix_(r, r)] += B.T @ np.asarray(elem.mass_matrix, dtype=float) @ B
+        elif elem.type in ("CMASS1", "CMASS2"):
+            a = np.zeros(n)
+            for sign, nid, component in ((1.0, elem.nodes[0], elem.c1), (-1.0, elem.nodes[1], elem.c2)):
+                if nid in (None, 0) or not component:
+                    continue
+                c = int(component) - 1
+                if not 0 <= c < 6:
+                    raise DeckError(f"{src}: {label}: component {component} is not 1..6")
+                r = dofs(int(nid), label)
+                axes = geo.displacement_axes[r[0] // 6]
+                a[r[3 * (c // 3) : 3 * (c // 3) + 3]] += sign * axes[c % 3]
+            M += float(elem.Mass()) * np.outer(a, a)
+        else:
+            raise DeckError(f"{src}: {label}: not supported (CONM1, CONM2, CMASS1 and CMASS2 are)")
+    return geo.wtmass * 0.5 * (M + M.T)
