@@ -375,6 +375,7 @@ def _flexible(t: _Table, base: Path) -> FlexibleBody:
         attachment=t.get("attachment_grid", 0, kind="any"),
         length_scale=t.get("length_scale", 1.0, kind="positive"),
         mass_scale=t.get("mass_scale", 1.0, kind="positive"),
+        nastran_files=_nastran_files(t, base),
     )
     cutoff = t.get("max_frequency", 16.0, kind="positive")
     modal = modal.truncated(cutoff)
@@ -393,6 +394,33 @@ def _flexible(t: _Table, base: Path) -> FlexibleBody:
         check_identifier(str(path), "node_names", n)
     t.finish()
     return FlexibleBody(name=name, modal=modal, source=str(path))
+
+
+_MATRIX_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,7}\Z")  # a NASTRAN data block / DMIG name
+
+
+def _nastran_files(t: _Table, base: Path) -> dict:
+    """The optional NASTRAN keys of a flexible body: deck, matrices (and their names), attachment_grids."""
+    out = {}
+    for key in ("deck", "matrices"):
+        rel = t.get(key, None, kind="str")
+        if rel is not None:
+            path = (base / rel).resolve()
+            if not path.is_file():
+                raise ModelError(t.source, t.key(key), f"file not found: {path}")
+            out[key] = path
+    for key in ("mass_matrix", "stiffness_matrix"):
+        name = t.get(key, None, kind="str")
+        if name is not None:
+            if not _MATRIX_NAME.match(name):
+                raise ModelError(t.source, t.key(key), f"{name!r} is not a NASTRAN matrix name (1-8 letters/digits)")
+            out[key] = name
+    grids = t.get("attachment_grids", None, kind="any")
+    if grids is not None:
+        if not isinstance(grids, list) or not grids or any(isinstance(g, bool) or not isinstance(g, int) or g <= 0 for g in grids):
+            raise ModelError(t.source, t.key("attachment_grids"), f"expected a list of positive grid ids, got {grids!r}")
+        out["attachment_grids"] = tuple(grids)
+    return out
 
 
 def _replace(obj, **changes):

@@ -155,8 +155,8 @@ def _spc_id(model: BDF, source: Path) -> int | None:
     case = getattr(model, "case_control_deck", None)
     if case is not None:
         for subcase in case.subcases.values():
-            if subcase.has_parameter("SPC"):
-                ids.add(int(subcase.get_parameter("SPC")[0]))
+            if "SPC" in subcase.params:
+                ids.add(int(subcase.params["SPC"][0]))
     if not ids and len(model.spcs) + len(model.spcadds) == 1:
         ids = set(model.spcs) | set(model.spcadds)
     if len(ids) > 1:
@@ -191,12 +191,11 @@ def geometry(model: BDF, source) -> Geometry:
     spc = _spc_id(model, source)
     if spc is not None:
         try:
-            by_component = model.get_SPCx_node_ids_c1(spc, stop_on_failure=True)
+            by_grid = model.get_SPCx_node_ids_c1(spc, stop_on_failure=True)
         except Exception as exc:  # noqa: BLE001  (pyNastran raises several types for unknown SPC forms)
             raise DeckError(f"{source}: SPC set {spc}: {one_line(exc)}") from None
-        for component, nids in by_component.items():
-            for nid in nids:
-                constraints[int(nid)] = "".join(sorted(set(constraints.get(int(nid), "")) | set(str(component))))
+        for nid, components in by_grid.items():  # grid id -> components (pyNastran 1.4)
+            constraints[int(nid)] = "".join(sorted(set(constraints.get(int(nid), "")) | set(str(components))))
     wtmass = float(_param(model, "WTMASS", 1.0))
     if not wtmass > 0.0:
         raise DeckError(f"{source}: PARAM,WTMASS,{wtmass:g} is not positive")

@@ -11,9 +11,20 @@ NASTRAN_SUFFIXES = (".op2", ".op4", ".pch")
 
 
 def load(
-    path: Path, *, key: str, source: str, grids: dict[str, int], attachment, length_scale: float, mass_scale: float
+    path: Path,
+    *,
+    key: str,
+    source: str,
+    grids: dict[str, int],
+    attachment,
+    length_scale: float,
+    mass_scale: float,
+    nastran_files: dict | None = None,
 ) -> ModalData:
-    """Modal data from ``path``; any problem is a :class:`ModelError` naming the file and key."""
+    """Modal data from ``path``; any problem is a :class:`ModelError` naming the file and key.
+
+    ``nastran_files`` passes the keyword arguments ``deck``, ``matrices``, ``mass_matrix``,
+    ``stiffness_matrix`` and ``attachment_grids`` of :func:`nastran.load_modal_data`."""
     suffix = path.suffix.lower()
     if suffix == ".npz":
         try:
@@ -27,7 +38,12 @@ def load(
             raise ModelError(source, key, "NASTRAN modal data needs 'attachment_grid' and a [nastran_grids] table")
         try:
             data = nastran.load_modal_data(
-                path, nodes=grids, attachment=attachment, length_scale=length_scale, mass_scale=mass_scale
+                path,
+                nodes=grids,
+                attachment=attachment,
+                length_scale=length_scale,
+                mass_scale=mass_scale,
+                **(nastran_files or {}),
             )
         except nastran.NastranError as exc:
             raise ModelError(source, key, str(exc)) from None

@@ -273,7 +273,7 @@ def _read_dmig(path: Path, geo: Geometry) -> dict[str, np.ndarray]:
                     raise NastranError(f"{path}: DMIG {name}: point {g} component {c} is not a GRID DOF of the model")
             i, j = row[int(gi)] + int(ci) - 1, row[int(gj)] + int(cj) - 1
             a[i, j] = value
-            if dmig.ifo == 6:  # symmetric: one triangle given
+            if dmig.matrix_form == 6:  # symmetric: one triangle given
                 a[j, i] = value
         out[name.strip()] = a
     return out

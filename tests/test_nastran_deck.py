@@ -1,0 +1,218 @@
+"""An ordinary SOL 103 run (input deck + OP2, no hand-made files) against closed forms.
+
+The NASTRAN files are written here with pyNastran's writers (BDF, OP2 with and without geometry,
+the grid point weight table, DMIG punch). NASTRAN itself does not run: the eigenvectors of a test
+OP2 come from solving the same lumped M (assembled here by hand) and the beam K in the test.
+"""
+
+import numpy as np
+import pytest
+import scipy.linalg
+from pyNastran.bdf.bdf import BDF, CaseControlDeck
+from pyNastran.op2.op2_geom import OP2Geom
+from pyNastran.op2.result_objects.grid_point_weight import make_grid_point_weight
+
+from csisynth.modelgen.structure import deck as decks
+from csisynth.modelgen.structure import nastran
+from csisynth.modelgen.structure.deck import quiet_log
+from csisynth.modelgen.structure.fe import BeamSection, FEModelBuilder, Modes, rigid_body_motions
+from csisynth.modelgen.structure.nastran import NastranError
+
+E, NU, RHO = 7.0e10, 0.3, 2700.0
+AREA, I1, I2, J, NSM = 4.0e-4, 2.0e-8, 5.0e-8, 6.0e-8, 0.2
+N, LENGTH, TIP_MASS = 6, 3.0, 1.5
+X = np.linspace(0.0, LENGTH, N + 1)
+GRIDS = np.arange(1, N + 2)
+MASS_PER_LENGTH = RHO * AREA + NSM
+
+
+def beam_deck(spc_grids=(1,), tip_conm2=True, cards=None) -> BDF:
+    """A SOL 103 deck: CBAR cantilever along x, lumped mass (NASTRAN's default), a tip CONM2."""
+    m = BDF(log=quiet_log(), debug=None)
+    m.sol = 103
+    m.case_control_deck = CaseControlDeck(
+        ["SUBCASE 1", "  METHOD = 1", "  SPC = 7", "  DISP(PLOT) = ALL"], log=quiet_log()
+    )
+    for g, x in zip(GRIDS, X):
+        m.add_grid(int(g), [x, 0.0, 0.0])
+    for i in range(N):
+        m.add_cbar(10 + i, 1, [i + 1, i + 2], [0.0, 1.0, 0.0], None)
+    m.add_pbar(1, 1, A=AREA, i1=I1, i2=I2, j=J, nsm=NSM)
+    m.add_mat1(1, E, None, NU, rho=RHO)
+    if tip_conm2:
+        m.add_conm2(100, int(GRIDS[-1]), TIP_MASS)
+    m.add_spc1(7, "123456", list(spc_grids))
+    m.add_eigrl(1, nd=30, norm="MASS")
+    m.add_param("GRDPNT", [0])
+    for card in cards or ():
+        card(m)
+    return m
+
+
+def hand_mass() -> np.ndarray:
+    """The lumped g-set mass by hand: half of each bar's (rho A + nsm) L at each end, translations only."""
+    lumped = np.zeros(N + 1)
+    element = MASS_PER_LENGTH * LENGTH / N
+    lumped[:-1] += element / 2
+    lumped[1:] += element / 2
+    lumped[-1] += TIP_MASS
+    M = np.zeros((6 * (N + 1), 6 * (N + 1)))
+    for i, m in enumerate(lumped):
+        M[6 * i : 6 * i + 3, 6 * i : 6 * i + 3] = m * np.eye(3)
+    return M
+
+
+def beam_stiffness() -> np.ndarray:
+    """K of the same CBARs (Euler-Bernoulli, no shear flexibility: PBAR K1, K2 blank)."""
+    b = FEModelBuilder()
+    for g, x in zip(GRIDS, X):
+        b.node(int(g), (x, 0.0, 0.0))
+    # plane 1 (element x-y, y = the orientation vector) bends with I1, plane 2 (x-z) with I2
+    section = BeamSection(E * AREA, E * I2, E * I1, E / (2 * (1 + NU)) * J, 1.0, 0.0)
+    for i in range(N):
+        b.beam(int(GRIDS[i]), int(GRIDS[i + 1]), section, orientation=(0.0, 1.0, 0.0))
+    return b.build("unused").stiffness
+
+
+def solve(M: np.ndarray, K: np.ndarray, clamped_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenpairs of the clamped lumped system, massless DOF condensed statically (test's own solve)."""
+    free = np.setdiff1d(np.arange(M.shape[0]), clamped_rows)
+    Kf, Mf = K[np.ix_(free, free)], M[np.ix_(free, free)]
+    m = np.flatnonzero(np.diag(Mf) > 0)
+    z = np.flatnonzero(np.diag(Mf) == 0)
+    recover = -np.linalg.solve(Kf[np.ix_(z, z)], Kf[np.ix_(z, m)])
+    lam, v = scipy.linalg.eigh(Kf[np.ix_(m, m)] + Kf[np.ix_(m, z)] @ recover, Mf[np.ix_(m, m)])
+    shapes = np.zeros((M.shape[0], lam.size))
+    shapes[free[m]] = v
+    shapes[free[z]] = recover @ v
+    return lam, shapes
+
+
+def closed_form_hz() -> np.ndarray:
+    """Frequencies of the discretised lumped cantilever, independently of any stiffness matrix:
+    bending by the Euler-Bernoulli flexibility influence coefficients x_i^2 (3 x_j - x_i) / (6 EI)
+    (exact for point loads) in both planes, axial by the spring chain EA / L_e."""
+    masses = np.diag(hand_mass())[6::6]  # the grids that move
+    x = X[1:]
+    lo, hi = np.minimum.outer(x, x), np.maximum.outer(x, x)
+    influence = lo**2 * (3 * hi - lo) / 6.0
+    out = []
+    for inertia in (I1, I2):
+        compliance = influence / (E * inertia)
+        out += list(1.0 / scipy.linalg.eigvals(compliance @ np.diag(masses)).real)
+    k = E * AREA / (LENGTH / N)
+    chain = k * (2 * np.eye(N) - np.eye(N, k=1) - np.eye(N, k=-1))
+    chain[-1, -1] = k
+    out += list(scipy.linalg.eigh(chain, np.diag(masses), eigvals_only=True))
+    return np.sort(np.sqrt(out) / (2 * np.pi))
+
+
+def rigid_mass_matrix(M: np.ndarray, coordinates: np.ndarray) -> np.ndarray:
+    """R^T M R about the basic origin: what NASTRAN's grid point weight generator prints (PARAM,GRDPNT,0)."""
+    R = rigid_body_motions(coordinates)
+    return R.T @ M @ R
+
+
+def write_op2(path, lam, shapes, grid_ids, *, geometry: BDF | None = None, weight: np.ndarray | None = None):
+    """An OP2 as SOL 103 writes it: eigenvectors (OUGV1), optionally GEOM tables and the GPWG."""
+    op2 = OP2Geom(log=quiet_log(), debug=None)
+    op2.set_mode("msc")
+    if geometry is not None:
+        for attr in ("nodes", "coords", "elements", "properties", "materials", "masses", "spcs"):
+            setattr(op2, attr, getattr(geometry, attr))
+    if weight is not None:
+        op2.grid_point_weight[""] = make_grid_point_weight(0, weight)
+    modes = Modes(np.sqrt(lam) / (2 * np.pi), shapes)
+    op2.eigenvectors[1] = nastran.eigenvector_table(np.asarray(grid_ids), modes)
+    op2.write_op2(str(path), nastran_format="msc")
+
+
+@pytest.fixture(scope="module")
+def beam(tmp_path_factory):
+    """deck + OP2 (eigenvectors and GPWG) of the cantilever, written as a SOL 103 run writes them."""
+    d = tmp_path_factory.mktemp("beam")
+    beam_deck().write_bdf(str(d / "beam.bdf"), size=16, is_double=True)
+    M, K = hand_mass(), beam_stiffness()
+    lam, shapes = solve(M, K, np.arange(6))
+    coordinates = np.column_stack([X, np.zeros_like(X), np.zeros_like(X)])
+    write_op2(d / "beam.op2", lam, shapes, GRIDS, weight=rigid_mass_matrix(M, coordinates))
+    return d, M, K, lam, shapes
+
+
+NODES = {"root": 1, "middle": 4, "tip": 7}
+
+
+def test_deck_lumped_mass_is_the_hand_assembly(beam):
+    d, M, *_ = beam
+    model = decks.read_deck(d / "beam.bdf")
+    geo = decks.geometry(model, d / "beam.bdf")
+    assert geo.clamped == (1,) and geo.wtmass == 1.0
+    # the same sums in another order: rounding only
+    assert np.abs(decks.lumped_mass(model, geo) - M).max() <= 1e-14 * M.max()
+
+
+def test_op2_and_deck_give_the_closed_form(beam):
+    d, M, _, lam, _ = beam
+    data = nastran.load_modal_data(d / "beam.op2", NODES, 1, deck=d / "beam.bdf")
+    # 18 modes = 6 moving grids x 3 translations (the rotations are massless); the OP2 stores the
+    # eigenvalues in 32 bits (6e-8 relative, 3e-8 in frequency); the K of the test is exact for
+    # Euler-Bernoulli bars, so the flexibility closed form agrees to rounding
+    assert data.frequency == pytest.approx(closed_form_hz(), rel=1e-6)
+    total = MASS_PER_LENGTH * LENGTH + TIP_MASS
+    assert data.mass == pytest.approx(total, rel=1e-12)
+    first = np.diag(M)[0::6] @ X
+    assert data.first_moment == pytest.approx([first, 0.0, 0.0], rel=1e-12, abs=1e-12)
+    # all modes kept: the effective masses add up to the mass not on the clamped grid (float32 shapes)
+    moving = total - M[0, 0]
+    assert np.sum(data.translation_participation**2, axis=1) == pytest.approx([moving] * 3, rel=1e-6)
+    # no stiffness given: no residual flexibility, and the table says where each ingredient came from
+    assert data.node_residual_flexibility is None
+    text = "\n".join(data.sources)
+    assert "geometry: beam.bdf" in text and "mass: beam.bdf" in text and "shapes: beam.op2" in text
+    assert "grid point weight generator mass" in text
+
+
+def test_op2_alone_with_its_geometry_tables(beam, tmp_path):
+    """PARAM,POST,-1: the OP2 carries GEOM1/GEOM2/EPT/MPT/GEOM3; no deck needed."""
+    d, M, _, lam, shapes = beam
+    write_op2(tmp_path / "post.op2", lam, shapes, GRIDS, geometry=beam_deck())
+    data = nastran.load_modal_data(tmp_path / "post.op2", NODES, 1)
+    assert data.frequency == pytest.approx(closed_form_hz(), rel=1e-6)
+    # GRID positions are 32-bit in GEOM1: the mass properties agree to float32 rounding
+    assert data.mass == pytest.approx(MASS_PER_LENGTH * LENGTH + TIP_MASS, rel=1e-6)
+    assert any("OP2 geometry tables" in s for s in data.sources)
+
+
+def test_max_normalised_modes_are_renormalised_and_said_so(beam, tmp_path):
+    d, M, _, lam, shapes = beam
+    peak = shapes[np.argmax(np.abs(shapes), axis=0), np.arange(lam.size)]
+    write_op2(tmp_path / "max.op2", lam, shapes / peak, GRIDS)  # EIGRL NORM=MAX
+    data = nastran.load_modal_data(tmp_path / "max.op2", NODES, 1, deck=d / "beam.bdf")
+    reference = nastran.load_modal_data(d / "beam.op2", NODES, 1, deck=d / "beam.bdf")
+    signs = np.sign(np.einsum("kin,kin->n", reference.node_translation, data.node_translation))
+    # MAX-normalised float32 shapes, renormalised: rounding of 32-bit components only
+    assert data.node_translation * signs == pytest.approx(reference.node_translation, rel=1e-6, abs=1e-7)
+    assert any("renormalised to unit generalised mass" in s for s in data.sources)
+
+
+def test_with_dmig_stiffness_the_residual_flexibility_is_the_static_solution(beam, tmp_path):
+    d, M, K, lam, shapes = beam
+    dmig = BDF(log=quiet_log(), debug=None)
+    dofs = [(int(g), c) for g in GRIDS for c in range(1, 7)]
+    for name, a in (("MGG", M), ("KGG", K)):
+        i, j = np.nonzero(np.triu(a))
+        dmig.add_dmig(name, 6, 2, 2, 0, len(dofs), [dofs[c] for c in j], [dofs[r] for r in i], a[i, j].tolist())
+    dmig.write_bdf(str(tmp_path / "matrices.pch"), size=16, is_double=True, enddata=False, write_header=False)
+    data = nastran.load_modal_data(d / "beam.op2", NODES, 1, deck=d / "beam.bdf", matrices=tmp_path / "matrices.pch")
+    # keep the first 4 modes: the residual plus the kept modes' compliance is K_ff^-1 at the tip
+    kept = data.truncated(data.frequency[3])
+    tip = kept.node_index("tip")
+    phi = np.concatenate([kept.node_translation[tip], kept.node_rotation[tip]])
+    omega2 = (2 * np.pi * kept.frequency) ** 2
+    free = np.arange(6, K.shape[0])
+    static = np.linalg.inv(K[np.ix_(free, free)])[-6:, -6:]
+    # float32 shapes of all 18 modes build the residual: ~1e-7 of the static compliance
+    assert kept.node_residual_flexibility[tip] + (phi / omega2) @ phi.T == pytest.approx(
+        static, abs=1e-6 * np.abs(static).max()
+    )
+    assert any("eigenvector backward error" in s for s in data.sources)
