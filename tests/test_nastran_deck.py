@@ -11,6 +11,7 @@ import scipy.linalg
 from pyNastran.bdf.bdf import BDF, CaseControlDeck
 from pyNastran.op2.op2_geom import OP2Geom
 from pyNastran.op2.result_objects.grid_point_weight import make_grid_point_weight
+from pyNastran.op4.op4 import write_op4
 
 from csisynth.modelgen.structure import deck as decks
 from csisynth.modelgen.structure import nastran
@@ -215,4 +216,167 @@ def test_with_dmig_stiffness_the_residual_flexibility_is_the_static_solution(bea
     assert kept.node_residual_flexibility[tip] + (phi / omega2) @ phi.T == pytest.approx(
         static, abs=1e-6 * np.abs(static).max()
     )
+    assert any("eigenvector backward error" in s for s in data.sources)
+
+
+# --- a CQUAD4 plate with CONM2s, CD systems, a clamped edge of three grids --------------------
+
+NX, NY, DX, DY = 4, 3, 0.4, 0.3  # grids on a 4 x 3 lattice in the basic x-y plane
+THICKNESS, PLATE_RHO, PLATE_NSM = 2e-3, 2800.0, 0.5
+EDGE = (1, 5, 9)  # grid id = 1 + ix + NX iy: the x = 0 edge
+C30, S30 = np.cos(np.pi / 6), np.sin(np.pi / 6)
+ROTATED = np.array([[C30, S30, 0.0], [-S30, C30, 0.0], [0.0, 0.0, 1.0]])  # rows: CORD2R 4 axes in basic
+
+
+def lattice() -> np.ndarray:
+    return np.array([[DX * (g % NX), DY * (g // NX), 0.0] for g in range(NX * NY)])
+
+
+def plate_deck(cd: bool) -> BDF:
+    """The plate; with ``cd`` grids 6, 7, 11 output in CORD2R/CORD2C/CORD2S systems and grid 12 input in CP 4."""
+    m = BDF(log=quiet_log(), debug=None)
+    m.sol = 103
+    m.case_control_deck = CaseControlDeck(["SUBCASE 1", "  METHOD = 1", "  SPC = 3"], log=quiet_log())
+    m.add_cord2r(4, [0.1, 0.2, 0.0], [0.1, 0.2, 1.0], [0.1 + C30, 0.2 + S30, 0.0])
+    m.add_cord2c(5, [0.5, 0.5, 0.0], [0.5, 0.5, 1.0], [1.5, 0.5, 0.0])
+    m.add_cord2s(6, [0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [1.0, 0.0, -1.0])
+    cds = {6: 4, 7: 5, 11: 6} if cd else {}
+    for g, xyz in enumerate(lattice(), start=1):
+        if cd and g == 12:  # the same point given in CP 4: x_local = R (p - origin)
+            m.add_grid(g, ROTATED @ (xyz - [0.1, 0.2, 0.0]), cp=4)
+        else:
+            m.add_grid(g, xyz, cd=cds.get(g, 0))
+    eid = 1
+    for iy in range(NY - 1):
+        for ix in range(NX - 1):
+            g = 1 + ix + NX * iy
+            m.add_cquad4(eid, 1, [g, g + 1, g + 1 + NX, g + NX])
+            eid += 1
+    m.add_pshell(1, mid1=1, t=THICKNESS, mid2=1, nsm=PLATE_NSM)
+    m.add_mat1(1, 7e10, None, 0.3, rho=PLATE_RHO)
+    m.add_conm2(101, 8, 0.8, X=[0.05, 0.0, 0.02], I=[0.01, 0.002, 0.02, 0.0, 0.0, 0.03])
+    m.add_conm2(102, 10, 0.6, cid=4, X=[0.1, 0.0, 0.0], I=[0.04, 0.0, 0.01, 0.0, 0.0, 0.02])
+    m.add_spc1(3, "123456", list(EDGE))
+    m.add_param("WTMASS", [0.5])  # scales every mass of the deck
+    return m
+
+
+def plate_hand_mass() -> np.ndarray:
+    """Quarter of each quad's (rho t + nsm) area per corner, plus the two CONM2s, times WTMASS."""
+    xyz = lattice()
+    M = np.zeros((6 * len(xyz), 6 * len(xyz)))
+    quarter = (PLATE_RHO * THICKNESS + PLATE_NSM) * DX * DY / 4
+    for iy in range(NY - 1):
+        for ix in range(NX - 1):
+            g = ix + NX * iy
+            for c in (g, g + 1, g + 1 + NX, g + NX):
+                M[6 * c : 6 * c + 3, 6 * c : 6 * c + 3] += quarter * np.eye(3)
+
+    def point(grid, mass, offset, inertia):
+        # a rigid point mass at grid + offset: velocity u + omega x offset
+        r = 6 * (grid - 1)
+        s = np.array([[0, -offset[2], offset[1]], [offset[2], 0, -offset[0]], [-offset[1], offset[0], 0]])
+        M[r : r + 3, r : r + 3] += mass * np.eye(3)
+        M[r : r + 3, r + 3 : r + 6] += -mass * s
+        M[r + 3 : r + 6, r : r + 3] += mass * s
+        M[r + 3 : r + 6, r + 3 : r + 6] += inertia - mass * s @ s
+
+    point(8, 0.8, np.array([0.05, 0.0, 0.02]), np.array([[0.01, -0.002, 0.0], [-0.002, 0.02, 0.0], [0.0, 0.0, 0.03]]))
+    point(10, 0.6, ROTATED.T @ [0.1, 0.0, 0.0], ROTATED.T @ np.diag([0.04, 0.01, 0.02]) @ ROTATED)
+    return 0.5 * M
+
+
+def grillage_stiffness() -> np.ndarray:
+    """Any free-free stiffness of the lattice gives eigenvectors to check against: beams along the lines."""
+    b = FEModelBuilder()
+    for g, xyz in enumerate(lattice(), start=1):
+        b.node(g, xyz)
+    section = BeamSection(1e7, 40.0, 60.0, 30.0, 1.0, 0.0)
+    for g in range(1, NX * NY + 1):
+        if g % NX:
+            b.beam(g, g + 1, section, orientation=(0.0, 0.0, 1.0))
+        if g + NX <= NX * NY:
+            b.beam(g, g + NX, section, orientation=(0.0, 0.0, 1.0))
+    return b.build("unused").stiffness
+
+
+def cd_axes() -> dict[int, np.ndarray]:
+    """Rows: the CD unit vectors at grids 6 (CORD2R 4), 7 (CORD2C 5), 11 (CORD2S 6), in basic."""
+    xyz = lattice()
+    z = np.array([0.0, 0.0, 1.0])
+    radial = (xyz[6] - [0.5, 0.5, 0.0]) / np.linalg.norm(xyz[6] - [0.5, 0.5, 0.0])
+    out = {6: ROTATED, 7: np.array([radial, np.cross(z, radial), z])}
+    e_r = (xyz[10] - [0.0, 0.0, -1.0]) / np.linalg.norm(xyz[10] - [0.0, 0.0, -1.0])
+    e_phi = np.cross(z, e_r) / np.linalg.norm(np.cross(z, e_r))
+    out[11] = np.array([e_r, np.cross(e_phi, e_r), e_phi])
+    return out
+
+
+def in_cd(vectors: np.ndarray) -> np.ndarray:
+    """g-set rows (basic) -> the same vectors on the CD components of the grids of :func:`cd_axes`."""
+    out = vectors.copy()
+    for g, axes in cd_axes().items():
+        for block in (slice(6 * (g - 1), 6 * (g - 1) + 3), slice(6 * (g - 1) + 3, 6 * g)):
+            out[block] = axes @ vectors[block]
+    return out
+
+
+@pytest.fixture(scope="module")
+def plate(tmp_path_factory):
+    d = tmp_path_factory.mktemp("plate")
+    M, K = plate_hand_mass(), grillage_stiffness()
+    lam, shapes = solve(M, K, np.concatenate([6 * (g - 1) + np.arange(6) for g in EDGE]))
+    for cd in (False, True):
+        plate_deck(cd).write_bdf(str(d / f"plate_{cd}.bdf"), size=16, is_double=True)
+        write_op2(d / f"plate_{cd}.op2", lam, in_cd(shapes) if cd else shapes, np.arange(1, NX * NY + 1))
+    return d, M, K, lam
+
+
+PLATE_NODES = {"root": 1, "corner": 12, "side": 7}
+
+
+def test_plate_lumped_mass_and_coordinate_systems(plate):
+    d, M, *_ = plate
+    for cd in (False, True):
+        model = decks.read_deck(d / f"plate_{cd}.bdf")
+        geo = decks.geometry(model, d / f"plate_{cd}.bdf")
+        assert geo.clamped == EDGE and geo.wtmass == 0.5
+        # grid 12 from CP 4 back to basic; large-field double cards keep 11 significant digits
+        assert np.abs(geo.coordinates - lattice()).max() < 1e-10
+        # the CORD2R 4 axes come from its three points, written with 11 significant digits
+        assert np.abs(decks.lumped_mass(model, geo) - M).max() <= 1e-10 * M.max()
+        if cd:
+            for g, axes in cd_axes().items():
+                assert np.abs(geo.displacement_axes[g - 1] - axes).max() < 1e-10
+
+
+def test_eigenvectors_in_cd_systems_are_rotated_to_basic(plate):
+    d, *_ = plate
+    basic = nastran.load_modal_data(d / "plate_False.op2", PLATE_NODES, 1, deck=d / "plate_False.bdf")
+    rotated = nastran.load_modal_data(d / "plate_True.op2", PLATE_NODES, 1, deck=d / "plate_True.bdf")
+    # the same float32 shapes rotated before writing: rounding of 32-bit components
+    for name in ("frequency", "translation_participation", "rotation_participation", "node_translation"):
+        a, b = getattr(rotated, name), getattr(basic, name)
+        assert np.abs(a - b).max() <= 1e-6 * np.abs(b).max(), name
+    assert any("rotated from the CD systems of 3 grids" in s for s in rotated.sources)
+    assert any("interface: grids 1, 5, 9 clamped" in s for s in rotated.sources)
+
+
+def test_two_grid_interface_with_stiffness(plate, tmp_path):
+    """attachment_grids names the interface; with KGG in CD components from an OP4 the modes are
+    checked as eigenvectors and the residual flexibility vanishes at every interface grid."""
+    d, M, K, lam = plate
+    T = in_cd(np.eye(M.shape[0]))  # u_cd = T u_basic
+    write_op4(
+        str(tmp_path / "mk.op4"),
+        {"MGG": (6, T @ M @ T.T), "KGG": (6, T @ K @ T.T)},
+        precision="double",
+        is_binary=False,
+    )
+    data = nastran.load_modal_data(
+        d / "plate_True.op2", PLATE_NODES, 1, deck=d / "plate_True.bdf", matrices=tmp_path / "mk.op4",
+        attachment_grids=[5, 9],
+    )  # fmt: skip
+    assert data.frequency == pytest.approx(np.sqrt(lam) / (2 * np.pi), rel=1e-6)
+    assert np.all(data.node_residual_flexibility[data.node_index("root")] == 0.0)
     assert any("eigenvector backward error" in s for s in data.sources)

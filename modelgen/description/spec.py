@@ -417,8 +417,14 @@ def _nastran_files(t: _Table, base: Path) -> dict:
             out[key] = name
     grids = t.get("attachment_grids", None, kind="any")
     if grids is not None:
-        if not isinstance(grids, list) or not grids or any(isinstance(g, bool) or not isinstance(g, int) or g <= 0 for g in grids):
-            raise ModelError(t.source, t.key("attachment_grids"), f"expected a list of positive grid ids, got {grids!r}")
+        if (
+            not isinstance(grids, list)
+            or not grids
+            or any(isinstance(g, bool) or not isinstance(g, int) or g <= 0 for g in grids)
+        ):
+            raise ModelError(
+                t.source, t.key("attachment_grids"), f"expected a list of positive grid ids, got {grids!r}"
+            )
         out["attachment_grids"] = tuple(grids)
     return out
 
