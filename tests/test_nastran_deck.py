@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 from pyNastran.bdf.bdf import BDF, CaseControlDeck
-from pyNastran.op2.op2_geom import OP2Geom
+from pyNastran.op2.op2_geom import OP2Geom, read_op2_geom
 from pyNastran.op2.result_objects.grid_point_weight import make_grid_point_weight
 from pyNastran.op4.op4 import write_op4
 
@@ -380,3 +380,97 @@ def test_two_grid_interface_with_stiffness(plate, tmp_path):
     assert data.frequency == pytest.approx(np.sqrt(lam) / (2 * np.pi), rel=1e-6)
     assert np.all(data.node_residual_flexibility[data.node_index("root")] == 0.0)
     assert any("eigenvector backward error" in s for s in data.sources)
+
+
+# --- bad input: one line naming the file and the problem --------------------------------------
+
+
+def refused(match, path, nodes=NODES, attachment=1, **kw):
+    with pytest.raises(NastranError, match=match) as info:
+        nastran.load_modal_data(path, nodes, attachment, **kw)
+    message = str(info.value)
+    assert "\n" not in message, message
+    return message
+
+
+def test_unknown_output_grid(beam):
+    d, *_ = beam
+    refused("node 'tip' grid 99 is not in the model's grids", d / "beam.op2", {**NODES, "tip": 99}, deck=d / "beam.bdf")
+
+
+def test_attachment_not_constrained_in_the_run(beam):
+    d, *_ = beam
+    message = refused(
+        "attachment grid 4 is not constrained in the run", d / "beam.op2", {"m": 4}, 4, deck=d / "beam.bdf"
+    )
+    assert message.startswith(str(d / "beam.bdf"))
+
+
+def test_mass_that_does_not_belong_to_the_modes(beam, tmp_path):
+    d, _, _, lam, shapes = beam
+    heavier = beam_deck(tip_conm2=False, cards=[lambda m: m.add_conm2(100, 7, 1.2 * TIP_MASS)])
+    heavier.write_bdf(str(tmp_path / "heavier.bdf"), size=16, is_double=True)
+    # with the grid point weight table: the rigid mass differs from it
+    refused("differs from the grid point weight generator table", d / "beam.op2", deck=tmp_path / "heavier.bdf")
+    # without it: the shapes are not mass-orthogonal; the message names the modes and the size
+    write_op2(tmp_path / "plain.op2", lam, shapes, GRIDS)
+    message = refused(
+        r"not mass-orthogonal .* at modes \d+, \d+", tmp_path / "plain.op2", deck=tmp_path / "heavier.bdf"
+    )
+    assert "MGG with 'matrices'" in message
+
+
+def test_free_free_run_is_refused_without_stiffness(beam, tmp_path):
+    d, _, _, lam, shapes = beam
+    rigid = np.zeros((shapes.shape[0], 1))
+    rigid[0::6] = 1.0  # the x translation of every grid, eigenvalue ~0
+    write_op2(tmp_path / "free.op2", np.r_[1e-6, lam], np.hstack([rigid, shapes]), GRIDS)
+    refused(r"a free-free run \(1 rigid-body modes below 0.01 Hz\)", tmp_path / "free.op2", deck=d / "beam.bdf")
+
+
+def test_buckling_eigenvectors_are_refused(beam):
+    """pyNastran's OP2 writer always writes analysis code 2 (modes), so the table of a read OP2 is
+    given the code a SOL 105 buckling run writes (8)."""
+    d, *_ = beam
+    op2 = read_op2_geom(str(d / "beam.op2"), log=quiet_log(), debug=None)
+    next(iter(op2.eigenvectors.values())).analysis_code = 8
+    with pytest.raises(NastranError, match="analysis code 8 .*expected SOL 103 modes"):
+        nastran._op2_modes(d / "beam.op2", op2)
+
+
+def test_coupled_mass_is_refused(beam, tmp_path):
+    d, *_ = beam
+    beam_deck(cards=[lambda m: m.add_param("COUPMASS", [1])]).write_bdf(str(tmp_path / "c.bdf"))
+    refused("PARAM,COUPMASS asks for coupled mass", d / "beam.op2", deck=tmp_path / "c.bdf")
+
+
+def split_deck(directory, include: str) -> None:
+    """A main deck (executive, case control, BEGIN BULK, INCLUDE) and its bulk data in bulk/part.bdf."""
+    (directory / "bulk").mkdir(exist_ok=True)
+    full = beam_deck()
+    bulk = BDF(log=quiet_log(), debug=None)
+    for attr in ("nodes", "elements", "properties", "materials", "masses", "spcs", "params", "methods"):
+        setattr(bulk, attr, getattr(full, attr))
+    bulk.write_bdf(str(directory / "bulk" / "part.bdf"), size=16, is_double=True, enddata=False, write_header=False)
+    (directory / "main.bdf").write_text(
+        "SOL 103\nCEND\nSUBCASE 1\n  METHOD = 1\n  SPC = 7\nBEGIN BULK\n" + f"INCLUDE '{include}'\nENDDATA\n"
+    )
+
+
+def test_include_inside_the_deck_folder(beam, tmp_path):
+    d, *_ = beam
+    split_deck(tmp_path, "bulk/part.bdf")
+    data = nastran.load_modal_data(d / "beam.op2", NODES, 1, deck=tmp_path / "main.bdf")
+    assert data.frequency == pytest.approx(closed_form_hz(), rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "include, match", [("../outside.bdf", "escapes the deck's folder"), ("bulk/none.bdf", "file not found")]
+)
+def test_include_escaping_or_missing(beam, tmp_path, include, match):
+    d, *_ = beam
+    (tmp_path / "deck").mkdir()
+    split_deck(tmp_path / "deck", include)
+    (tmp_path / "outside.bdf").write_text("GRID,1,,0.,0.,0.\n")
+    message = refused(f"INCLUDE '{include}'.*{match}", d / "beam.op2", deck=tmp_path / "deck" / "main.bdf")
+    assert message.startswith(str(tmp_path / "deck" / "main.bdf"))
