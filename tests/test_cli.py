@@ -66,9 +66,11 @@ def test_modes_lists_the_uars_bodies():
 def test_modes_of_a_nastran_file():
     out = csi("modes", UARS.parent / "solar_array.pch", "--attachment", "1")
     assert out.returncode == 0, out.stderr
-    assert "solar_array: 20 modes, mass 304.0 kg" in out.stdout
-    first = out.stdout.splitlines()[2].split()
-    assert first[:2] == ["1", "0.2500"] and first[5] == "0.480"  # 48 % of the array mass in z (data sheet)
+    assert "solar_array: 20 modes, mass 304 kg" in out.stdout
+    first = next(line for line in out.stdout.splitlines() if line.startswith("   1 ")).split()
+    # 7 significant digits, as an f06 prints them
+    assert first[:2] == ["1", "0.2500000"] and first[5] == "0.480"  # 48 % of the array mass in z (data sheet)
+    assert "shapes: solar_array.pch (punch $EIGENVECTOR, 20 modes)" in out.stdout
 
 
 def test_scenarios_lists_mls_scan():

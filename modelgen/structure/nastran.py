@@ -471,11 +471,9 @@ def _modes_in_model(
         raise NastranError(f"{path}: mode {k + 1} has zero generalised mass with the given mass (massless motion)")
     # phi_SI^T M_SI phi_SI = mass_scale length_scale^2 phi_file^T M_file phi_file (energy units)
     unit = generalised / (mass_scale * length_scale**2)
+    notes.append(f"shapes: generalised masses of the file's shapes {unit.min():.7g}..{unit.max():.7g}")
     if np.max(np.abs(unit - 1.0)) > ORTHOGONALITY_TOLERANCE:
-        notes.append(
-            f"shapes: renormalised to unit generalised mass (the file's generalised masses "
-            f"{unit.min():.7g}..{unit.max():.7g}: MAX or another normalisation)"
-        )
+        notes.append("shapes: renormalised to unit generalised mass (MAX or another normalisation in the file)")
     phi = phi / np.sqrt(generalised)
     gram = phi.T @ model.mass @ phi
     off = np.abs(gram - np.eye(gram.shape[0]))

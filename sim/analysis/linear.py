@@ -422,10 +422,10 @@ def modes(sys: control.StateSpace, top: int = 3) -> list[Mode]:
 
 
 def format_modes(ms: list[Mode]) -> str:
-    lines = [f"{'f [Hz]':>10} {'damping':>9}  participating states"]
+    lines = [f"{'f [Hz]':>14} {'damping':>9}  participating states"]
     for m in ms:
         parts = ", ".join(f"{lab} {w:.2f}" for lab, w in m.states)
-        lines.append(f"{m.frequency_hz:10.4g} {m.damping:9.4g}  {parts}")
+        lines.append(f"{m.frequency_hz:14.7g} {m.damping:9.4g}  {parts}")  # 7 digits: comparable with an f06
     return "\n".join(lines)
 
 
