@@ -663,6 +663,13 @@ def with_residual_compliance(craft: Spacecraft) -> Spacecraft:
         for axis, d in zip(j.axes, j.drives):
             if d.kind == "dynamic" and d.residual_compliance == AUTO:
                 value = 0.0
+                if isinstance(parent, FlexibleBody) and residual is None and parent.source:
+                    raise ModelError(
+                        parent.source,
+                        f"joint {j.name}",
+                        f"the drive at node {j.parent_node!r} needs the residual flexibility of {parent.name!r}, "
+                        f"which needs its stiffness matrix (KGG in 'matrices'); or set residual_compliance",
+                    )
                 if residual is not None:
                     a = np.array(j.orientation) @ np.array(axis)
                     value = float(a @ residual[parent.modal.node_index(j.parent_node)][3:, 3:] @ a)

@@ -1,0 +1,70 @@
+"""A description naming an ordinary SOL 103 run: OP2 + input deck, no hand-made files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_nastran_deck import GRIDS, X, beam_deck, beam_stiffness, closed_form_hz, hand_mass, solve, write_op2
+from test_spec_errors import GOOD
+
+from csisynth.modelgen.contract.errors import ModelError
+from csisynth.modelgen.description import spec
+
+NASTRAN_BODY = """modal_data = "run/beam.op2"
+deck = "run/beam.bdf"
+attachment_grid = 1
+max_frequency = 1000.0
+nastran_grids = { root = 1, n2 = 7 }"""
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    (tmp_path / "run").mkdir()
+    beam_deck().write_bdf(str(tmp_path / "run" / "beam.bdf"), size=16, is_double=True)
+    lam, shapes = solve(hand_mass(), beam_stiffness(), np.arange(6))
+    write_op2(tmp_path / "run" / "beam.op2", lam, shapes, GRIDS)
+    return tmp_path
+
+
+def description(run_dir, body=NASTRAN_BODY):
+    path = run_dir / "probe.toml"
+    path.write_text(GOOD.replace('modal_data = "boom.npz"', body))
+    return path
+
+
+def test_op2_and_deck_make_a_flexible_body(run_dir):
+    boom = spec.load(description(run_dir)).flexible_bodies[0]
+    expected = closed_form_hz()
+    # OP2 eigenvalues are 32-bit: 3e-8 in frequency
+    assert boom.modal.frequency == pytest.approx(expected[expected <= 1000.0], rel=1e-6)
+    assert boom.nodes == ("root", "n2")
+    assert boom.modal.node_positions[1] == pytest.approx([X[-1], 0.0, 0.0])
+    assert any(s.startswith("geometry: beam.bdf") for s in boom.modal.sources)
+
+
+@pytest.mark.parametrize(
+    "old, new, match",
+    [
+        ('deck = "run/beam.bdf"', 'deck = "run/none.bdf"', r"flexible_body\[0\]\.deck: file not found"),
+        ("attachment_grid = 1", 'attachment_grid = 1\nattachment_grids = "1"', "expected a list of positive grid ids"),
+        ("attachment_grid = 1", 'attachment_grid = 1\nmass_matrix = "M;GG"', "is not a NASTRAN matrix name"),
+        ("n2 = 7", "n2 = 70", "node 'n2' grid 70 is not in the model's grids"),
+    ],
+    ids=["missing deck", "grids not a list", "bad matrix name", "unknown grid"],
+)
+def test_bad_nastran_keys(run_dir, old, new, match):
+    with pytest.raises(ModelError, match=match) as info:
+        spec.load(description(run_dir, NASTRAN_BODY.replace(old, new)))
+    assert "\n" not in str(info.value)
+
+
+def test_a_drive_on_a_body_without_stiffness_asks_for_kgg(run_dir):
+    text = description(run_dir).read_text()
+    dynamic = text.replace(
+        'kind = "kinematic"\ndriver = { kind = "sine", amplitude = 0.1, frequency = 0.2 }',
+        'kind = "dynamic"\ngear_ratio = 100.0\nstiffness = 1000.0\ndamping = 1.0',
+    )
+    assert dynamic != text
+    (run_dir / "probe.toml").write_text(dynamic)
+    with pytest.raises(ModelError, match=r"joint pan: the drive at node 'n2' needs the residual flexibility .*KGG"):
+        spec.load(run_dir / "probe.toml")
