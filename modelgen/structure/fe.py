@@ -402,5 +402,9 @@ def effective_mass_fractions(data: ModalData) -> tuple[np.ndarray, np.ndarray]:
     With all modes the translational sum is the fraction of the mass that is not on the clamped
     node (the clamped node's share never participates)."""
     translation = data.translation_participation.T**2 / data.mass
-    rotation = data.rotation_participation.T**2 / np.diag(data.inertia)
+    inertia = np.diag(data.inertia)
+    # an axis without inertia (point masses on it) has no rotational participation either
+    rotation = np.divide(
+        data.rotation_participation.T**2, inertia, out=np.zeros_like(data.rotation_participation.T), where=inertia > 0
+    )
     return translation, rotation

@@ -9,7 +9,7 @@ from csisynth.modelgen.structure.fe import effective_mass_fractions
 
 
 def _vector(v) -> str:
-    return "[" + ", ".join(f"{x:.7g}" for x in np.ravel(v)) + "]"
+    return "[" + ", ".join(f"{x + 0.0:.7g}" for x in np.ravel(v)) + "]"  # + 0.0: no "-0"
 
 
 def format_modes(bodies: tuple[FlexibleBody, ...]) -> str:
