@@ -400,7 +400,8 @@ _MATRIX_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,7}\Z")  # a NASTRAN data bloc
 
 
 def _nastran_files(t: _Table, base: Path) -> dict:
-    """The optional NASTRAN keys of a flexible body: deck, matrices (and their names), attachment_grids."""
+    """The optional NASTRAN keys of a flexible body: deck, matrices (and their names), attachment_grids,
+    craig_bampton (modal_data is then a Craig-Bampton model: boundary grids plus fixed-interface modes)."""
     out = {}
     for key in ("deck", "matrices"):
         rel = t.get(key, None, kind="str")
@@ -415,6 +416,10 @@ def _nastran_files(t: _Table, base: Path) -> dict:
             if not _MATRIX_NAME.match(name):
                 raise ModelError(t.source, t.key(key), f"{name!r} is not a NASTRAN matrix name (1-8 letters/digits)")
             out[key] = name
+    if t.get("craig_bampton", False, kind="bool"):
+        if "matrices" in out:
+            raise ModelError(t.source, t.key("matrices"), "a Craig-Bampton model's matrices are its modal_data file")
+        out["craig_bampton"] = True
     grids = t.get("attachment_grids", None, kind="any")
     if grids is not None:
         if (

@@ -54,6 +54,9 @@ class FEModel:
     units_note   provenance text passed on to :class:`ModalData`
     clamped_grids  further node ids clamped with the attachment node (a multi-grid interface that
                    moves as one rigid body with the attachment node)
+    modal_coordinates  number of generalised DOF after the 6g grid DOF: the fixed-interface modes
+                   of a Craig-Bampton model, whose grids are its boundary grids (they take no
+                   part in rigid-body motion: the constraint modes carry it)
     """
 
     grid_ids: np.ndarray
@@ -64,6 +67,7 @@ class FEModel:
     attachment: str
     units_note: str = field(default="SI")
     clamped_grids: tuple[int, ...] = ()
+    modal_coordinates: int = 0
 
     def index(self, grid_id: int) -> int:
         """Position of a node id in ``grid_ids``; ValueError for an unknown id."""
@@ -306,7 +310,9 @@ def mass_normalised(mass: np.ndarray, shapes: np.ndarray) -> np.ndarray:
 def rigid_body_modes(model: FEModel) -> np.ndarray:
     """R (6g, 6): node motions for unit translations x, y, z and unit rotations about
     x, y, z of the attachment point (translation of node i under rotation: theta x r_i)."""
-    return rigid_body_motions(model.positions)
+    R = np.zeros((model.mass.shape[0], 6))
+    R[: 6 * len(model.grid_ids)] = rigid_body_motions(model.positions)
+    return R
 
 
 def rigid_body_motions(positions: np.ndarray) -> np.ndarray:
@@ -373,7 +379,7 @@ def modal_data(model: FEModel, modes: Modes, damping_ratio: float, second_order:
     grids = [model.node_names[name] for name in names]
     rows = np.array([model.dofs(g) for g in grids])  # (k, 6)
     second = None
-    if second_order:
+    if second_order and not model.modal_coordinates:  # needs the physical DOF of every mass
         g = len(model.grid_ids)
         translations = modes.shapes.reshape(g, 6, -1)[:, 0:3, :]
         second = lumped_second_order_invariants(nodal_translational_masses(model), model.positions, translations)

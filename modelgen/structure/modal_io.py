@@ -24,7 +24,8 @@ def load(
     """Modal data from ``path``; any problem is a :class:`ModelError` naming the file and key.
 
     ``nastran_files`` passes the keyword arguments ``deck``, ``matrices``, ``mass_matrix``,
-    ``stiffness_matrix`` and ``attachment_grids`` of :func:`nastran.load_modal_data`."""
+    ``stiffness_matrix`` and ``attachment_grids`` of :func:`nastran.load_modal_data`; with
+    ``craig_bampton`` true, ``path`` holds a Craig-Bampton model (:func:`nastran.load_craig_bampton`)."""
     suffix = path.suffix.lower()
     if suffix == ".npz":
         try:
@@ -36,14 +37,11 @@ def load(
 
         if not grids or not attachment:
             raise ModelError(source, key, "NASTRAN modal data needs 'attachment_grid' and a [nastran_grids] table")
+        options = dict(nastran_files or {})
+        reader = nastran.load_craig_bampton if options.pop("craig_bampton", False) else nastran.load_modal_data
         try:
-            data = nastran.load_modal_data(
-                path,
-                nodes=grids,
-                attachment=attachment,
-                length_scale=length_scale,
-                mass_scale=mass_scale,
-                **(nastran_files or {}),
+            data = reader(
+                path, nodes=grids, attachment=attachment, length_scale=length_scale, mass_scale=mass_scale, **options
             )
         except nastran.NastranError as exc:
             raise ModelError(source, key, str(exc)) from None

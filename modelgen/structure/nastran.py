@@ -233,6 +233,90 @@ def _load(
     return dataclasses.replace(data, sources=tuple(sources))
 
 
+def load_craig_bampton(
+    path,
+    nodes: dict[str, int],
+    attachment: int,
+    *,
+    deck=None,
+    mass_matrix: str = "MAAX",
+    stiffness_matrix: str = "KAAX",
+    attachment_grids=None,
+    length_scale: float = 1.0,
+    mass_scale: float = 1.0,
+    damping_ratio: float = 0.005,
+    max_frequency_hz: float | None = None,
+) -> ModalData:
+    """Modal data of a Craig-Bampton model (boundary grids plus fixed-interface modes).
+
+    The matrices (``PARAM,EXTOUT`` / ``EXTSEOUT``: MAAX/KAAX) order the DOF as the boundary grids
+    (ascending ids, T1 T2 T3 R1 R2 R3 in their CD systems) then the modal coordinates (SPOINTs in a
+    DMIG punch, ascending). Boundary grid positions: the GRIDS matrix of an OP4 (basic), or the
+    ``deck`` for a DMIG punch. The boundary grid ``attachment`` (and ``attachment_grids``) is clamped:
+    the cantilever root; the other boundary grids are free and may be named nodes, where the
+    constraint modes give the exact static flexibility, so the residual flexibility there is exact.
+
+    Parameters and returns as :func:`load_modal_data` (units the same way); the second-order
+    invariants need every physical DOF and are not available from a Craig-Bampton model.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise NastranError(f"{path}: file not found")
+    sources = [f"Craig-Bampton: {path.name} ({mass_matrix}/{stiffness_matrix}, boundary grids and modal coordinates)"]
+    try:
+        if path.suffix.lower() == ".op4":
+            matrices = _read_op4(path)
+            geo = _op4_geometry(path, matrices)
+            sources.append(f"geometry: {path.name} (GRIDS matrix of the boundary grids, basic frame)")
+        else:
+            if deck is None:
+                raise NastranError(f"{path}: a Craig-Bampton DMIG punch needs 'deck' for the boundary grid positions")
+            dmigs = _dmig_cards(path)
+            if mass_matrix not in dmigs:
+                raise NastranError(
+                    f"{path}: matrix {mass_matrix} missing (found: {', '.join(sorted(dmigs)) or 'none'})"
+                )
+            points = {(int(g), int(c)) for g, c in dmigs[mass_matrix].GCi} | {
+                (int(g), int(c)) for g, c in dmigs[mass_matrix].GCj
+            }
+            boundary = sorted({g for g, c in points if c > 0})
+            scalars = sorted({g for g, c in points if c == 0})
+            full = decks.geometry(decks.read_deck(deck), Path(deck))
+            missing = sorted(set(boundary) - set(full.grid_ids.tolist()))
+            if missing:
+                raise NastranError(f"{path}: boundary grids {missing[:5]} are not GRIDs of {Path(deck).name}")
+            keep = np.searchsorted(full.grid_ids, boundary)
+            geo = Geometry(
+                full.source, full.grid_ids[keep], full.coordinates[keep], full.displacement_axes[keep], {}, 1.0
+            )
+            rows = {(g, c): 6 * i + c - 1 for i, g in enumerate(boundary) for c in range(1, 7)}
+            rows.update({(q, 0): 6 * len(boundary) + k for k, q in enumerate(scalars)})
+            matrices = _dmig_matrices(path, dmigs, rows)
+            sources.append(f"geometry: {Path(deck).name} (the boundary grids)")
+    except DeckError as exc:
+        raise NastranError(str(exc)) from None
+    mass = _require(path, matrices, mass_matrix)
+    stiffness = _require(path, matrices, stiffness_matrix)
+    n_boundary = 6 * geo.grid_ids.size
+    n_modal = mass.shape[0] - n_boundary
+    if n_modal < 0 or mass.shape != stiffness.shape:
+        raise NastranError(
+            f"{path}: {mass_matrix} is {mass.shape[0]} x {mass.shape[1]} and {stiffness_matrix} "
+            f"{stiffness.shape[0]} x {stiffness.shape[1]}; expected 6 x {geo.grid_ids.size} boundary DOF plus modal DOF"
+        )
+    T = scipy.linalg.block_diag(geo.to_basic(), np.eye(n_modal))
+    mass = _to_basic(path, mass_matrix, mass, T)
+    stiffness = _to_basic(path, stiffness_matrix, stiffness, T)
+    interface = _interface(path, geo, attachment, attachment_grids if attachment_grids is not None else (attachment,))
+    model = _fe_model(path, geo, mass, stiffness, nodes, attachment, interface, length_scale, mass_scale, n_modal)
+    modes = _computed(path, model, max_frequency_hz)
+    sources.append(f"shapes: computed from {mass_matrix}/{stiffness_matrix} with grid {attachment} clamped")
+    sources.append(_check_eigen(path, model, modes))
+    data = structure.modal_data(model, modes, damping_ratio, second_order=False)
+    _check_residual(path, data)
+    return dataclasses.replace(data, sources=tuple(sources))
+
+
 def _computed(path: Path, model: FEModel, max_frequency_hz) -> Modes:
     try:
         return structure.cantilever_modes(model, max_frequency_hz)
@@ -253,30 +337,42 @@ def _read_op4(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _read_dmig(path: Path, geo: Geometry) -> dict[str, np.ndarray]:
-    """The real DMIG matrices of a punch file (PARAM,EXTOUT,DMIGPCH) on the g-set rows of ``geo``."""
+def _dmig_cards(path: Path) -> dict:
     cards = BDF(log=quiet_log(), debug=None)
     try:
         cards.read_bdf(str(path), xref=False, punch=True, encoding="latin-1")
     except Exception as exc:  # noqa: BLE001  (pyNastran raises many types on a malformed file)
         raise NastranError(f"{path}: not a readable DMIG punch file ({one_line(exc)})") from None
-    row = {int(g): 6 * i for i, g in enumerate(geo.grid_ids)}
-    n = 6 * geo.grid_ids.size
-    out = {}
     for name, dmig in cards.dmig.items():
         if dmig.is_complex:
             raise NastranError(f"{path}: DMIG {name} is complex; expected a real matrix")
+    return cards.dmig
+
+
+def _dmig_matrices(path: Path, dmigs: dict, rows: dict[tuple[int, int], int]) -> dict[str, np.ndarray]:
+    """Dense matrices of DMIG cards on the rows ``(point, component) -> row``."""
+    n = len(rows)
+    out = {}
+    for name, dmig in dmigs.items():
         a = np.zeros((n, n))
         for (gj, cj), (gi, ci), value in zip(dmig.GCj, dmig.GCi, dmig.Real):
-            for g, c in ((gj, cj), (gi, ci)):
-                if int(g) not in row or not 1 <= int(c) <= 6:
-                    raise NastranError(f"{path}: DMIG {name}: point {g} component {c} is not a GRID DOF of the model")
-            i, j = row[int(gi)] + int(ci) - 1, row[int(gj)] + int(cj) - 1
+            for point in ((int(gj), int(cj)), (int(gi), int(ci))):
+                if point not in rows:
+                    raise NastranError(
+                        f"{path}: DMIG {name}: point {point[0]} component {point[1]} is not a DOF of the model"
+                    )
+            i, j = rows[int(gi), int(ci)], rows[int(gj), int(cj)]
             a[i, j] = value
             if dmig.matrix_form == 6:  # symmetric: one triangle given
                 a[j, i] = value
         out[name.strip()] = a
     return out
+
+
+def _read_dmig(path: Path, geo: Geometry) -> dict[str, np.ndarray]:
+    """The real DMIG matrices of a punch file (PARAM,EXTOUT,DMIGPCH) on the g-set rows of ``geo``."""
+    rows = {(int(g), c): 6 * i + c - 1 for i, g in enumerate(geo.grid_ids) for c in range(1, 7)}
+    return _dmig_matrices(path, _dmig_cards(path), rows)
 
 
 def _read_matrices(path: Path, geo: Geometry) -> dict[str, np.ndarray]:
@@ -343,9 +439,17 @@ def _dof_scale(n_grids: int, length_scale: float) -> np.ndarray:
 
 
 def _fe_model(
-    path: Path, geo: Geometry, mass: np.ndarray, stiffness: np.ndarray | None, nodes: dict[str, int],
-    attachment: int, interface: tuple[int, ...], length_scale: float, mass_scale: float,
-) -> FEModel:  # fmt: skip
+    path: Path,
+    geo: Geometry,
+    mass: np.ndarray,
+    stiffness: np.ndarray | None,
+    nodes: dict[str, int],
+    attachment: int,
+    interface: tuple[int, ...],
+    length_scale: float,
+    mass_scale: float,
+    modal_coordinates: int = 0,
+) -> FEModel:
     """FEModel in SI, after checking node ids and the definiteness of M and K."""
     grid_ids = geo.grid_ids
     names = {name: int(g) for name, g in nodes.items()}
@@ -361,7 +465,11 @@ def _fe_model(
             )
     # Energy is invariant: q_SI = D q_file with D = diag(length for translations, 1 for rotations),
     # and energy scales by mass * length^2, so A_SI = mass * length^2 * D^-1 A_file D^-1.
-    inverse = 1.0 / _dof_scale(grid_ids.size, length_scale)
+    # Craig-Bampton modal coordinates with M_qq = I keep it in SI: q_SI = sqrt(mass) length q_file
+    scale = np.r_[
+        _dof_scale(grid_ids.size, length_scale), np.full(modal_coordinates, np.sqrt(mass_scale) * length_scale)
+    ]
+    inverse = 1.0 / scale
     energy = mass_scale * length_scale**2
 
     def si(a):
@@ -379,6 +487,7 @@ def _fe_model(
             f"{f', WTMASS {geo.wtmass:g}' if geo.wtmass != 1.0 else ''}); frame: basic, origin at grid {attachment}"
         ),
         clamped_grids=interface[1:],
+        modal_coordinates=modal_coordinates,
     )
     _check_definite(path, model)
     return model
@@ -510,16 +619,24 @@ def _check_eigen(path: Path, model: FEModel, modes: Modes) -> str:
 
 
 def _check_residual(path: Path, data: ModalData) -> None:
-    """Each node's residual flexibility must be symmetric positive semi-definite."""
-    for name, block in zip(data.node_names, data.node_residual_flexibility):
-        scale = max(np.max(np.abs(block)), 1e-300)
+    """Each node's residual flexibility must be symmetric positive semi-definite, to rounding of
+    the static compliance it is the remainder of."""
+    phi = np.concatenate([data.node_translation, data.node_rotation], axis=1)
+    kept = np.einsum("kin,kjn->kij", phi / (2 * np.pi * data.frequency) ** 2, phi)
+    for name, block, static in zip(data.node_names, data.node_residual_flexibility, block_sum(data, kept)):
+        scale = np.max(np.abs(static))
         lowest = np.linalg.eigvalsh(block)[0]
-        # the residual is K^-1 minus the kept modes: float32 shapes leave ~1e-6 of it as noise
+        # the residual is K^-1 minus the kept modes: float32 shapes leave ~1e-6 of K^-1 as noise
         if lowest < -1e-5 * scale:
             raise NastranError(
                 f"{path}: the residual flexibility at node {name!r} has a negative eigenvalue "
-                f"{lowest:.3g} (of {scale:.3g}): the modes do not belong to {STIFFNESS}"
+                f"{lowest:.3g} (static compliance {scale:.3g}): the modes do not belong to the stiffness"
             )
+
+
+def block_sum(data: ModalData, kept: np.ndarray) -> np.ndarray:
+    """The static compliance at the nodes: residual flexibility plus the kept modes' (k, 6, 6)."""
+    return data.node_residual_flexibility + kept
 
 
 def _check_gpwg(path: Path, op2: OP2, geo: Geometry, mass: np.ndarray) -> str:
