@@ -474,3 +474,19 @@ def test_include_escaping_or_missing(beam, tmp_path, include, match):
     (tmp_path / "outside.bdf").write_text("GRID,1,,0.,0.,0.\n")
     message = refused(f"INCLUDE '{include}'.*{match}", d / "beam.op2", deck=tmp_path / "deck" / "main.bdf")
     assert message.startswith(str(tmp_path / "deck" / "main.bdf"))
+
+
+def test_positive_semi_definite_mass_from_an_op4_is_solved(beam, tmp_path):
+    """The lumped MGG has massless rotations: the modes come from the massless DOF condensed out."""
+    _, M, K, lam, _ = beam
+    grids = np.column_stack([GRIDS, X, np.zeros_like(X), np.zeros_like(X)]).astype(float)
+    write_op4(
+        str(tmp_path / "lumped.op4"),
+        {"MGG": (6, M), "KGG": (6, K), "GRIDS": (2, grids)},
+        precision="double",
+        is_binary=False,
+    )
+    data = nastran.load_modal_data(tmp_path / "lumped.op4", NODES, 1)
+    # the same condensation as the test's own solve, in another order: rounding of K (1e-12)
+    assert data.frequency == pytest.approx(np.sqrt(lam) / (2 * np.pi), rel=1e-10)
+    assert data.frequency == pytest.approx(closed_form_hz(), rel=1e-10)
