@@ -490,3 +490,58 @@ def test_positive_semi_definite_mass_from_an_op4_is_solved(beam, tmp_path):
     # the same condensation as the test's own solve, in another order: rounding of K (1e-12)
     assert data.frequency == pytest.approx(np.sqrt(lam) / (2 * np.pi), rel=1e-10)
     assert data.frequency == pytest.approx(closed_form_hz(), rel=1e-10)
+
+
+def test_conm1_and_cmass2_on_a_rotated_displacement_system(tmp_path):
+    """CONM1 (6 x 6 in basic) at grid 4; CMASS2 on component 2 of grid 3, whose CD is rotated 30 deg
+    about z: that mass acts along the CD y axis (-sin 30, cos 30, 0) in basic."""
+    conm1 = np.diag([2.0, 2.0, 2.0, 0.1, 0.2, 0.3])
+    conm1[0, 4] = conm1[4, 0] = 0.05
+
+    def cards(m):
+        m.add_cord2r(9, [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [C30, S30, 0.0])
+        m.nodes[3].cd = 9
+        m.add_conm1(200, 4, conm1)
+        m.add_cmass2(201, 0.7, [3, None], 2, None)
+
+    beam_deck(cards=[cards]).write_bdf(str(tmp_path / "extra.bdf"), size=16, is_double=True)
+    model = decks.read_deck(tmp_path / "extra.bdf")
+    added = decks.lumped_mass(model, decks.geometry(model, tmp_path / "extra.bdf")) - hand_mass()
+    expected = np.zeros_like(added)
+    expected[18:24, 18:24] = conm1
+    axis = np.array([-S30, C30, 0.0])
+    expected[12:15, 12:15] = 0.7 * np.outer(axis, axis)
+    # CORD2R 9 from points written with 11 significant digits
+    assert np.abs(added - expected).max() <= 1e-10
+
+
+def skewed_quad(m):
+    m.add_grid(50, [0.0, 0.5, 0.0])
+    m.add_grid(51, [0.0, 0.7, 0.3])
+    m.add_cquad4(300, 2, [1, 2, 51, 50])
+    m.add_pshell(2, mid1=1, t=0.001)
+
+
+@pytest.mark.parametrize(
+    "card, match",
+    [
+        (skewed_quad, "CQUAD4 300 is not a parallelogram"),
+        (lambda m: m.add_nsm1(5, "PBAR", 0.1, [1]), "NSM1 cards are not assembled"),
+        (lambda m: m.add_celas2(400, 1e3, [2, 3], 1, 1), None),  # massless springs are fine
+        (
+            lambda m: (m.add_ctetra(500, 3, [1, 2, 3, 50]), m.add_psolid(3, 1), m.add_grid(50, [0.0, 0.5, 0.0])),
+            "CTETRA 500: its lumped mass is not assembled",
+        ),
+    ],
+    ids=["skewed quad", "NSM1", "spring", "solid"],
+)
+def test_mass_cards_that_are_refused(tmp_path, card, match):
+    beam_deck(cards=[card]).write_bdf(str(tmp_path / "m.bdf"))
+    model = decks.read_deck(tmp_path / "m.bdf")
+    geo = decks.geometry(model, tmp_path / "m.bdf")
+    if match is None:
+        assert np.abs(decks.lumped_mass(model, geo)[:42, :42] - hand_mass()).max() <= 1e-14 * hand_mass().max()
+        return
+    with pytest.raises(decks.DeckError, match=match) as info:
+        decks.lumped_mass(model, geo)
+    assert str(info.value).startswith(str(tmp_path / "m.bdf")) and "\n" not in str(info.value)

@@ -293,7 +293,8 @@ def lumped_mass(model: BDF, geo: Geometry) -> np.ndarray:
             if cid and not model.coords[cid].type.endswith("R"):
                 raise DeckError(f"{src}: {label}: CID {cid} is not rectangular")
             B = np.kron(np.eye(2), beta)
-            M[np.ix_(r, r)] += B.T @ np.asarray(elem.mass_matrix, dtype=float) @ B
+            lower = np.tril(np.asarray(elem.mass_matrix, dtype=float))  # pyNastran keeps M11, M21, ... M66
+            M[np.ix_(r, r)] += B.T @ (lower + np.tril(lower, -1).T) @ B
         elif elem.type in ("CMASS1", "CMASS2"):
             a = np.zeros(n)
             for sign, nid, component in ((1.0, elem.nodes[0], elem.c1), (-1.0, elem.nodes[1], elem.c2)):
