@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_nastran_deck import GRIDS, X, beam_deck, beam_stiffness, closed_form_hz, hand_mass, solve, write_op2
+from test_cli import csi
 from test_spec_errors import GOOD
 
 from csisynth.modelgen.contract.errors import ModelError
@@ -68,3 +69,20 @@ def test_a_drive_on_a_body_without_stiffness_asks_for_kgg(run_dir):
     (run_dir / "probe.toml").write_text(dynamic)
     with pytest.raises(ModelError, match=r"joint pan: the drive at node 'n2' needs the residual flexibility .*KGG"):
         spec.load(run_dir / "probe.toml")
+
+
+def test_csi_modes_of_an_op2_with_geometry_matches_the_f06_digits(tmp_path):
+    """`csi modes run.op2 --attachment 1`: an OP2 written with PARAM,POST,-1 alone; the table gives
+    the frequencies with 7 significant digits and names the source of every ingredient."""
+    lam, shapes = solve(hand_mass(), beam_stiffness(), np.arange(6))
+    write_op2(tmp_path / "run.op2", lam, shapes, GRIDS, geometry=beam_deck())
+    out = csi("modes", tmp_path / "run.op2", "--attachment", "1", "--max-frequency", "1000")
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines() if line[:4].strip().isdigit()]
+    printed = np.array([float(r[1]) for r in rows])
+    expected = closed_form_hz()
+    # 7 significant digits printed: agreement to 5e-7 of each frequency (+ 32-bit eigenvalues)
+    assert printed == pytest.approx(expected[expected <= 1000.0], rel=1e-6)
+    assert all(len(r[1].replace(".", "").lstrip("0")) >= 7 for r in rows)
+    for ingredient in ("geometry: run.op2", "mass: run.op2", "shapes: run.op2", "stiffness: none", "units: SI"):
+        assert ingredient in out.stdout
