@@ -98,6 +98,10 @@ def test_deck_dmig_and_punch_give_the_op4_data(appendage):
     # ~0.1 of K^-1 at the nodes: observed 4e-3; 1e-2 is the test of that path's residual.
     assert_same(data, reference, rtol=1e-9, residual_rtol=1e-2)
     assert "mass: matrices.pch (MGG)" in "\n".join(data.sources)
+    # NASTRAN punches the DMIG and the eigenvectors into one .pch: the same data from it
+    (d / "run.pch").write_text((d / "matrices.pch").read_text() + (d / "modes.pch").read_text())
+    both = load(name, d / "run.pch", deck=d / "model.bdf", matrices=d / "run.pch")
+    assert_same(both, data, rtol=1e-14)
 
 
 def test_op2_with_geometry_and_op4_matrices_give_the_op4_data(appendage):

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass
+from io import StringIO
 from pathlib import Path
 
 import numpy as np
@@ -337,10 +338,24 @@ def _read_op4(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def _dmig_lines(path: Path) -> str:
+    """The DMIG cards of a punch file, without the other output NASTRAN punches into the same file
+    (DISP(PUNCH) eigenvectors): each DMIG card and its continuation lines, up to the next comment."""
+    kept, inside = [], False
+    for line in path.read_text(errors="replace").splitlines():
+        if line.upper().startswith("DMIG"):
+            inside = True
+        elif line.startswith("$") or (line[:1].isalpha() and not line.upper().startswith("DMIG")):
+            inside = False
+        if inside:
+            kept.append(line)
+    return "\n".join(kept) + "\n"
+
+
 def _dmig_cards(path: Path) -> dict:
     cards = BDF(log=quiet_log(), debug=None)
     try:
-        cards.read_bdf(str(path), xref=False, punch=True, encoding="latin-1")
+        cards.read_bdf(StringIO(_dmig_lines(path)), xref=False, punch=True)
     except Exception as exc:  # noqa: BLE001  (pyNastran raises many types on a malformed file)
         raise NastranError(f"{path}: not a readable DMIG punch file ({one_line(exc)})") from None
     for name, dmig in cards.dmig.items():
