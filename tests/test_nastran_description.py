@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_nastran_deck import GRIDS, X, beam_deck, beam_stiffness, closed_form_hz, hand_mass, solve, write_op2
 from test_cli import csi
+from test_nastran_deck import GRIDS, X, beam_deck, beam_stiffness, closed_form_hz, hand_mass, solve, write_op2
 from test_spec_errors import GOOD
 
 from csisynth.modelgen.contract.errors import ModelError
