@@ -9,6 +9,7 @@ symbols, file names and signal labels.
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -342,6 +343,7 @@ def _flexible(t: _Table, base: Path) -> FlexibleBody:
         attachment=t.get("attachment_grid", 0, kind="any"),
         length_scale=t.get("length_scale", 1.0, kind="positive"),
         mass_scale=t.get("mass_scale", 1.0, kind="positive"),
+        nastran_files=_nastran_files(t, base),
     )
     cutoff = t.get("max_frequency", 16.0, kind="positive")
     modal = modal.truncated(cutoff)
@@ -360,6 +362,44 @@ def _flexible(t: _Table, base: Path) -> FlexibleBody:
         check_identifier(str(path), "node_names", n)
     t.finish()
     return FlexibleBody(name=name, modal=modal, source=str(path))
+
+
+_MATRIX_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,7}\Z")  # a NASTRAN data block / DMIG name
+
+
+def _nastran_files(t: _Table, base: Path) -> dict:
+    """The optional NASTRAN keys of a flexible body: deck, matrices (and their names), attachment_grids,
+    craig_bampton (modal_data is then a Craig-Bampton model: boundary grids plus fixed-interface modes)."""
+    out = {}
+    for key in ("deck", "matrices"):
+        rel = t.get(key, None, kind="str")
+        if rel is not None:
+            path = (base / rel).resolve()
+            if not path.is_file():
+                raise ModelError(t.source, t.key(key), f"file not found: {path}")
+            out[key] = path
+    for key in ("mass_matrix", "stiffness_matrix"):
+        name = t.get(key, None, kind="str")
+        if name is not None:
+            if not _MATRIX_NAME.match(name):
+                raise ModelError(t.source, t.key(key), f"{name!r} is not a NASTRAN matrix name (1-8 letters/digits)")
+            out[key] = name
+    if t.get("craig_bampton", False, kind="bool"):
+        if "matrices" in out:
+            raise ModelError(t.source, t.key("matrices"), "a Craig-Bampton model's matrices are its modal_data file")
+        out["craig_bampton"] = True
+    grids = t.get("attachment_grids", None, kind="any")
+    if grids is not None:
+        if (
+            not isinstance(grids, list)
+            or not grids
+            or any(isinstance(g, bool) or not isinstance(g, int) or g <= 0 for g in grids)
+        ):
+            raise ModelError(
+                t.source, t.key("attachment_grids"), f"expected a list of positive grid ids, got {grids!r}"
+            )
+        out["attachment_grids"] = tuple(grids)
+    return out
 
 
 def _replace(obj, **changes):
@@ -594,6 +634,13 @@ def with_residual_compliance(craft: Spacecraft) -> Spacecraft:
         for axis, d in zip(j.axes, j.drives):
             if d.kind == "dynamic" and d.residual_compliance == AUTO:
                 value = 0.0
+                if isinstance(parent, FlexibleBody) and residual is None and parent.source:
+                    raise ModelError(
+                        parent.source,
+                        f"joint {j.name}",
+                        f"the drive at node {j.parent_node!r} needs the residual flexibility of {parent.name!r}, "
+                        f"which needs its stiffness matrix (KGG in 'matrices'); or set residual_compliance",
+                    )
                 if residual is not None:
                     a = np.array(j.orientation) @ np.array(axis)
                     value = float(a @ residual[parent.modal.node_index(j.parent_node)][3:, 3:] @ a)
