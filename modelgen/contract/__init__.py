@@ -3,28 +3,42 @@
 Both import it; the runtime imports nothing else from the compiler. It holds the label
 grammar (:class:`Label`), the vector layouts (:class:`SignalTable`), what the compiler
 records about blocks, drivers and flexible bodies (descriptors), the toolchain facts
-(:mod:`.toolchain`) and the :class:`Manifest` that carries them in ``manifest.json``.
+(:mod:`.toolchain`), the :class:`Manifest` that carries them in ``manifest.json``, and the
+error classes (:mod:`.errors`).
+
+The names load on first use (PEP 562): ``csi --help`` imports the error classes alone.
 """
 
-from csisynth.modelgen.contract import toolchain
-from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, FlexibleBodyDescriptor
-from csisynth.modelgen.contract.errors import PlantError
-from csisynth.modelgen.contract.labels import Label, LabelError
-from csisynth.modelgen.contract.manifest import MANIFEST_VERSION, BuildTiming, Manifest, ManifestError
-from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
+from __future__ import annotations
 
-__all__ = [
-    "MANIFEST_VERSION",
-    "BlockDescriptor",
-    "BuildTiming",
-    "DriverDescriptor",
-    "FlexibleBodyDescriptor",
-    "Label",
-    "LabelError",
-    "Manifest",
-    "ManifestError",
-    "PlantError",
-    "SignalEntry",
-    "SignalTable",
-    "toolchain",
-]
+import importlib
+
+_WHERE = {
+    "MANIFEST_VERSION": "manifest",
+    "BlockDescriptor": "descriptors",
+    "BuildTiming": "manifest",
+    "DriverDescriptor": "descriptors",
+    "FlexibleBodyDescriptor": "descriptors",
+    "Label": "labels",
+    "LabelError": "labels",
+    "Manifest": "manifest",
+    "ManifestError": "manifest",
+    "PlantError": "errors",
+    "SignalEntry": "tables",
+    "SignalTable": "tables",
+}
+__all__ = [*sorted(_WHERE), "toolchain"]
+
+
+def __getattr__(name: str):
+    if name == "toolchain":
+        return importlib.import_module(f"{__name__}.toolchain")
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    globals()[name] = value  # once loaded, an ordinary attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
