@@ -545,3 +545,12 @@ def test_mass_cards_that_are_refused(tmp_path, card, match):
     with pytest.raises(decks.DeckError, match=match) as info:
         decks.lumped_mass(model, geo)
     assert str(info.value).startswith(str(tmp_path / "m.bdf")) and "\n" not in str(info.value)
+
+
+def test_an_inch_pound_deck_read_in_metres_is_refused(beam, tmp_path):
+    d, *_ = beam
+    beam_deck(cards=[lambda m: m.add_param("WTMASS", [0.00259])]).write_bdf(str(tmp_path / "in.bdf"))
+    message = refused(
+        "the deck is in inch-pound units; set length_scale = 0.0254", d / "beam.op2", deck=tmp_path / "in.bdf"
+    )
+    assert "mass_scale = 175.1268" in message

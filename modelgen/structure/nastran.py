@@ -63,6 +63,9 @@ EIGEN_RESIDUAL_TOLERANCE = 1e-5  # backward error ||K phi - lam M phi|| / (||K||
 # The GPWG table is written in 32-bit floats (6e-8); the issue asks for 1e-6 agreement.
 GPWG_TOLERANCE = 1e-6
 RIGID_BODY_HZ = 1e-2  # modes below this are rigid-body modes of a free-free run
+# PARAM,WTMASS = 1/g turns weight into mass: 1/386.0886 in/s^2 or 1/32.17405 ft/s^2 mark an inch- or
+# foot-pound deck, whose lengths are not metres (slug/lbf s^2 per in masses: mass_scale below).
+_WEIGHT_UNITS = {"inch": (386.0886, 0.0254, 175.1268), "foot": (32.17405, 0.3048, 14.59390)}
 # A clamped grid moves by rounding only; 1e-6 of the largest component is far above float32 noise.
 CLAMPED_TOLERANCE = 1e-6
 
@@ -178,6 +181,7 @@ def _load(
             f"{path}: no grid geometry: name the input deck with 'deck', write the OP2 with PARAM,POST,-1, "
             f"or give an OP4 with {GRIDS} in 'matrices'"
         )
+    _check_units(geo, length_scale)
     T = geo.to_basic()
     # --- mass and stiffness in basic, file units
     file_matrices = _read_matrices(matrix_path, geo) if matrix_path.is_file() else {}
@@ -316,6 +320,16 @@ def load_craig_bampton(
     data = structure.modal_data(model, modes, damping_ratio, second_order=False)
     _check_residual(path, data)
     return dataclasses.replace(data, sources=tuple(sources))
+
+
+def _check_units(geo: Geometry, length_scale: float) -> None:
+    """Refuse a weight-unit deck (WTMASS = 1/g in in/s^2 or ft/s^2) read as if in metres."""
+    for unit, (g, metres, kilograms) in _WEIGHT_UNITS.items():
+        if length_scale == 1.0 and abs(geo.wtmass * g - 1.0) < 1e-3:
+            raise NastranError(
+                f"{geo.source}: PARAM,WTMASS,{geo.wtmass:.6g} = 1/{g:g}: the deck is in {unit}-pound units; set "
+                f"length_scale = {metres:g} and mass_scale = {kilograms:.7g} (kg per lbf s^2/{unit[:2]})"
+            )
 
 
 def _computed(path: Path, model: FEModel, max_frequency_hz) -> Modes:
