@@ -438,6 +438,16 @@ def test_buckling_eigenvectors_are_refused(beam):
         nastran._op2_modes(d / "beam.op2", op2)
 
 
+def test_complex_eigenvectors_are_refused(beam):
+    """pyNastran reads SOL 107/110 eigenvectors into the same table type with complex data."""
+    d, *_ = beam
+    op2 = read_op2_geom(str(d / "beam.op2"), log=quiet_log(), debug=None)
+    table = next(iter(op2.eigenvectors.values()))
+    table.data = table.data * (1.0 + 0.5j)
+    with pytest.raises(NastranError, match="complex eigenvectors; expected the real modes of SOL 103"):
+        nastran._op2_modes(d / "beam.op2", op2)
+
+
 def test_coupled_mass_is_refused(beam, tmp_path):
     d, *_ = beam
     beam_deck(cards=[lambda m: m.add_param("COUPMASS", [1])]).write_bdf(str(tmp_path / "c.bdf"))

@@ -720,9 +720,7 @@ _REAL_MODES = 2
 def _op2_modes(path: Path, op2: OP2) -> _Shapes:
     tables = op2.eigenvectors
     if not tables:
-        complex_tables = getattr(op2, "complex_eigenvectors", None) or {}
-        what = "only complex eigenvectors" if complex_tables else "no real eigenvectors"
-        raise NastranError(f"{path}: {what} (expected a SOL 103 OUGV1/BOPHIG table)")
+        raise NastranError(f"{path}: no eigenvectors (expected a SOL 103 OUGV1/BOPHIG table with DISP(PLOT)=ALL)")
     if len(tables) > 1:
         raise NastranError(f"{path}: eigenvectors of several subcases {sorted(tables)}; expected one")
     table = next(iter(tables.values()))
