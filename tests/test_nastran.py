@@ -142,7 +142,9 @@ def test_units_are_converted_to_si(frame, tmp_path):
         model.node_names,
         model.attachment,
     )
-    nastran.write_op4(tmp_path / "mm.op4", file_model, Modes(modes.frequency_hz, modes.shapes / d[:, None]))
+    # shapes mass-normalised in the file's units, as NASTRAN writes them: phi_file = D^-1 phi_SI sqrt(mass length^2)
+    file_shapes = modes.shapes / d[:, None] * np.sqrt(mass * length**2)
+    nastran.write_op4(tmp_path / "mm.op4", file_model, Modes(modes.frequency_hz, file_shapes))
     assert_same(load(tmp_path / "mm.op4", length_scale=length, mass_scale=mass), reference, rtol=1e-10)
 
 

@@ -564,3 +564,12 @@ def test_an_inch_pound_deck_read_in_metres_is_refused(beam, tmp_path):
         "the deck is in inch-pound units; set length_scale = 0.0254", d / "beam.op2", deck=tmp_path / "in.bdf"
     )
     assert "mass_scale = 175.1268" in message
+
+
+def test_a_mass_off_by_a_uniform_factor_is_refused(beam, tmp_path):
+    """MASS-normalised shapes with a mass twice the run's (a WTMASS the run did not have): every
+    generalised mass is 2, which no MAX normalisation gives."""
+    d, _, _, lam, shapes = beam
+    write_op2(tmp_path / "plain.op2", lam, shapes, GRIDS)
+    beam_deck(cards=[lambda m: m.add_param("WTMASS", [2.0])]).write_bdf(str(tmp_path / "w.bdf"))
+    refused("every mode has generalised mass 2 ", tmp_path / "plain.op2", deck=tmp_path / "w.bdf")

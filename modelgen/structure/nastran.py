@@ -611,6 +611,13 @@ def _modes_in_model(
     unit = generalised / (mass_scale * length_scale**2)
     notes.append(f"shapes: generalised masses of the file's shapes {unit.min():.7g}..{unit.max():.7g}")
     if np.max(np.abs(unit - 1.0)) > ORTHOGONALITY_TOLERANCE:
+        if unit.size > 1 and np.ptp(unit) <= ORTHOGONALITY_TOLERANCE * unit.mean():
+            # MAX (or point) normalisation gives generalised masses spread over decades; the same
+            # factor on every mode is mass-normalised shapes with a mass that is off by that factor
+            raise NastranError(
+                f"{path}: every mode has generalised mass {unit.mean():.7g} with the mass from {mass_source}: "
+                f"the mass differs from the run's by that factor (WTMASS, units?); give the run's MGG with 'matrices'"
+            )
         notes.append("shapes: renormalised to unit generalised mass (MAX or another normalisation in the file)")
     phi = phi / np.sqrt(generalised)
     gram = phi.T @ model.mass @ phi
