@@ -438,6 +438,16 @@ def test_buckling_eigenvectors_are_refused(beam):
         nastran._op2_modes(d / "beam.op2", op2)
 
 
+def test_complex_eigenvectors_are_refused(beam):
+    """pyNastran reads SOL 107/110 eigenvectors into the same table type with complex data."""
+    d, *_ = beam
+    op2 = read_op2_geom(str(d / "beam.op2"), log=quiet_log(), debug=None)
+    table = next(iter(op2.eigenvectors.values()))
+    table.data = table.data * (1.0 + 0.5j)
+    with pytest.raises(NastranError, match="complex eigenvectors; expected the real modes of SOL 103"):
+        nastran._op2_modes(d / "beam.op2", op2)
+
+
 def test_coupled_mass_is_refused(beam, tmp_path):
     d, *_ = beam
     beam_deck(cards=[lambda m: m.add_param("COUPMASS", [1])]).write_bdf(str(tmp_path / "c.bdf"))
@@ -545,3 +555,21 @@ def test_mass_cards_that_are_refused(tmp_path, card, match):
     with pytest.raises(decks.DeckError, match=match) as info:
         decks.lumped_mass(model, geo)
     assert str(info.value).startswith(str(tmp_path / "m.bdf")) and "\n" not in str(info.value)
+
+
+def test_an_inch_pound_deck_read_in_metres_is_refused(beam, tmp_path):
+    d, *_ = beam
+    beam_deck(cards=[lambda m: m.add_param("WTMASS", [0.00259])]).write_bdf(str(tmp_path / "in.bdf"))
+    message = refused(
+        "the deck is in inch-pound units; set length_scale = 0.0254", d / "beam.op2", deck=tmp_path / "in.bdf"
+    )
+    assert "mass_scale = 175.1268" in message
+
+
+def test_a_mass_off_by_a_uniform_factor_is_refused(beam, tmp_path):
+    """MASS-normalised shapes with a mass twice the run's (a WTMASS the run did not have): every
+    generalised mass is 2, which no MAX normalisation gives."""
+    d, _, _, lam, shapes = beam
+    write_op2(tmp_path / "plain.op2", lam, shapes, GRIDS)
+    beam_deck(cards=[lambda m: m.add_param("WTMASS", [2.0])]).write_bdf(str(tmp_path / "w.bdf"))
+    refused("every mode has generalised mass 2 ", tmp_path / "plain.op2", deck=tmp_path / "w.bdf")

@@ -64,6 +64,9 @@ EIGEN_RESIDUAL_TOLERANCE = 1e-5  # backward error ||K phi - lam M phi|| / (||K||
 # The GPWG table is written in 32-bit floats (6e-8); the issue asks for 1e-6 agreement.
 GPWG_TOLERANCE = 1e-6
 RIGID_BODY_HZ = 1e-2  # modes below this are rigid-body modes of a free-free run
+# PARAM,WTMASS = 1/g turns weight into mass: 1/386.0886 in/s^2 or 1/32.17405 ft/s^2 mark an inch- or
+# foot-pound deck, whose lengths are not metres (slug/lbf s^2 per in masses: mass_scale below).
+_WEIGHT_UNITS = {"inch": (386.0886, 0.0254, 175.1268), "foot": (32.17405, 0.3048, 14.59390)}
 # A clamped grid moves by rounding only; 1e-6 of the largest component is far above float32 noise.
 CLAMPED_TOLERANCE = 1e-6
 
@@ -179,6 +182,7 @@ def _load(
             f"{path}: no grid geometry: name the input deck with 'deck', write the OP2 with PARAM,POST,-1, "
             f"or give an OP4 with {GRIDS} in 'matrices'"
         )
+    _check_units(geo, length_scale)
     T = geo.to_basic()
     # --- mass and stiffness in basic, file units
     file_matrices = _read_matrices(matrix_path, geo) if matrix_path.is_file() else {}
@@ -317,6 +321,16 @@ def load_craig_bampton(
     data = structure.modal_data(model, modes, damping_ratio, second_order=False)
     _check_residual(path, data)
     return dataclasses.replace(data, sources=tuple(sources))
+
+
+def _check_units(geo: Geometry, length_scale: float) -> None:
+    """Refuse a weight-unit deck (WTMASS = 1/g in in/s^2 or ft/s^2) read as if in metres."""
+    for unit, (g, metres, kilograms) in _WEIGHT_UNITS.items():
+        if length_scale == 1.0 and abs(geo.wtmass * g - 1.0) < 1e-3:
+            raise NastranError(
+                f"{geo.source}: PARAM,WTMASS,{geo.wtmass:.6g} = 1/{g:g}: the deck is in {unit}-pound units; set "
+                f"length_scale = {metres:g} and mass_scale = {kilograms:.7g} (kg per lbf s^2/{unit[:2]})"
+            )
 
 
 def _computed(path: Path, model: FEModel, max_frequency_hz) -> Modes:
@@ -598,6 +612,13 @@ def _modes_in_model(
     unit = generalised / (mass_scale * length_scale**2)
     notes.append(f"shapes: generalised masses of the file's shapes {unit.min():.7g}..{unit.max():.7g}")
     if np.max(np.abs(unit - 1.0)) > ORTHOGONALITY_TOLERANCE:
+        if unit.size > 1 and np.ptp(unit) <= ORTHOGONALITY_TOLERANCE * unit.mean():
+            # MAX (or point) normalisation gives generalised masses spread over decades; the same
+            # factor on every mode is mass-normalised shapes with a mass that is off by that factor
+            raise NastranError(
+                f"{path}: every mode has generalised mass {unit.mean():.7g} with the mass from {mass_source}: "
+                f"the mass differs from the run's by that factor (WTMASS, units?); give the run's MGG with 'matrices'"
+            )
         notes.append("shapes: renormalised to unit generalised mass (MAX or another normalisation in the file)")
     phi = phi / np.sqrt(generalised)
     gram = phi.T @ model.mass @ phi
@@ -707,9 +728,7 @@ _REAL_MODES = 2
 def _op2_modes(path: Path, op2: OP2) -> _Shapes:
     tables = op2.eigenvectors
     if not tables:
-        complex_tables = getattr(op2, "complex_eigenvectors", None) or {}
-        what = "only complex eigenvectors" if complex_tables else "no real eigenvectors"
-        raise NastranError(f"{path}: {what} (expected a SOL 103 OUGV1/BOPHIG table)")
+        raise NastranError(f"{path}: no eigenvectors (expected a SOL 103 OUGV1/BOPHIG table with DISP(PLOT)=ALL)")
     if len(tables) > 1:
         raise NastranError(f"{path}: eigenvectors of several subcases {sorted(tables)}; expected one")
     table = next(iter(tables.values()))
