@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import control
 import models
 import numpy as np
 import pytest
@@ -12,7 +13,11 @@ from scipy import signal
 from csisynth.analysis import jitter, linear, sensitivity
 from csisynth.modelgen.description.spec import Block, FlexibleBody, Joint, RigidBody, Spacecraft
 from csisynth.modelgen.structure.modal import ModalData
+from csisynth.report.plots import plot_interaction
+from csisynth.runtime.results import read_result
 from csisynth.runtime.run import IntegratorSettings, Stepper
+from csisynth.runtime.scenario import Scenario
+from csisynth.runtime.session import run_scenario
 
 # two sampled blocks with periods 2 and 3 ticks: a hyper-period of 6 ticks
 BLOCKS = (
@@ -127,9 +132,6 @@ def test_lifted_sampled_loop_matches_simulation(plant):
 def test_operating_point_from_a_result_is_the_simulated_state(plant, tmp_path):
     """The state a result keeps at a sample is the one the tick loop reaches there (same compiled
     loop and settings: equal to round-off), with the run's inputs and parameters."""
-    from csisynth.runtime.results import read_result
-    from csisynth.runtime.scenario import Scenario
-    from csisynth.runtime.session import run_scenario
 
     sc = Scenario(
         "spin",
@@ -251,7 +253,6 @@ def test_lyapunov_and_frequency_integration_agree(plant, op, weight):
 
 
 def test_shaped_disturbance_equals_the_series_system(plant, op):
-    import control
 
     sys = linear.flexible_part(linear.linearize(plant, op, ["gimbal.axis1.torque"], ["antenna_los.los_angle"]))
     lowpass = control.ss([[-3.0]], [[3.0]], [[1.0]], [[0.0]])
@@ -282,7 +283,7 @@ def test_interaction_table(plant, op, tmp_path):
         jitter.Weight("ape"),
     )
     assert table.ape_rms[1, 1] == pytest.approx(single, rel=1e-12)
-    linear.plot_interaction(table, tmp_path / "table.png")
+    plot_interaction(table, tmp_path / "table.png")
     assert (tmp_path / "table.png").stat().st_size > 1000
 
 

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+import scipy.sparse
+from pyNastran.op4.op4 import write_op4
 
 from csisynth.modelgen.structure import nastran
 from csisynth.modelgen.structure.fe import BeamSection, FEModel, FEModelBuilder, Modes, cantilever_modes, modal_data
@@ -153,8 +155,6 @@ def test_units_are_converted_to_si(frame, tmp_path):
 
 def write_matrices(path, model, **replace):
     """OP4 with the model's matrices, some replaced (None drops the matrix)."""
-    import scipy.sparse
-    from pyNastran.op4.op4 import write_op4
 
     matrices = {
         "MGG": model.mass,

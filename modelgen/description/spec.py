@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ from csisynth.modelgen.blocks import Block, check_block_settings
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.description.names import check_identifier
 from csisynth.modelgen.equations.orbit import Orbit
+from csisynth.modelgen.structure import modal_io
 from csisynth.modelgen.structure.modal import ModalData
 
 
@@ -320,8 +321,6 @@ def _rigid(t: _Table) -> RigidBody:
 
 
 def _flexible(t: _Table, base: Path) -> FlexibleBody:
-    from csisynth.modelgen.structure import modal_io  # the importers pull in pyNastran; only load them when needed
-
     name = t.get("name", kind="name")
     rel = t.get("modal_data", kind="str")
     path = (base / rel).resolve()
@@ -357,7 +356,7 @@ def _flexible(t: _Table, base: Path) -> FlexibleBody:
             values = np.full(modal.n_modes, _convert(t.source, t.key("damping"), damping, "nonnegative"))
         if np.any(values < 0):
             raise ModelError(t.source, t.key("damping"), "damping ratios must be >= 0")
-        modal = _replace(modal, damping=values)
+        modal = replace(modal, damping=values)
     for n in modal.node_names:
         check_identifier(str(path), "node_names", n)
     t.finish()
@@ -400,12 +399,6 @@ def _nastran_files(t: _Table, base: Path) -> dict:
             )
         out["attachment_grids"] = tuple(grids)
     return out
-
-
-def _replace(obj, **changes):
-    from dataclasses import replace
-
-    return replace(obj, **changes)
 
 
 _DRIVER_KINDS = ("sine", "steps")
@@ -624,8 +617,6 @@ def with_residual_compliance(craft: Spacecraft) -> Spacecraft:
     """Fill every dynamic drive whose residual compliance is not given (AUTO) with the
     static compliance of the parent's truncated modes about the joint axis (the axis at
     zero angles, in the parent frame); 0 on a rigid parent or without residual data."""
-    from dataclasses import replace
-
     joints = []
     for j in craft.joints:
         parent = craft.body(j.parent)

@@ -33,7 +33,8 @@ def load(
         except (KeyError, ValueError, OSError) as exc:
             raise ModelError(source, key, f"{path}: not a modal-data archive ({exc})") from None
     elif suffix in NASTRAN_SUFFIXES:
-        from csisynth.modelgen.structure import nastran
+        # pyNastran takes about a second to import: only NASTRAN files load it
+        from csisynth.modelgen.structure import nastran  # noqa: PLC0415
 
         if not grids or not attachment:
             raise ModelError(source, key, "NASTRAN modal data needs 'attachment_grid' and a [nastran_grids] table")

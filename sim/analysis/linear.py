@@ -624,25 +624,3 @@ def interaction_table(
             ape[i, j] = jitter_rms(sys, s, o, jitter.Weight("ape"), q)
             rpe[i, j] = jitter_rms(sys, s, o, jitter.Weight("rpe", window=window), q)
     return InteractionTable(ins, outs, window, ape, rpe, 6 * rpe)
-
-
-def plot_interaction(table: InteractionTable, path) -> None:
-    """Heat map of log10 APE rms (arcsec) per source and LOS component, PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    val = table.ape_rms * jitter.ARCSEC_PER_RAD
-    fig, ax = plt.subplots(figsize=(1.2 * len(table.outputs) + 3, 0.45 * len(table.sources) + 2))
-    im = ax.imshow(np.log10(np.maximum(val, 1e-30)), cmap="viridis", aspect="auto")
-    ax.set_xticks(range(len(table.outputs)), table.outputs, rotation=45, ha="right")
-    ax.set_yticks(range(len(table.sources)), table.sources)
-    for i in range(val.shape[0]):
-        for j in range(val.shape[1]):
-            ax.text(j, i, f"{val[i, j]:.2g}", ha="center", va="center", color="w", fontsize=7)
-    fig.colorbar(im, ax=ax, label="log10 APE rms [arcsec] (unit white noise)")
-    ax.set_title("source -> line of sight (flexible modes)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

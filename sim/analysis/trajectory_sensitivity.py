@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from csisynth.analysis import jitter
+from csisynth.analysis.linear import OperatingPoint, output_rows
 from csisynth.analysis.sensitivity import Sensitivity
 from csisynth.modelgen.contract.errors import UsageError
 from csisynth.runtime import run
@@ -48,7 +49,6 @@ def signal_row(plant: Plant, label: str, x0, zd0, u, p) -> np.ndarray:
     """The output-vector weights of one scalar signal: an output component, or
     ``<instrument>.los_angle[i]`` (rad), the line of sight's component along e_i ⊥ its boresight
     at t = 0 (`csisynth.analysis.linear.output_rows`; zero at t = 0)."""
-    from csisynth.analysis.linear import OperatingPoint, output_rows
 
     names, rows = output_rows(plant, OperatingPoint(0.0, x0, zd0, u, p), [label])
     if len(names) != 1:

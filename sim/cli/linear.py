@@ -11,7 +11,7 @@ from csisynth.api import linear as linear_api
 from csisynth.api import metrics, models
 from csisynth.cli.commands import say
 from csisynth.modelgen.contract.errors import UsageError
-from csisynth.report.plots import plot_bode
+from csisynth.report.plots import plot_bode, plot_interaction
 
 __all__ = ["cmd_bode", "cmd_jitter", "cmd_linearize", "cmd_sensitivity"]
 
@@ -67,7 +67,7 @@ def cmd_jitter(args) -> int:
         table = linear_api.interaction_table(plant, args.source, args.instrument, args.window, **_point(args))
         print(table.format())
         if args.plot:
-            linear.plot_interaction(table, args.plot)
+            plot_interaction(table, args.plot)
         return 0
     if not args.result or not args.signal:
         raise UsageError("give RESULT.h5 and --signal (or --matrix for the linear interaction table)")

@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import signal  # noqa: E402
 
+from csisynth.analysis.linear import InteractionTable  # noqa: E402
 from csisynth.runtime.plant import PlantError  # noqa: E402
 from csisynth.runtime.results import Result  # noqa: E402
 
@@ -75,6 +76,23 @@ def plot_bode(omega, h, path, label: str, overlay=None) -> None:
     ax_m.legend(loc="upper right")
     ax_m.grid(True, which="both", alpha=0.3)
     ax_p.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_interaction(table: InteractionTable, path: Path) -> None:
+    """Heat map of log10 APE rms (arcsec) per source and LOS component, PNG."""
+    val = table.ape_rms * ARCSEC
+    fig, ax = plt.subplots(figsize=(1.2 * len(table.outputs) + 3, 0.45 * len(table.sources) + 2))
+    im = ax.imshow(np.log10(np.maximum(val, 1e-30)), cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(table.outputs)), table.outputs, rotation=45, ha="right")
+    ax.set_yticks(range(len(table.sources)), table.sources)
+    for i in range(val.shape[0]):
+        for j in range(val.shape[1]):
+            ax.text(j, i, f"{val[i, j]:.2g}", ha="center", va="center", color="w", fontsize=7)
+    fig.colorbar(im, ax=ax, label="log10 APE rms [arcsec] (unit white noise)")
+    ax.set_title("source -> line of sight (flexible modes)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
