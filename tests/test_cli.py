@@ -209,12 +209,8 @@ BAD = [
     (("simulate", "mls-scan", "--set", "integrator.method=euler"), "method must be"),
     (("simulate", "mls-scan", "--set", "integrator.step=3"), "unknown integrator setting 'step'"),
     (
-        ("simulate", "mls-scan", "--set", "integrator.method=etd", "--set", "integrator.etd_steps_per_substep=0"),
+        ("simulate", "mls-scan", "--set", "integrator.method=etd", "--set", "integrator.etd_steps_per_substep=-1"),
         "invalid integrator settings",
-    ),
-    (
-        ("simulate", "haloe-sunrise", "--duration", "1", "--set", "integrator.method=etd"),
-        "cannot follow the pulses of stepper block 'haloe_azimuth'",
     ),
     (
         (

@@ -191,7 +191,7 @@ def test_etd_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(comp
     # within 35 % of the modal motion (measured 33 %: the multistep steps extrapolate the rest over
     # 0.128 s, where the boom's 2.9 Hz turns by 2.3 rad; ETD2RK alone was within 12 %)
     x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
-    coarse = Stepper(plant, IntegratorSettings(method="etd")).run(200.0, x0=x0)
+    coarse = Stepper(plant, IntegratorSettings(method="etd", etd_steps_per_substep=1)).run(200.0, x0=x0)
     fine = Stepper(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14)).run(200.0, x0=x0)
     eta_ref = fine.signal("boom.eta")
     error = np.max(np.abs(coarse.signal("boom.eta") - eta_ref), axis=1)
@@ -229,10 +229,25 @@ def test_etd_steps_do_not_depend_on_the_chunks(compile_plant):
     np.testing.assert_array_equal(runs[0].x_final, runs[1].x_final)
 
 
-def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
+def test_etd_refuses_derivatives_and_auto_says_why_it_falls_back(compile_plant, caplog):
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     with pytest.raises(PlantError, match="'etd' has no derivatives"):
         Stepper(plant, IntegratorSettings(method="etd"), differentiable=True)
+    assert Stepper(plant).settings.method == "etd" and Stepper(plant).note is None  # the default: auto
+    for settings, differentiable, why in (
+        (IntegratorSettings(), True, "derivatives are requested"),
+        (IntegratorSettings(reltol=1e-12), False, "reltol 1e-12 / abstol 1e-10 are asked for"),
+    ):
+        caplog.clear()
+        stepper = Stepper(plant, settings, differentiable=differentiable)
+        assert stepper.settings.method == "adams" and why in stepper.note
+        assert [r.getMessage() for r in caplog.records] == [stepper.note]  # said once, in one line
+        assert "\n" not in stepper.note
+    for method in ("adams", "bdf", "rk4", "etd"):  # the others stay selectable as they were
+        assert Stepper(plant, IntegratorSettings(method=method)).settings.method == method
+
+
+def test_held_by_ode_counts_a_stepper_block_only_while_it_drives(compile_plant):
     craft = observatory(kinematic=False, damping=0.01)
     drive = next(j for j in craft.joints if j.drives and j.drives[0].kind == "dynamic")
     pulses = Block(
@@ -244,8 +259,6 @@ def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
         {"step_angle": 0.01, "step_time": 0.02, "pulse_rate": 5.0},
     )
     stepped = compile_plant(dataclasses.replace(craft, blocks=(pulses,)))
-    with pytest.raises(PlantError, match="cannot follow the pulses of stepper block 'pan_drive'"):
-        Stepper(stepped, IntegratorSettings(method="etd")).run(1.0)
     p = stepped.parameters.nominal()
     p[stepped.parameters.scalar_index("pan_drive.enabled")] = 0.0
     assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd")).run(1.0, p=p).y).all()

@@ -14,8 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
+from scipy.integrate import solve_ivp
 
 from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
+from csisynth.runtime import exponential, run
 from csisynth.runtime.results import read_result
 from csisynth.runtime.run import IntegratorSettings, Stepper
 
@@ -101,8 +104,6 @@ def test_etd_follows_the_kinematic_pulses_by_splitting_its_steps_at_their_ends(k
     """The pulses start and end off the 16-ms steps (0.5, 1.1, 2.0, 2.6, 3.1, 3.7 s ...): with
     the steps split there, the spinning bus's rates follow CVODES's; with the kinks hidden, the
     chord through each break of the acceleration's slope leaves a visible error."""
-    from csisynth.runtime import run
-
     plant, traj = kinematic
     settings = IntegratorSettings(method="etd", log_substeps=8)
     x0 = plant.states.vector({"bus.rate": [0.02, -0.01, 0.015]})
@@ -230,13 +231,22 @@ RATE_PULSES = (np.arange(1, 8) / PULSE_RATE, np.ones(7))  # one pulse interval a
 SCHEDULED = (np.concatenate([np.array(SCHEDULE) + k * SCHEDULE_PERIOD for k in range(3)]), np.tile(DIRECTIONS, 3))
 
 
+# a rate jump inside an integration step is resolved by CVODES' error control, not located:
+# BDF at reltol 1e-12 leaves about 2e-11 rad after ten pulses (measured; the default Adams
+# with functional iteration about 2e-9), so the motor angle is checked to 1e-9 rad. etd adds
+# the pulses' integral in closed form: the motor angle integrates the rate alone, so it is
+# the closed form to round-off (measured 1e-15 rad), checked to 1e-13 rad.
+METHODS = {
+    "bdf": (IntegratorSettings(method="bdf", reltol=1e-12, abstol=1e-14, log_substeps=16), 1e-9),
+    "etd": (IntegratorSettings(method="etd", log_substeps=4), 1e-13),
+}
+
+
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("block,joint,pulses", [("sad_motor", "sad", RATE_PULSES), ("elev_motor", "elev", SCHEDULED)])
-def test_stepper_pulses_are_placed_exactly_between_instants(compile_plant, block, joint, pulses):
+def test_stepper_pulses_are_placed_exactly_between_instants(compile_plant, block, joint, pulses, method):
     plant = compile_plant(_stepper_craft())
-    # a rate jump inside an integration step is resolved by CVODES' error control, not
-    # located: BDF at reltol 1e-12 leaves about 2e-11 rad after ten pulses (measured); the
-    # default Adams with functional iteration leaves about 2e-9, too close to the 1e-9 below
-    settings = IntegratorSettings(method="bdf", reltol=1e-12, abstol=1e-14, log_substeps=16)
+    settings, motor_tolerance = METHODS[method]
     traj = Stepper(plant, settings).run(DURATION)
     t = traj.time
     angle, rate = _pulse_train(t, *pulses)
@@ -251,8 +261,92 @@ def test_stepper_pulses_are_placed_exactly_between_instants(compile_plant, block
     final, _ = _pulse_train([t[-1]], *pulses)
     whole = np.sum(pulses[1][pulses[0] + PULSE_TIME <= t[-1]])
     assert final[0] == pytest.approx(STEP_ANGLE * whole, abs=1e-15)
-    assert motor == pytest.approx(final[0], abs=1e-9)
+    assert motor == pytest.approx(final[0], abs=motor_tolerance)
     assert whole >= 3
+
+
+def _located_reference(plant, duration: float, substeps: int, rtol: float = 1e-12):
+    """The tick loop with every stepper pulse edge located: the discrete update at each tick
+    (the generated update), then DOP853 (scipy) from edge to edge, the rate constant on each
+    piece. Independent of both CVODES and etd. (x at the end, outputs at the substeps)."""
+    x, zd = plant.states.nominal(), plant.discrete.nominal()
+    u, p = plant.inputs.nominal(), plant.parameters.nominal()
+    slots = [plant.discrete.entry(f"{b['name']}.slots") for b in plant.blocks if b["kind"] == "stepper"]
+    lengths = [b["step_time"] for b in plant.blocks if b["kind"] == "stepper"]
+    dt, ys = plant.base_tick, []
+    for k in range(round(duration / dt)):
+        tk = k * dt
+        zd = plant.update(tk, k, x, zd, u, p)
+        samples = tk + dt * np.arange(substeps + 1) / substeps
+        edges = [samples]
+        for e, d in zip(slots, lengths):
+            K = e.size // 2
+            starts = zd[e.offset : e.offset + K][zd[e.offset + K : e.offset + 2 * K] != 0]
+            edges += [starts, starts + d]
+        cuts = np.unique(np.concatenate(edges))
+        cuts = cuts[(cuts >= tk) & (cuts <= tk + dt)]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if np.any(samples[:-1] == a):
+                ys.append(plant.y(a, x, zd, u, p))
+            inside = (a + b) / 2  # the pulse comparisons read the piece's time, never its ends
+            x = solve_ivp(
+                lambda t, s: plant.xdot(t if a < t < b else inside, s, zd, u, p),
+                (a, b),
+                x,
+                method="DOP853",
+                rtol=rtol,
+                atol=1e-14,
+            ).y[:, -1]
+    return x, np.array(ys)
+
+
+def test_etd_integrates_the_rate_pulses_in_closed_form(compile_plant, monkeypatch):
+    """The two stepper blocks' 1-s pulses start and end off etd's 32-ms steps: etd agrees with
+    the edge-located reference, as CVODES does; with the pulses hidden from the loop (their
+    rate then read at the steps' ends) the error is orders of magnitude larger."""
+    plant = compile_plant(_stepper_craft())
+    _, y_ref = _located_reference(plant, DURATION, 4)
+    drives = ["sad.angle", "sad.rate", "sad.torque", "elev.angle", "elev.rate", "elev.torque"]
+
+    def errors(settings):
+        y = Stepper(plant, settings).run(DURATION).y[:-1]
+        return {
+            label: np.max(np.abs(y[:, i] - y_ref[:, i])) / np.max(np.abs(y_ref[:, i]))
+            for label in [*drives, "bus.rate"]
+            for i in [plant.outputs.index(label)]
+        }
+
+    etd = errors(IntegratorSettings(method="etd", log_substeps=4))
+    cvodes = errors(IntegratorSettings(method="bdf", reltol=1e-12, abstol=1e-14, log_substeps=4))
+    # measured: the drives within 1.5e-9 of their amplitudes (CVODES 4e-8); the bus, nearly still,
+    # within 1.9e-6 (the third-order error of the 32-ms steps on its nonlinear terms; CVODES 1.2e-8)
+    assert max(etd[k] for k in drives) < 1e-8 and etd["bus.rate"] < 1e-5, etd
+    assert max(cvodes.values()) < 1e-6, cvodes
+    monkeypatch.setattr(run, "stepper_pulses", lambda *args: [])
+    hidden = errors(IntegratorSettings(method="etd", log_substeps=4))
+    assert min(hidden.values()) > 1e-3, hidden  # measured 4e-3 (sad.angle) to 0.47 (sad.torque)
+
+
+def test_pulse_table_is_sigma_phi1_of_sigma_a_applied_to_the_responses():
+    """g(sigma) against one matrix exponential of the augmented matrix at each sigma, for a
+    stiff, non-normal A (a 40-Hz and a 0.3-Hz mode coupled, a rigid integrator)."""
+    rng = np.random.default_rng(3)
+    w1, w2 = 2 * np.pi * 40.0, 2 * np.pi * 0.3
+    A = np.zeros((5, 5))
+    A[0, 1], A[1, 0], A[1, 1] = 1.0, -(w1**2), -0.02 * w1
+    A[2, 3], A[3, 2], A[3, 3] = 1.0, -(w2**2), -0.02 * w2
+    A[1, 2], A[3, 0], A[4, 1] = 300.0, -50.0, 1.0  # coupling, and an angle integrating a rate
+    B = rng.normal(size=(5, 2))
+    h = 0.032
+    table = exponential.PulseTable(A, B, h)
+    aug = np.zeros((10, 10))
+    aug[:5, :5], aug[:5, 5:] = A, np.eye(5)
+    for sigma in (0.0, 1e-7, 0.0031, h / table.q, 0.0199, h):
+        exact = (scipy.linalg.expm(aug * sigma)[:5, 5:] @ B).T
+        got = np.array([table.g(s, sigma) for s in range(2)])
+        # the table and its Taylor series err by about 1e-15 of the largest entry (q products of
+        # a matrix of norm about 1, the series's remainder below 1/25!)
+        np.testing.assert_allclose(got, exact, rtol=0, atol=1e-12 * np.max(np.abs(exact)) + 1e-300)
 
 
 # ---- a killed simulation leaves a readable result ---------------------------------------

@@ -164,6 +164,8 @@ def synthesise(craft: Spacecraft) -> System:
             "period": b.period,
             "ticks": round(b.period / h),
             **({"modes": list(b.settings["modes"])} if b.kind == "mode_logic" else {}),
+            # the etd loop integrates a stepper's rate pulses in closed form between their edges
+            **({"step_time": float(b.settings["step_time"])} if b.kind == "stepper" else {}),
         }
         for b in craft.blocks
     ]

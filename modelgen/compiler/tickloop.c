@@ -23,7 +23,20 @@
  * history passes from chunk to chunk, so the steps do not depend on the chunks. The matrices
  * (n_x x n_x, column-major) come from csisynth.runtime.exponential.PhiTable; those of the split steps from
  * fractions[j] (P1, R, P2 of j h / Q).
+ *
+ * Stepper blocks (csisynth.runtime.exponential.PulseTable): the rate r_s(t) of stepper s is a sum of
+ * rectangular pulses, dir_j over [start_j, start_j + d_s), whose slots the update holds in zd. The
+ * ode is affine in it: f = f_smooth + B_s r_s(t) with B_s the response to a unit pulse at the run's
+ * start. The steps take the smooth part f - B_s r_s(t) (at every evaluation, with the block's own
+ * comparisons of t against the slots) and add the pulses' integral in closed form,
+ *   I = sum_j dir_j (g_s(t + h - a_j) - g_s(t + h - b_j)),  g_s(sigma) = sigma phi_1(sigma A) B_s,
+ * [a_j, b_j] the part of pulse j inside the step: exact for the linear dynamics whatever the edges.
+ * g_s comes from its table at sigma = i h / Qp plus a Taylor series in the rest (pulse_table). A
+ * step with an edge in [t, t + h) is an ETD2RK step and restarts the history (the response to the
+ * pulses drifts from B_s with the state: that small part jumps at the edges).
  */
+#include <float.h>
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -41,6 +54,9 @@ const casadi_int *ode_sparsity_in(casadi_int);
 const casadi_int *update_sparsity_in(casadi_int);
 const casadi_int *outputs_sparsity_out(casadi_int);
 casadi_int outputs_n_out(void);
+
+/* the version of csisynth_etd_chunk's signature: 2 with the stepper pulses */
+int csisynth_etd_version(void) { return 2; }
 
 /* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
  * them against the manifest's tables */
@@ -127,17 +143,121 @@ static int call(casadi_fn f, workspace *ws, const double *const *arg, int n_arg,
     return f(ws->arg, ws->res, ws->iw, ws->w, 0);
 }
 
-/* ETD2RK step of x from t with f0 = f(t, x): matrices M = (P1, R, P2) of its length h */
+/* The stepper blocks' rate pulses (see the top). `ints` = (S, Qp, m, then per stepper the offset
+ * of its slots in zd and its number of slots K); `d` the pulse lengths (s); `B` the responses
+ * (S x n_x); `table` per stepper (Qp + 1) x (m + 1) vectors of n_x: for i = 0 .. Qp, F1(i hq) B,
+ * then E(i hq) A^k B, k = 0 .. m - 1, where F1(a) = a phi_1(a A) and E(a) = e^(aA). */
+typedef struct {
+    int S, Qp, m;
+    const int *ints;
+    const double *d, *B, *table;
+    double hq;
+} pulses;
+
+static const double NO_PULSE = 1e29; /* slots at or beyond this hold no pulse (NEVER is 1e30) */
+
+/* f -= sum_s B_s r_s(t), r_s as the stepper block's output evaluates it */
+static void pulse_smooth(const pulses *P, int nx, const double *zd, double t, double *f) {
+    for (int s = 0; s < P->S; ++s) {
+        const int off = P->ints[3 + 2 * s], K = P->ints[4 + 2 * s];
+        const double d = P->d[s];
+        double r = 0.0;
+        for (int j = 0; j < K; ++j)
+            if (t >= zd[off + j] && t < zd[off + j] + d) r += zd[off + K + j];
+        if (r != 0.0)
+            for (int e = 0; e < nx; ++e) f[e] -= P->B[(size_t)s * nx + e] * r;
+    }
+}
+
+/* the width (s) within which a pulse edge counts as at t: back-to-back pulses placed by
+ * the update touch to round-off, leaving gaps or overlaps of an ulp, where the rate read at
+ * that instant is not the rate around it */
+static double edge_width(double t, double h) {
+    const double scale = fabs(t) > h ? fabs(t) : h;
+    return 64.0 * DBL_EPSILON * scale;
+}
+
+/* whether a pulse edge lies within edge_width of t */
+static int pulse_edge_at(const pulses *P, const double *zd, double t, double width) {
+    for (int s = 0; s < P->S; ++s) {
+        const int off = P->ints[3 + 2 * s], K = P->ints[4 + 2 * s];
+        for (int j = 0; j < K; ++j) {
+            const double a = zd[off + j];
+            if (zd[off + K + j] == 0.0 || a >= NO_PULSE) continue;
+            if (fabs(a - t) <= width || fabs(a + P->d[s] - t) <= width) return 1;
+        }
+    }
+    return 0;
+}
+
+/* out += c g_s(sigma), 0 <= sigma <= the step */
+static void pulse_add_g(const pulses *P, int nx, int s, double sigma, double c, double *out) {
+    int i = (int)(sigma / P->hq);
+    if (i > P->Qp) i = P->Qp;
+    if (i < 0) i = 0;
+    const double delta = sigma - i * P->hq;
+    const double *v = P->table + ((size_t)s * (P->Qp + 1) + i) * (P->m + 1) * nx;
+    double w[64];
+    w[0] = c;
+    double term = c;
+    for (int k = 0; k < P->m; ++k) {
+        term *= delta / (k + 1);
+        w[k + 1] = term; /* c delta^(k+1) / (k+1)! */
+    }
+    for (int k = 0; k <= P->m; ++k) {
+        const double wk = w[k], *restrict vk = v + (size_t)k * nx;
+        if (wk != 0.0)
+            for (int e = 0; e < nx; ++e) out[e] += wk * vk[e];
+    }
+}
+
+/* I = the pulses' integral over [t, t + h] (zero if none runs); returns 1 if a pulse edge lies in [t, t + h),
+ * 2 if a pulse runs but no edge lies there, 0 if no pulse runs */
+static int pulse_integral(const pulses *P, int nx, const double *zd, double t, double h, double *I) {
+    int found = 0;
+    const double t1 = t + h;
+    memset(I, 0, nx * sizeof(double));
+    for (int s = 0; s < P->S; ++s) {
+        const int off = P->ints[3 + 2 * s], K = P->ints[4 + 2 * s];
+        const double d = P->d[s];
+        for (int j = 0; j < K; ++j) {
+            const double a = zd[off + j], b = a + d, dir = zd[off + K + j];
+            if (dir == 0.0 || a >= NO_PULSE) continue;
+            if ((a >= t && a < t1) || (b >= t && b < t1)) found = 1;
+            if (b <= t || a >= t1) continue;
+            if (!found) found = 2;
+            pulse_add_g(P, nx, s, t1 - (a > t ? a : t), dir, I);
+            if (b < t1) pulse_add_g(P, nx, s, t1 - b, -dir, I);
+        }
+    }
+    return found;
+}
+
+/* ETD2RK step of x from t with f0 = f(t, x) (smooth part): matrices M = (P1, R, P2) of its length h; with the
+ * pulses' integral I over the step (NULL: none), a = x + P1 f0 + I and
+ * x <- x + R f0 + P2 f(t + h, a) + I - P2 A I, P2 A = P1 / h - 1 */
 static int rk_step(const double *M, int nx, double t, double h, double *x, const double *f0, double *a, double *f1,
-                   double *pa, workspace *ws, long *calls) {
+                   double *pa, workspace *ws, long *calls, const pulses *P, const double *zd, const double *I) {
     const size_t nn = (size_t)nx * nx;
     double t1 = t + h;
+    if (P->S && pulse_edge_at(P, zd, t1, edge_width(t1, h))) t1 -= 2 * edge_width(t1, h); /* the step's side */
     const double *arg[5] = {&t1, a, NULL, pa, NULL};
     memcpy(a, x, nx * sizeof(double));
     add_matvec(nx, M, f0, a);
+    if (I)
+        for (int e = 0; e < nx; ++e) a[e] += I[e];
     ++calls[1];
     if (call(ode, ws, arg, 5, f1, NULL)) return 1;
+    if (P->S) pulse_smooth(P, nx, zd, t1, f1);
     add_matvec2(nx, M + nn, f0, M + 2 * nn, f1, x);
+    if (I) {
+        for (int e = 0; e < nx; ++e) x[e] += 2.0 * I[e];
+        const double *P1 = M;
+        for (int j = 0; j < nx; ++j) {
+            const double c = -I[j] / h, *restrict col = P1 + (size_t)j * nx;
+            for (int e = 0; e < nx; ++e) x[e] += col[e] * c;
+        }
+    }
     return 0;
 }
 
@@ -153,7 +273,8 @@ static int rk_step(const double *M, int nx, double t, double h, double *x, const
 int csisynth_etd_chunk(const double *full, const double *fractions, int q, const int *plan, const int *held,
                        double base_tick, int substeps, int steps, long k0, int n_ticks, double *x, double *zd,
                        double *history, const double *u, const double *p, double *x_log, double *y_log,
-                       double *zd_log, long *calls) {
+                       double *zd_log, long *calls, const int *pulse_ints, const double *pulse_d,
+                       const double *pulse_B, const double *pulse_table, double pulse_hq) {
     long n[6];
     csisynth_sizes(n);
     const int nx = (int)n[0], nz = (int)n[1], nu = (int)n[2], np = (int)n[3], ny = (int)n[4];
@@ -161,11 +282,12 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
     const double h = base_tick / (substeps * steps);
     const double *P1 = full, *P2 = full + 2 * nn, *P3 = full + 3 * nn;
     workspace ws = {0};
-    double *buf = malloc((size_t)(9 * nx + 2 * nz + np + nu + 1) * sizeof(double));
+    const pulses P = {pulse_ints[0], pulse_ints[1], pulse_ints[2], pulse_ints, pulse_d, pulse_B, pulse_table, pulse_hq};
+    double *buf = malloc((size_t)(10 * nx + 2 * nz + np + nu + 1) * sizeof(double));
     int status = (workspace_alloc(&ws) || !buf) ? -1 : 0;
     double *f0 = buf, *v1 = f0 + nx, *v2 = v1 + nx, *v3 = v2 + nx;
     double *x1 = v3 + nx, *x2 = x1 + nx, *f1 = x2 + nx, *f2 = f1 + nx, *x_start = f2 + nx;
-    double *pa = x_start + nx, *znew = pa + np + nz + nu;
+    double *I = x_start + nx, *pa = I + nx, *znew = pa + np + nz + nu;
     int level = 0; /* steps in x1, f1, x2, f2 on the same smooth piece as the next step (0 .. 2) */
     if (!status) {
         memcpy(pa, p, np * sizeof(double));
@@ -192,20 +314,43 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
             for (int j = 0; j < steps; ++j) {
                 const int split = plan[row * steps + j];
                 t = tk + (s * steps + j) * h;
-                if (j > 0) {
+                if (P.S && pulse_edge_at(&P, zd, t, edge_width(t, h))) { /* f0 on the step's side of the edge */
+                    double t_in = t + 2 * edge_width(t, h);
+                    const double *arg[5] = {&t_in, x, NULL, pa, NULL};
+                    ++calls[1];
+                    if (call(ode, &ws, arg, 5, f0, NULL)) { status = 1 + i; break; }
+                    pulse_smooth(&P, nx, zd, t_in, f0);
+                } else if (j > 0) {
                     ++calls[1];
                     if (call(ode, &ws, f0_arg, 5, f0, NULL)) { status = 1 + i; break; }
+                    if (P.S) pulse_smooth(&P, nx, zd, t, f0);
+                } else if (P.S) {
+                    pulse_smooth(&P, nx, zd, t, f0);
                 }
                 if (split > 0) {
                     const double h1 = h * split / q;
-                    if (rk_step(fractions + (size_t)split * 3 * nn, nx, t, h1, x, f0, v1, v2, pa, &ws, calls)) { status = 1 + i; break; }
+                    const int run1 = P.S ? pulse_integral(&P, nx, zd, t, h1, I) : 0;
+                    if (rk_step(fractions + (size_t)split * 3 * nn, nx, t, h1, x, f0, v1, v2, pa, &ws, calls, &P, zd,
+                                run1 ? I : NULL)) { status = 1 + i; break; }
                     t += h1;
+                    double t_in = t;
+                    if (P.S && pulse_edge_at(&P, zd, t, edge_width(t, h))) t_in += 2 * edge_width(t, h);
+                    const double *mid_arg[5] = {&t_in, x, NULL, pa, NULL};
                     ++calls[1];
-                    if (call(ode, &ws, f0_arg, 5, f0, NULL) ||
-                        rk_step(fractions + (size_t)(q - split) * 3 * nn, nx, t, h - h1, x, f0, v1, v2, pa, &ws, calls)) {
+                    if (call(ode, &ws, mid_arg, 5, f0, NULL)) { status = 1 + i; break; }
+                    if (P.S) pulse_smooth(&P, nx, zd, t_in, f0);
+                    const int run2 = P.S ? pulse_integral(&P, nx, zd, t, h - h1, I) : 0;
+                    if (rk_step(fractions + (size_t)(q - split) * 3 * nn, nx, t, h - h1, x, f0, v1, v2, pa, &ws, calls,
+                                &P, zd, run2 ? I : NULL)) {
                         status = 1 + i;
                         break;
                     }
+                    level = 0;
+                    continue;
+                }
+                const int running = P.S ? pulse_integral(&P, nx, zd, t, h, I) : 0;
+                if (running == 1) { /* an edge in the step: ETD2RK across it, the history restarts */
+                    if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, I)) { status = 1 + i; break; }
                     level = 0;
                     continue;
                 }
@@ -229,10 +374,12 @@ int csisynth_etd_chunk(const double *full, const double *fractions, int q, const
                         x[e] += d;
                     }
                     add_matvec2(nx, P1, v1, P2, v2, x);
-                } else if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls)) {
+                } else if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, running ? I : NULL)) {
                     status = 1 + i;
                     break;
                 }
+                if (running && level > 0)
+                    for (int e = 0; e < nx; ++e) x[e] += I[e];
                 double *oldest = x2; /* shift the history: x2, f2 <- x1, f1 <- x_start, f0 */
                 x2 = x1, x1 = x_start, x_start = oldest;
                 oldest = f2;

@@ -118,7 +118,7 @@ def cmd_simulate(args) -> int:
     plant, model = _plant_for(args)
     sc = named_scenario(model, args.name, args.set, args.duration)
     out = Path(args.out or f"out/{sc.name}.h5")
-    run_scenario(plant, sc, out, overwrite=args.overwrite, progress=not args.quiet, log=_say(args))
+    run_scenario(plant, sc, out, overwrite=args.overwrite, progress=not args.quiet, log=_say(args), keep=False)
     if args.plots:
         from csisynth.report.plots import plot_result
         from csisynth.runtime.results import read_result
@@ -139,7 +139,7 @@ def cmd_validate(args) -> int:
     for case, reduce in validation.CASES.items():
         sc = named_scenario(model, case, duration=args.duration)
         out = Path(args.out) / f"{case}.h5"
-        run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args))
+        run_scenario(plant, sc, out, overwrite=True, progress=not args.quiet, log=_say(args), keep=False)
         arguments = validation.case_arguments(case, read_result(out), plant.blocks)
         print(validation.format_checks(case, reduce(*arguments), out))
         files = study_figures.FIGURES[case](*arguments, Path(args.out))

@@ -96,6 +96,68 @@ class PhiTable:
         return P1, P1 - P2 - P2 @ self.A @ P1, P2, P3
 
 
+class PulseTable:
+    """g(sigma) = sigma phi_1(sigma A) B for 0 <= sigma <= h, for the columns of B (the responses
+    of the ode to the stepper blocks' unit rate pulses), as the tick loop evaluates it: at
+    sigma = i hq + delta (hq = h / q, 0 <= delta < hq)
+
+        g(sigma) = F1(i hq) B + sum_k delta^(k+1) / (k+1)! E(i hq) A^k B,  k = 0 .. m - 1,
+
+    (F1(a + b) = E(a) F1(b) + F1(a), and the Taylor series of F1(delta)). The vectors come from
+    one matrix exponential of hq and q products with it. q puts the spectral radius of hq A
+    at 1 at most and m = TAYLOR_TERMS leaves 1/25! of it; since a non-normal A can make the
+    terms grow beyond that (UARS: ||A||_1 is 2000 times the spectral radius), the series over
+    one whole hq is checked against the next table entry, and q doubled until they agree to
+    1e-12.
+
+    Parameters
+    ----------
+    A : (n, n) the Jacobian (1/s).
+    B : (n, S) the responses (state units / s per unit pulse).
+    h : the step (s).
+    """
+
+    TAYLOR_TERMS = 24
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, h: float):
+        rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
+        self.m, q = self.TAYLOR_TERMS, max(8, int(np.ceil(rho * h)))
+        while True:
+            self.q, self.hq = q, h / q
+            self.table = self._build(A, B)
+            w = np.r_[1.0, np.cumprod(self.hq / np.arange(1, self.m + 1))]  # the series over the last hq
+            mismatch = np.max(np.abs(np.einsum("k,skn->sn", w, self.table[:, -2]) - self.table[:, -1, 0]))
+            scale = max(np.max(np.abs(self.table[:, -1, 0])), 1e-300)
+            if mismatch <= 1e-12 * scale or q >= 1 << 16:
+                break
+            q *= 2
+        self.accuracy = mismatch / scale
+
+    def _build(self, A, B):
+        n, S, m = B.shape[0], B.shape[1], self.m
+        aug = np.zeros((2 * n, 2 * n))
+        aug[:n, :n], aug[:n, n:] = A, np.eye(n)
+        step = scipy.linalg.expm(aug * self.hq)
+        E, F1B = step[:n, :n], step[:n, n:] @ B
+        M = np.zeros((n, S, m + 1))  # per stepper: F1(i hq) B, then E(i hq) A^k B
+        M[:, :, 1] = B
+        for k in range(2, m + 1):
+            M[:, :, k] = A @ M[:, :, k - 1]
+        rows = [M.reshape(n, -1)]
+        for _ in range(self.q):
+            nxt = E @ rows[-1]
+            nxt[:, :: m + 1] += F1B
+            rows.append(nxt)
+        return np.ascontiguousarray(np.stack(rows).reshape(self.q + 1, n, S, m + 1).transpose(2, 0, 3, 1))
+
+    def g(self, s: int, sigma: float) -> np.ndarray:
+        """g of stepper s at sigma (s), as the loop evaluates it."""
+        i = min(int(sigma / self.hq), self.q)
+        delta = sigma - i * self.hq
+        w = np.r_[1.0, np.cumprod(delta / np.arange(1, self.m + 1))]
+        return w @ self.table[s, i]
+
+
 KINK_RESOLUTION = 64  # a step with a kink inside is split at the nearest 64th of it
 
 
@@ -117,6 +179,17 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int) -> np.ndarray:
     return plan
 
 
+TICK_LOOP_VERSION = 2  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
+
+
+def has_tick_loop(library: Path) -> bool:
+    """Whether a generated library has the etd tick loop this module calls."""
+    try:
+        return ctypes.CDLL(str(library)).csisynth_etd_version() == TICK_LOOP_VERSION
+    except (AttributeError, OSError):
+        return False
+
+
 class TickLoop:
     """The compiled etd tick loop of one generated library (``csisynth_etd_chunk``).
 
@@ -129,6 +202,8 @@ class TickLoop:
         try:
             lib.csisynth_sizes(built)
             self._chunk = lib.csisynth_etd_chunk
+            if lib.csisynth_etd_version() != TICK_LOOP_VERSION:
+                raise AttributeError
         except AttributeError:
             raise PlantError(
                 f"{library}: no etd tick loop in this library (made by an older csisynth); regenerate"
@@ -160,6 +235,11 @@ class TickLoop:
             vec,
             vec,
             np.ctypeslib.ndpointer(ctypes.c_long, flags="C_CONTIGUOUS"),
+            ints,
+            vec,
+            vec,
+            vec,
+            ctypes.c_double,
         ]
         self._chunk.restype = ctypes.c_int
         self.sizes, self.base_tick = sizes, base_tick
@@ -167,10 +247,12 @@ class TickLoop:
         self._substeps = self._steps = 0
         self.calls = np.zeros(2, dtype=ctypes.c_long)  # outputs (with xdot) and ode evaluated so far
 
-    def set_step(self, A: np.ndarray, held, substeps: int, steps: int) -> None:
+    def set_step(self, A: np.ndarray, held, substeps: int, steps: int, pulses=()) -> None:
         """Step matrices for the Jacobian A: ``steps`` steps per output substep, ``substeps``
         output samples per tick; ``held``: which entries of zd the ode reads, whose change at
-        an update restarts the multistep history."""
+        an update restarts the multistep history; ``pulses``: for each stepper block whose
+        rectangular rate pulses the loop integrates in closed form, (offset of its slots in zd,
+        number of slots, pulse length in s, the ode's response to a unit pulse: (n_x,))."""
         if A.shape != (self.sizes[0],) * 2:
             raise ValueError(f"Jacobian of shape {A.shape}, expected {(self.sizes[0],) * 2}")
         self._held = np.ascontiguousarray(held, dtype=np.intc)
@@ -183,6 +265,16 @@ class TickLoop:
         n = A.shape[0]
         self._fractions = np.zeros((KINK_RESOLUTION, 3, n, n))  # ETD2RK's of j h / Q, made when needed
         self._have = np.zeros(KINK_RESOLUTION, dtype=bool)
+        self.pulses = None
+        if pulses:
+            B = np.array([b for *_, b in pulses], dtype=float).reshape(len(pulses), n)
+            self.pulses = PulseTable(A, B.T, self._table.h)
+        S = len(pulses)
+        q, m = (self.pulses.q, self.pulses.m) if S else (0, 0)
+        self._pulse_ints = np.array([S, q, m, *(v for off, k, *_ in pulses for v in (off, k))], dtype=np.intc)
+        self._pulse_d = np.array([d for _, _, d, _ in pulses] or [0.0])
+        self._pulse_B = np.ascontiguousarray(B if S else np.zeros(1))
+        self._pulse_table = self.pulses.table.ravel() if S else np.zeros(1)
 
     def _ensure_fractions(self, plan: np.ndarray) -> None:
         split = np.unique(plan[plan > 0])
@@ -239,6 +331,11 @@ class TickLoop:
             y_log,
             zd_log,
             self.calls,
+            self._pulse_ints,
+            self._pulse_d,
+            self._pulse_B,
+            self._pulse_table,
+            self.pulses.hq if self.pulses else 0.0,
         )
         if status < 0:
             raise MemoryError("etd tick loop: out of memory for its work arrays")

@@ -12,14 +12,17 @@ progress), never per tick.
 
 from __future__ import annotations
 
+import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
 
 from csisynth.runtime import exponential
 from csisynth.runtime.plant import Plant, PlantError
+
+log = logging.getLogger(__name__)
 
 
 def tick_count(duration: float, base_tick: float) -> int:
@@ -64,33 +67,92 @@ def _held_by_ode(plant: Plant, u, p) -> np.ndarray:
     return held
 
 
+NEVER = 1e30  # an unused stepper pulse slot's start time, s (csisynth.modelgen.blocks.controllers)
+
+
+def stepper_pulses(plant: Plant, x, zd, u, p) -> list[tuple[int, int, float, np.ndarray]]:
+    """The stepper blocks that drive the plant with p, for the etd loop: (offset of the block's
+    pulse slots in zd, number of slots, pulse length (s), the ode's response to one of its
+    pulses running at the state (x, zd, u) at t = 0: d xdot / d direction, (n_x,)). The ode is
+    affine in a stepper's rate (the motor angle integrates it, the drive's damping is linear in
+    it), so the response is the difference of xdot with that pulse and without any."""
+    out = []
+    for b in plant.blocks:
+        if b["kind"] != "stepper" or f"{b['name']}.slots" not in plant.discrete:
+            continue
+        slots = plant.discrete.entry(f"{b['name']}.slots")
+        K, d = slots.size // 2, float(b["step_time"])
+        idle = np.array(zd, dtype=float)
+        idle[slots.offset : slots.offset + K], idle[slots.offset + K : slots.offset + 2 * K] = NEVER, 0.0
+        running = idle.copy()
+        running[slots.offset], running[slots.offset + K] = -d / 2, 1.0  # one pulse running at t = 0
+        response = plant.xdot(0.0, x, running, u, p) - plant.xdot(0.0, x, idle, u, p)
+        if np.any(response):
+            out.append((slots.offset, K, d, response))
+    return out
+
+
 class SimulationError(RuntimeError):
     """The integrator failed; the message names the simulated time and the worst states."""
 
 
+METHODS = ("auto", "etd", "adams", "bdf", "rk4")
+DEFAULT_RELTOL, DEFAULT_ABSTOL = 1e-8, 1e-10
+
+
 @dataclass(frozen=True)
 class IntegratorSettings:
-    """Integrator settings. ``method``: CVODES "adams" (non-stiff) or "bdf" (stiff) with
+    """Integrator settings. ``method``: "auto" (the default: etd wherever it is valid, else
+    CVODES Adams, see :meth:`resolve`); CVODES "adams" (non-stiff) or "bdf" (stiff) with
     error control at ``reltol`` / ``abstol``; "rk4": fixed-step Runge-Kutta without error
     control, ``rk_steps_per_tick`` steps per base tick (0: see :meth:`rk_steps`); or "etd":
-    the exponential integrator of :mod:`csisynth.runtime.exponential` (fixed steps, ``etd_steps_per_substep``
-    per output substep, the linear dynamics at the start of the run exact, third order in the
-    rest, no error control; for forcing that is smooth between known breaks, the kinematic
-    pulses' ends and the updates, over steps short against the periods it varies with: it
-    refuses to run with a stepper block switched on, whose rectangular rate pulses its steps
-    would alias).
+    the exponential integrator of :mod:`csisynth.runtime.exponential` (fixed steps,
+    ``etd_steps_per_substep`` per output substep (0: see :meth:`etd_steps`), the linear
+    dynamics at the start of the run exact, the stepper blocks' rate pulses integrated in
+    closed form, third order in the rest, no error control; for forcing that is smooth
+    between known breaks, the kinematic pulses' ends, the stepper pulses' edges and the
+    updates, over steps short against the periods it varies with).
     ``max_step`` in s for CVODES (0: a quarter of the shortest stepper pulse).
     ``log_substeps``: output samples per base tick."""
 
-    method: str = "adams"
-    reltol: float = 1e-8
-    abstol: float = 1e-10
+    method: str = "auto"
+    reltol: float = DEFAULT_RELTOL
+    abstol: float = DEFAULT_ABSTOL
     max_step: float = 0.0
     rk_steps_per_tick: int = 0
     log_substeps: int = 1
-    etd_steps_per_substep: int = 1
+    etd_steps_per_substep: int = 0
     chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick in a mapaccum)
     extra: dict = field(default_factory=dict)
+
+    def resolve(self, plant: Plant, differentiable: bool = False) -> tuple[IntegratorSettings, str | None]:
+        """The settings a run takes, and for "auto" that falls back, the one-line reason.
+
+        "auto" takes etd unless derivatives are requested (etd has none), tolerances
+        tighter than the defaults are asked for (etd has no error control: CVODES honours
+        them), or the library has no etd tick loop; then CVODES Adams."""
+        if self.method != "auto":
+            return self, None
+        if differentiable:
+            why = "derivatives are requested and etd has none"
+        elif self.reltol < DEFAULT_RELTOL or self.abstol < DEFAULT_ABSTOL:
+            why = f"reltol {self.reltol:g} / abstol {self.abstol:g} are asked for and etd has no error control"
+        elif not exponential.has_tick_loop(plant.library):
+            why = f"{plant.library.name} has no etd tick loop (made by an older csisynth; regenerate)"
+        else:
+            return replace(self, method="etd"), None
+        return replace(self, method="adams"), f"integrator auto: CVODES adams, because {why}"
+
+    def etd_steps(self, plant: Plant) -> int:
+        """etd steps per output substep: ``etd_steps_per_substep``, or (0) at least four steps
+        per base tick and two per period of the highest kept mode (measured on UARS: 32-ms
+        steps keep the study's quantities within 0.2 % of CVODES; one 128-ms step per tick
+        put a 2.9-Hz boom 33 % off)."""
+        if self.etd_steps_per_substep:
+            return self.etd_steps_per_substep
+        f_max = max((max(b["frequencies_hz"], default=0.0) for b in plant.manifest["flexible_bodies"]), default=0.0)
+        h = min([plant.base_tick / 4, *([1 / (2 * f_max)] if f_max else [])])
+        return max(1, math.ceil(plant.base_tick / (h * self.log_substeps) - 1e-9))
 
     def rk_steps(self, plant: Plant) -> int:
         """RK4 steps per output substep: eight per period of the highest kept mode and per
@@ -165,7 +227,10 @@ class Stepper:
 
     def __init__(self, plant: Plant, settings: IntegratorSettings = IntegratorSettings(), differentiable: bool = False):
         if differentiable and settings.method == "etd":
-            raise PlantError("integrator.method = 'etd' has no derivatives here: use adams, bdf or rk4")
+            raise PlantError("integrator.method = 'etd' has no derivatives here: use auto, adams, bdf or rk4")
+        settings, self.note = settings.resolve(plant, differentiable)
+        if self.note:
+            log.warning(self.note)
         self.plant, self.settings = plant, settings
         self._etd_key: bytes | None = None  # the run start the etd step matrices were made for
         self._loops: dict[int, ca.Function] = {}
@@ -243,22 +308,12 @@ class Stepper:
         key = np.concatenate([x, zd, u, p]).tobytes()
         if key == self._etd_key:
             return
-        params = self.plant.parameters
-        switches = set(params.scalar_labels())
-        for b in self.plant.blocks:
-            switch = f"{b['name']}.enabled"
-            if b["kind"] == "stepper" and switch in switches and p[params.scalar_index(switch)] != 0:
-                # its steps would integrate the rectangular rate pulses by their end points: whole
-                # motor steps gained or lost (measured: hundreds in 130 s of HALOE at 8 substeps)
-                raise PlantError(
-                    f"integrator.method = 'etd' cannot follow the pulses of stepper block "
-                    f"{b['name']!r}: switch it off ({switch}=false) or use adams, bdf or rk4"
-                )
         self._etd.set_step(
             self.plant.state_jacobian(0.0, x, zd, u, p),
             _held_by_ode(self.plant, u, p),
             self.settings.log_substeps,
-            self.settings.etd_steps_per_substep,
+            self.settings.etd_steps(self.plant),
+            stepper_pulses(self.plant, x, zd, u, p),
         )
         self._etd_key = key
 
@@ -275,10 +330,14 @@ class Stepper:
             self._loops[n] = self.step.mapaccum("loop", n, [0, 1], [0, 1])
         return self._loops[n]
 
-    def run(self, duration: float, x0=None, zd0=None, u=None, p=None, sink=None, progress=None) -> Trajectory:
+    def run(
+        self, duration: float, x0=None, zd0=None, u=None, p=None, sink=None, progress=None, keep: bool = True
+    ) -> Trajectory:
         """Simulate whole ticks from t = 0 to the first tick boundary at or after ``duration`` s.
         ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
-        discrete state, i.e. after the update of the tick); the last row is the final state."""
+        discrete state, i.e. after the update of the tick); the last row is the final state.
+        ``keep``: the returned Trajectory holds every sample; False (with a sink): only the
+        final one, so that memory stays that of one chunk (the sink has the rest)."""
         plant, s = self.plant, self.settings
         n_ticks = tick_count(duration, plant.base_tick)
         x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
@@ -288,7 +347,10 @@ class Stepper:
         self.prepare(x, zd, u, p)
         m = s.log_substeps
         times = np.append(sample_times(0, n_ticks, m, plant.base_tick), n_ticks * plant.base_tick)
-        ys = np.empty((times.size, plant.outputs.size))  # filled chunk by chunk
+        if not keep and sink is None:
+            raise ValueError("Stepper.run(keep=False) needs a sink for the samples it does not keep")
+        rows_kept = times.size if keep else min(s.chunk_ticks, n_ticks) * m + 1
+        ys = np.empty((rows_kept, plant.outputs.size))  # filled chunk by chunk (keep=False: one chunk, reused)
         history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
         k0 = 0
         while k0 < n_ticks:
@@ -296,7 +358,7 @@ class Stepper:
             rows = slice(k0 * m, (k0 + n) * m)
             start = None if history is None else history.copy()
             try:
-                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, ys[rows])
+                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, ys[rows] if keep else ys[: n * m])
             except RuntimeError as exc:
                 self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
             if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
@@ -310,6 +372,8 @@ class Stepper:
         ys[-1] = plant.y(times[-1], x, zd, u, p)
         if sink is not None:
             sink(times[-1:], ys[-1:], x[None, :], zd[None, :])
+        if not keep:
+            return Trajectory(times[-1:], ys[-1:].copy(), x, zd, plant)
         return Trajectory(times, ys, x, zd, plant)
 
     def _chunk(self, x, zd, k0: int, n: int, u, p, history=None, y_out=None):

@@ -10,7 +10,7 @@ A scenarios file (TOML) holds ``[[scenario]]`` tables::
     "bus.rate" = [0.0, 0.0, 0.0]
     [scenario.inputs]                # external input label -> constant value
     [scenario.parameters]            # parameter label -> value
-    [scenario.integrator]            # method, reltol, abstol, max_step, log_substeps
+    [scenario.integrator]            # method (auto, etd, adams, bdf, rk4), reltol, abstol, max_step, log_substeps
 
 ``--set`` overrides use dotted names: ``duration=100``, ``bus.mass=1300`` (a parameter),
 ``initial.bus.rate[0]=0.01``, ``inputs.bus.torque[2]=0.1``, ``integrator.reltol=1e-10``.
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from csisynth.runtime.plant import Plant, PlantError
-from csisynth.runtime.run import IntegratorSettings
+from csisynth.runtime.run import METHODS, IntegratorSettings
 
 MAX_DURATION = 30 * 86400.0  # s; longer runs are almost surely a unit mistake
 
@@ -118,15 +118,15 @@ def _integrator(table: dict, where: str) -> IntegratorSettings:
     for key in table:
         if key not in known and key != "extra":
             raise ScenarioError(f"{where}: unknown integrator setting {key!r} (known: {', '.join(sorted(known))})")
-    method = table.get("method", "adams")
-    if method not in ("adams", "bdf", "rk4", "etd"):
-        raise ScenarioError(f"{where}: method must be 'adams', 'bdf', 'rk4' or 'etd', got {method!r}")
+    method = table.get("method", "auto")
+    if method not in METHODS:
+        raise ScenarioError(f"{where}: method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
     try:
         settings = IntegratorSettings(**table)
         if settings.reltol <= 0 or settings.abstol <= 0 or settings.max_step < 0:
             raise ValueError
-        for whole in (settings.log_substeps, settings.etd_steps_per_substep):
-            if int(whole) != whole or whole < 1:
+        for whole, least in ((settings.log_substeps, 1), (settings.etd_steps_per_substep, 0)):
+            if int(whole) != whole or whole < least:
                 raise ValueError
     except (TypeError, ValueError):
         raise ScenarioError(f"{where}: invalid integrator settings {table}") from None

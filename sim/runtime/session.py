@@ -16,9 +16,20 @@ PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar
 
 
 def run_scenario(
-    plant: Plant, scenario: Scenario, out: Path, *, overwrite: bool = False, progress: bool = True, log=print
+    plant: Plant,
+    scenario: Scenario,
+    out: Path,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
+    log=print,
+    keep: bool = True,
 ) -> Trajectory:
-    """Simulate ``scenario`` and write every plant output to ``out`` as the run goes."""
+    """Simulate ``scenario`` and write every plant output to ``out`` as the run goes.
+
+    ``keep``: return every sample in the Trajectory; False: only the final one, so that the
+    run holds one chunk of samples in memory (the file has them all). ``log`` also receives
+    the one line saying why integrator "auto" fell back to CVODES, if it did."""
     x0, u, p = scenario.checked_vectors(plant)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -33,6 +44,8 @@ def run_scenario(
     meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
     n_ticks = tick_count(scenario.duration, plant.base_tick)
     stepper = Stepper(plant, scenario.integrator)
+    if stepper.note:
+        log(stepper.note)
     stepper.prepare(x0, plant.discrete.nominal(), u, p)  # refusals before the result file exists
     states = {"x": plant.states.scalar_labels(), "zd": plant.discrete.scalar_labels()}
     vectors = {"u": (u, plant.inputs.scalar_labels()), "p": (p, plant.parameters.scalar_labels())}
@@ -46,6 +59,7 @@ def run_scenario(
         def sink(t, y, x, zd):
             writer.append(t, {e.label: y[:, e.slice] for e in plant.outputs.entries}, {"x": x, "zd": zd})
 
-        traj = stepper.run(scenario.duration, x0=x0, u=u, p=p, sink=sink, progress=bar.update)
-    log(f"{scenario.name}: {scenario.duration:g} s simulated, {len(traj.time)} samples -> {out}")
+        traj = stepper.run(scenario.duration, x0=x0, u=u, p=p, sink=sink, progress=bar.update, keep=keep)
+    samples = tick_count(scenario.duration, plant.base_tick) * stepper.settings.log_substeps + 1
+    log(f"{scenario.name}: {scenario.duration:g} s simulated ({stepper.settings.method}), {samples} samples -> {out}")
     return traj
