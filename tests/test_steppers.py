@@ -20,7 +20,7 @@ from scipy.integrate import solve_ivp
 from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
 from csisynth.runtime import exponential, run
 from csisynth.runtime.results import read_result
-from csisynth.runtime.run import IntegratorSettings, Stepper
+from csisynth.runtime.run import IntegratorSettings, Stepper, pulse_kinks
 
 REPO = Path(__file__).resolve().parents[1]
 EYE = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -89,8 +89,6 @@ def test_kinematic_stepper_angle_rate_acceleration_agree_by_finite_differences(k
 
 
 def test_pulse_kinks_are_the_starts_and_ends_of_the_scheduled_pulses(kinematic):
-    from csisynth.runtime.run import pulse_kinks
-
     plant, _ = kinematic
     p = plant.parameters.nominal()
     one = np.concatenate([TIMES, np.array(TIMES) + STEP_TIME])
@@ -290,7 +288,7 @@ def _located_reference(plant, duration: float, substeps: int, rtol: float = 1e-1
                 ys.append(plant.y(a, x, zd, u, p))
             inside = (a + b) / 2  # the pulse comparisons read the piece's time, never its ends
             x = solve_ivp(
-                lambda t, s: plant.xdot(t if a < t < b else inside, s, zd, u, p),
+                lambda t, s, a=a, b=b, inside=inside, zd=zd: plant.xdot(t if a < t < b else inside, s, zd, u, p),
                 (a, b),
                 x,
                 method="DOP853",

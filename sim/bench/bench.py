@@ -5,10 +5,11 @@
   A2   the same with fixed-step RK4, IntegratorSettings.rk_steps (checked for stability
        first: run only if h lambda lies in RK4's stability region for every eigenvalue
        lambda of the state Jacobian at the initial state)
-  A3   the exponential integrator etd (csisynth.runtime.exponential): one step per output substep
-       (ETD3 multistep, ETD2RK where the forcing breaks), the Jacobian at the start
-       integrated exactly, no error control; its tick loop is compiled C
-       (modelgen/compiler/tickloop.c) instead of a CasADi map over ticks
+  A3   the default, integrator.method = "auto": the exponential integrator etd
+       (csisynth.runtime.exponential): one step per output substep (ETD3 multistep, ETD2RK where
+       the forcing breaks), the Jacobian at the start integrated exactly, no error control; its
+       tick loop is compiled C (modelgen/compiler/tickloop.c) instead of a CasADi map over ticks
+  A10  CVODES Adams at reltol 1e-10, abstol 1e-12: the reference of the default's final quaternion
   B    the plain NumPy equations (csisynth.bench.numpy_model) with scipy solve_ivp DOP853, straight
        through (no block drives the plant: the scenario switches the controller off)
   C    the CasADi expressions without C codegen: the synthesised System's SX Functions
@@ -16,6 +17,15 @@
 
   L    linear analysis: linearisation and the frequency response of every source -> line of
        sight channel (against python-control's frequency_response), RMS-jitter gradient
+
+  S    three orbits of mls-scan with the default as `csi simulate` runs them (run_scenario,
+       outputs streamed to HDF5, only a chunk kept in memory): wall and peak RSS
+  H    the closed-loop scenarios with stepper blocks, haloe-sunrise (170 s) and all-payloads
+       (300 s): the default against CVODES Adams at the scenario's reltol 1e-8 (walls, the HALOE
+       mode sequence and switching ticks, the validation quantity of haloe-sunrise)
+  U    set-up of etd's step matrices for a 510-state Jacobian: UARS's (110 states) at the start of
+       mls-scan and a 200-mode appendage's modal block (0.2 to 30 Hz, 0.5 % damping) coupled to the
+       bus
 
 Each variant runs in a fresh process, one after another, so that its memory figure is its
 own: the growth of the peak resident set (ru_maxrss) over the run, setup excluded. A
@@ -42,16 +52,25 @@ import numpy as np
 SCENARIO = "mls-scan"
 ORBITS = 17400.0  # s, three orbits
 PROBE_TICKS = 16  # ticks timed to predict a variant's cost
-TARGET_700 = 0.5  # s wall for 700 s (issue)
-TARGET_RATIO = 50.0  # A faster than B, per simulated second (issue)
-TARGET_ORBITS = 12.0  # s wall for three orbits (issue)
+TARGET_700_A = 0.5  # s wall for 700 s of A (issue 4)
+TARGET_ORBITS_A = 12.0  # s wall for three orbits of A (issue 4)
+TARGET_700 = 0.3  # s wall for 700 s with the default (issue 16)
+TARGET_QUATERNION = 1e-6  # the default's final quaternion against CVODES at reltol 1e-10 (issue 16)
+TARGET_RATIO = 50.0  # A faster than B, per simulated second (issue 4)
+TARGET_ORBITS = 6.0  # s wall for three orbits with the default (issue 16)
+TARGET_ORBITS_MB = 300.0  # peak memory of three orbits streamed to HDF5 (issue 16)
+TARGET_CLOSED = 20.0  # the default faster than CVODES Adams at reltol 1e-8 on haloe-sunrise, all-payloads (issue 16)
+TARGET_VALIDATION = 0.005  # the default's validation quantities against CVODES's (issue 16)
+TARGET_SETUP = 1.0  # s: etd's set-up for a model with a 200-mode appendage (issue 16)
+CLOSED_LOOP = {"haloe-sunrise": 170.0, "all-payloads": 300.0}
 TARGET_LINEAR = 1.0  # s: linearise + 1000-point Bode of every source -> line-of-sight channel (issue)
 TARGET_GRADIENT = 1.0  # s: gradient of an RMS jitter with respect to 50 parameters (issue)
 BODE_POINTS = 1000
 LABELS = {
     "A": "A   generated C, Stepper, CVODES Adams",
     "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
-    "A3": "A3  generated C, C tick loop, ETD (etd)",
+    "A3": "A3  the default: auto -> etd, C tick loop",
+    "A10": "A10 generated C, Stepper, CVODES Adams 1e-10",
     "B": "B   NumPy + solve_ivp DOP853",
     "C": "C   CasADi SX VM (no codegen), CVODES Adams",
 }
@@ -162,11 +181,13 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
             out["note"] += ": unstable, not run"
             return out
     if name == "A3":
-        settings = replace(settings, method="etd")
-        stepper = Stepper(plant, settings)
+        stepper = Stepper(plant, settings)  # the scenario's settings: the default, auto
+        if stepper.settings.method != "etd":
+            raise RuntimeError(f"{SCENARIO}: the default integrator is not etd ({stepper.note})")
+        settings = stepper.settings
         t0 = time.perf_counter()
         stepper.prepare(x0, zd0, u, p)  # the step matrices for this start (kept for the timed runs)
-        per_tick = settings.log_substeps * settings.etd_steps_per_substep
+        per_tick = settings.log_substeps * settings.etd_steps(plant)
         out["per_tick"] = per_tick
         out["note"] = (
             f"{name}: {per_tick} steps per tick (h = {tick / per_tick * 1e3:.0f} ms; one right-hand "
@@ -204,7 +225,9 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
             return xf
     else:
         if name == "A":
-            stepper = Stepper(plant, settings)
+            stepper = Stepper(plant, replace(settings, method="adams"))
+        if name == "A10":
+            stepper = Stepper(plant, replace(settings, method="adams", reltol=1e-10, abstol=1e-12))
 
         def run(n, x):
             return stepper.run(n * tick, x0=x, u=u, p=p).x_final
@@ -235,7 +258,88 @@ def _reference(directory: str, duration: float) -> np.ndarray:
     from csisynth.runtime.run import Stepper
 
     _, plant, scenario, x0, u, p = _load(directory)
-    return Stepper(plant, scenario.integrator).run(duration, x0=x0, u=u, p=p).x_final
+    return Stepper(plant, replace(scenario.integrator, method="adams")).run(duration, x0=x0, u=u, p=p).x_final
+
+
+def _streamed_orbits(directory: str) -> dict:
+    """Three orbits of mls-scan with the default, as `csi simulate` runs them (run_scenario,
+    keep=False, HDF5 in a temporary folder): wall and the growth of the peak RSS (set-up included)."""
+    import tempfile
+    from pathlib import Path
+
+    from csisynth.runtime.session import run_scenario
+
+    _, plant, scenario, _, _, _ = _load(directory)
+    sc = scenario.with_overrides([f"duration={ORBITS}"])
+    rss0 = _peak_rss_mb()
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        run_scenario(plant, sc, Path(folder) / "orbits.h5", progress=False, log=lambda *_: None, keep=False)
+        wall = time.perf_counter() - t0
+        size = (Path(folder) / "orbits.h5").stat().st_size / 1e6
+    return {"wall": wall, "rss": _peak_rss_mb() - rss0, "file_mb": size}
+
+
+def _closed_loop(directory: str, name: str, method: str) -> dict:
+    """One closed-loop scenario with ``method`` ("auto": the default): wall of the run (the
+    Stepper's set-up apart), the HALOE mode signal at the ticks, and the scenario's validation
+    quantities where it has them."""
+    from csisynth.modelgen.embedded import default_model
+    from csisynth.runtime.results import Result
+    from csisynth.runtime.run import Stepper
+    from csisynth.runtime.scenario import named_scenario
+    from csisynth.study import validation
+
+    _, plant, _, _, _, _ = _load(directory)
+    sc = named_scenario(default_model(), name, duration=CLOSED_LOOP[name])
+    x0, u, p = sc.vectors(plant)
+    stepper = Stepper(plant, replace(sc.integrator, method=method))
+    t0 = time.perf_counter()
+    stepper.prepare(x0, plant.discrete.nominal(), u, p)
+    setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    traj = stepper.run(sc.duration, x0=x0, u=u, p=p)
+    wall = time.perf_counter() - t0
+    m = sc.integrator.log_substeps
+    out = {"wall": wall, "setup": setup, "method": stepper.settings.method, "checks": []}
+    out["modes"] = traj.signal("haloe_control.mode")[::m]
+    if name in validation.CASES:
+        signals = {e.label: traj.signal(e.label) for e in plant.outputs.entries}
+        result = Result(traj.time, signals, {}, {})
+        checks = validation.CASES[name](*validation.case_arguments(name, result, plant.blocks))
+        out["checks"] = [(c.quantity, float(c.simulated)) for c in checks]
+    return out
+
+
+def _setup_412(directory: str) -> dict:
+    """etd's step matrices (TickLoop.set_step) for a 510-state Jacobian: UARS's at the start of
+    mls-scan and the modal block of a 200-mode appendage (frequencies 0.2 to 30 Hz, 0.5 %
+    damping) coupled to the bus rates, as a new appendage adds it; with the stepper pulses of
+    all-payloads' two drives. The Jacobian's own evaluation is not included."""
+    from csisynth.runtime import exponential
+    from csisynth.runtime.run import stepper_pulses
+
+    _, plant, _, x0, u, p = _load(directory)
+    zd = plant.discrete.nominal()
+    A0 = plant.state_jacobian(0.0, x0, zd, u, p)
+    n0, modes = A0.shape[0], 200
+    n = n0 + 2 * modes
+    rng = np.random.default_rng(0)
+    w = 2 * np.pi * np.geomspace(0.2, 30.0, modes)
+    A = np.zeros((n, n))
+    A[:n0, :n0] = A0
+    k = n0 + 2 * np.arange(modes)
+    A[k, k + 1] = 1.0
+    A[k + 1, k], A[k + 1, k + 1] = -(w**2), -0.01 * w
+    rates = plant.states.entry("bus.rate")
+    A[k + 1, rates.offset : rates.offset + 3] = rng.normal(scale=1e-2, size=(modes, 3))  # the bus drives the modes
+    A[rates.offset : rates.offset + 3, k] = rng.normal(scale=1e-4, size=(3, modes))  # and feels them
+    pulses = [(off, K, d, np.r_[b, np.zeros(2 * modes)]) for off, K, d, b in stepper_pulses(plant, x0, zd, u, p)]
+    loop = exponential.TickLoop.__new__(exponential.TickLoop)  # the matrices alone, no library of this size
+    loop.sizes, loop.base_tick = (n, zd.size, 0, 0, 0), plant.base_tick
+    t0 = time.perf_counter()
+    loop.set_step(A, np.zeros(zd.size, dtype=bool), 4, 1, pulses)
+    return {"states": n, "setup": time.perf_counter() - t0}
 
 
 def _linear(directory: str) -> dict:
@@ -342,7 +446,7 @@ def main(argv=None) -> int:
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}, {os.cpu_count()} cores"
     )
     print(
-        f"CVODES {ig.method} reltol {ig.reltol:g} abstol {ig.abstol:g}; DOP853 rtol {ig.reltol:g} atol "
+        f"CVODES adams reltol {ig.reltol:g} abstol {ig.abstol:g}; DOP853 rtol {ig.reltol:g} atol "
         f"{ig.abstol:g}; controller switched off (acs.enabled = false); |dq|, |dw|, |dmodal|: max difference "
         f"of the final quaternion, body rates and modal states (eta, eta_dot) from A\n"
     )
@@ -350,7 +454,7 @@ def main(argv=None) -> int:
     def run(name, duration, count=False):
         return _in_child(ctx, _variant, directory, name, duration, args.budget, count)
 
-    short = [run("A", args.duration, count=True)] + [run(n, args.duration) for n in ("A2", "A3", "B", "C")]
+    short = [run("A", args.duration, count=True)] + [run(n, args.duration) for n in ("A2", "A3", "A10", "B", "C")]
     references = {short[0]["duration"]: short[0]["x_final"]}
     orbits = []
     if not args.no_orbits:
@@ -378,8 +482,8 @@ def main(argv=None) -> int:
 
     print("targets (issue):")
     print(
-        f"  A: {args.duration:.0f} s in <= {TARGET_700} s wall: {a_rate * args.duration:.2f} s"
-        f"{projected(a, args.duration)}, {verdict(a_rate * args.duration <= TARGET_700)}"
+        f"  A: {args.duration:.0f} s in <= {TARGET_700_A} s wall: {a_rate * args.duration:.2f} s"
+        f"{projected(a, args.duration)}, {verdict(a_rate * args.duration <= TARGET_700_A)}"
     )
     print(
         f"  A >= {TARGET_RATIO:.0f}x faster than NumPy (B), per simulated second: {ratio:.1f}x, "
@@ -388,16 +492,53 @@ def main(argv=None) -> int:
     if orbits:
         wall = orbits[0]["wall"] / orbits[0]["duration"] * ORBITS
         print(
-            f"  A: three orbits in <= {TARGET_ORBITS} s wall: {wall:.1f} s{projected(orbits[0], ORBITS)}, "
-            f"{verdict(wall <= TARGET_ORBITS)}"
+            f"  A: three orbits in <= {TARGET_ORBITS_A} s wall: {wall:.1f} s{projected(orbits[0], ORBITS)}, "
+            f"{verdict(wall <= TARGET_ORBITS_A)}"
         )
-    a3 = [(r, args.duration, TARGET_700) for r in short if r["name"] == "A3"]
-    for r, span, target in a3 + [(r, ORBITS, TARGET_ORBITS) for r in orbits if r["name"] == "A3"]:
-        wall = r["wall"] / r["duration"] * span
+    a3, a10 = (next(r for r in short if r["name"] == n) for n in ("A3", "A10"))
+    wall = a3["wall"] / a3["duration"] * args.duration
+    print(
+        f"  A3, the default: {args.duration:.0f} s in <= {TARGET_700} s wall: {wall:.2f} s"
+        f"{projected(a3, args.duration)}, {verdict(wall <= TARGET_700)}"
+    )
+    if a10["duration"] == a3["duration"]:
+        dq = float(np.max(np.abs(a3["x_final"][groups["attitude"][0]] - a10["x_final"][groups["attitude"][0]])))
         print(
-            f"  A3 (etd, no error control; its differences from A are in the table): {span:.0f} s in <= "
-            f"{target} s wall: {wall:.2f} s{projected(r, span)}, {verdict(wall <= target)}"
+            f"  A3, the default: final quaternion within {TARGET_QUATERNION:g} of CVODES at reltol 1e-10 (A10): "
+            f"{dq:.1e}, {verdict(dq <= TARGET_QUATERNION)}"
         )
+    else:
+        print(f"  A3 against A10: A10 was cut to {a10['duration']:.1f} s by the budget, not compared")
+    if not args.no_orbits:
+        streamed = _in_child(ctx, _streamed_orbits, directory)
+        print(
+            f"  S, the default as `csi simulate` (HDF5 {streamed['file_mb']:.0f} MB): three orbits in <= "
+            f"{TARGET_ORBITS} s wall: {streamed['wall']:.2f} s, {verdict(streamed['wall'] <= TARGET_ORBITS)}; "
+            f"peak RSS growth <= {TARGET_ORBITS_MB:.0f} MB: {streamed['rss']:.0f} MB, "
+            f"{verdict(streamed['rss'] <= TARGET_ORBITS_MB)}"
+        )
+    for name in CLOSED_LOOP:
+        default, cvodes = (_in_child(ctx, _closed_loop, directory, name, m) for m in ("auto", "adams"))
+        ratio = cvodes["wall"] / default["wall"]
+        switches = [np.flatnonzero(np.diff(r["modes"])) for r in (default, cvodes)]
+        same = np.array_equal(default["modes"], cvodes["modes"])
+        print(
+            f"  H {name} ({CLOSED_LOOP[name]:.0f} s): the default ({default['method']}) {default['wall']:.2f} s "
+            f"(set-up {default['setup']:.2f} s apart), CVODES adams 1e-8 {cvodes['wall']:.2f} s: >= "
+            f"{TARGET_CLOSED:.0f}x faster: {ratio:.1f}x, {verdict(ratio >= TARGET_CLOSED)}; HALOE mode "
+            f"sequence and switching ticks ({len(switches[1])} switches) the same: {verdict(same)}"
+        )
+        for (quantity, got), (_, ref) in zip(default["checks"], cvodes["checks"]):
+            off = abs(got / ref - 1) if ref else abs(got)
+            print(
+                f"    {quantity}: {got:.5g} against CVODES {ref:.5g}, within {TARGET_VALIDATION:.1%}: {off:.2%}, "
+                f"{verdict(off <= TARGET_VALIDATION)}"
+            )
+    setup = _in_child(ctx, _setup_412, directory)
+    print(
+        f"  U: etd's step matrices for {setup['states']} states (a 200-mode appendage) in <= {TARGET_SETUP} s: "
+        f"{setup['setup']:.2f} s, {verdict(setup['setup'] <= TARGET_SETUP)} (the Jacobian's evaluation apart)"
+    )
     lin = _in_child(ctx, _linear, directory)
     bode = lin["linearize"] + lin["response"]
     print(f"\nlinear analysis (fresh process, nominal point; {lin['states']} states):")
