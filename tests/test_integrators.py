@@ -304,3 +304,24 @@ def test_kink_plan_marks_the_steps_with_a_kink():
     plan = kink_plan([2 * h * (1 + 1e-12), (3 + 3 / 8) * h, (5 + 0.5) * h, (5 + 0.25) * h, -0.01, 8 * h], 0.0, h, 8)
     assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4, -1, -1]
     assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
+
+
+def test_a_streamed_run_keeps_one_chunk_and_gives_the_sink_every_sample(compile_plant):
+    """Stepper.run(keep=False), as `csi simulate` runs: the same samples reach the sink as in a
+    run that keeps them, chunk by chunk (a run of 25 chunks of 20 ticks), and the returned
+    Trajectory holds the final sample only."""
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    settings = IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=20)
+    kept = Stepper(plant, settings).run(64.0)
+    seen = []
+    streamed = Stepper(plant, settings).run(
+        64.0, sink=lambda t, y, x, zd: seen.append((t.copy(), y.copy())), keep=False
+    )
+    np.testing.assert_array_equal(np.concatenate([t for t, _ in seen]), kept.time)
+    np.testing.assert_array_equal(np.vstack([y for _, y in seen]), kept.y)
+    assert streamed.time.shape == (1,) and streamed.y.shape == (1, plant.outputs.size)
+    np.testing.assert_array_equal(streamed.x_final, kept.x_final)
+    np.testing.assert_array_equal(streamed.y[0], kept.y[-1])
+    assert max(len(t) for t, _ in seen) == 20 * 2  # the sink's chunks: one chunk of samples at a time
+    with pytest.raises(ValueError, match="needs a sink"):
+        Stepper(plant, settings).run(1.0, keep=False)
