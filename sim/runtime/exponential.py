@@ -33,14 +33,26 @@ every pulse a small error in the momentum it exchanges, which adds up into the r
 body's drift (measured on mls-scan with ETD2RK alone: 3.8 % of the roll drift at 32-ms
 steps, none left with the kinks on step boundaries).
 
+The stepper blocks' rate pulses are rectangular: the rate jumps at each pulse's start and
+end, anywhere inside a step, and the update holds their start times for the tick. The ode
+is affine in a stepper's rate r(t), f = f_smooth + B r(t), so the steps take f - B0 r(t)
+(B0: the response at the run's start, :func:`csisynth.runtime.run.stepper_pulses`) and add
+the integral of B0 r(t) over the step in closed form, sum of (+-) g(t + h - edge) with
+g(sigma) = sigma phi_1(sigma A) B0 (:class:`PulseTable`). The motor angles, which integrate
+the rate alone, are then the commanded ones to round-off; a step with an edge inside is an
+ETD2RK step and the history restarts after it, since the small rest (B(x) - B0) r(t) still
+jumps there. Edges that touch to round-off (back-to-back pulses at the highest rate) are
+read on the step's side, never in their ulp-wide gap or overlap.
+
 Breaks that the loop is not told of are carried through the history: an analog delay
 block's interpolated output (its buffer is held, so the history restarts at each update,
 but the slope breaks inside the tick stay) and the saturations of wheels and thrusters;
 there the error is second order, as with ETD2RK alone. The multistep steps extrapolate N
 from the last steps, so h must stay a small fraction of the periods N varies with: at one
 step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
-32 ms UARS's within 0.2 %. There is no error control: `make bench` measures the error
-against CVODES. The matrices depend on the run's parameters and initial state (a Monte
+32 ms UARS's within 0.2 %. There is no error control and no re-linearisation: `make bench`
+measures the error against CVODES; where the geometry moves far from the start's (HALOE's
+gimbal by 0.6 rad in haloe-sunrise) the frozen A leaves the error growing. The matrices depend on the run's parameters and initial state (a Monte
 Carlo dispersion of a modal frequency changes A), so they are computed per run.
 
 The steps run in compiled code: the tick loop of modelgen/compiler/tickloop.c, linked into every
