@@ -43,9 +43,7 @@ def run_scenario(
     }
     meta = RunMetadata(model_hash=plant.manifest["model_hash"], scenario=scenario.name, settings=settings)
     n_ticks = tick_count(scenario.duration, plant.base_tick)
-    stepper = Stepper(plant, scenario.integrator)
-    if stepper.note:
-        log(stepper.note)
+    stepper = Stepper(plant, scenario.integrator)  # says in one line (logging) why auto falls back, if it does
     stepper.prepare(x0, plant.discrete.nominal(), u, p)  # refusals before the result file exists
     states = {"x": plant.states.scalar_labels(), "zd": plant.discrete.scalar_labels()}
     vectors = {"u": (u, plant.inputs.scalar_labels()), "p": (p, plant.parameters.scalar_labels())}
