@@ -241,6 +241,9 @@ def test_etd_refuses_derivatives_and_auto_says_why_it_falls_back(compile_plant, 
         caplog.clear()
         stepper = Stepper(plant, settings, differentiable=differentiable)
         assert stepper.settings.method == "adams" and why in stepper.note
+        assert not caplog.records  # said when the loop first runs, after the caller's own checks
+        stepper.loop(2)
+        stepper.loop(3)
         assert [r.getMessage() for r in caplog.records] == [stepper.note]  # said once, in one line
         assert "\n" not in stepper.note
     for method in ("adams", "bdf", "rk4", "etd"):  # the others stay selectable as they were

@@ -218,7 +218,7 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
             out["steps"], out["rhs"] = len(sol.t) - 1, sol.nfev
             return sol.y[:, -1]
     elif name == "C":
-        stepper = Stepper(_expression_plant(plant, craft), settings)
+        stepper = Stepper(_expression_plant(plant, craft), replace(settings, method="adams"))
 
         def run(n, x):
             xf, out["steps"], out["rhs"] = _tick_loop(stepper.integrator, stepper.plant, x, u, p, n)

@@ -52,8 +52,9 @@ from the last steps, so h must stay a small fraction of the periods N varies wit
 step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
 32 ms UARS's within 0.2 %. There is no error control and no re-linearisation: `make bench`
 measures the error against CVODES; where the geometry moves far from the start's (HALOE's
-gimbal by 0.6 rad in haloe-sunrise) the frozen A leaves the error growing. The matrices depend on the run's parameters and initial state (a Monte
-Carlo dispersion of a modal frequency changes A), so they are computed per run.
+gimbal by 0.6 rad in haloe-sunrise) the frozen A leaves the error growing. The matrices
+depend on the run's parameters and initial state (a Monte Carlo dispersion of a modal
+frequency changes A), so they are computed per run.
 
 The steps run in compiled code: the tick loop of modelgen/compiler/tickloop.c, linked into every
 generated library, called here once per chunk of ticks (:class:`TickLoop`).

@@ -229,8 +229,7 @@ class Stepper:
         if differentiable and settings.method == "etd":
             raise PlantError("integrator.method = 'etd' has no derivatives here: use auto, adams, bdf or rk4")
         settings, self.note = settings.resolve(plant, differentiable)
-        if self.note:
-            log.warning(self.note)
+        self._noted = False  # the note is logged once, when the loop first runs (after the caller's checks)
         self.plant, self.settings = plant, settings
         self._etd_key: bytes | None = None  # the run start the etd step matrices were made for
         self._loops: dict[int, ca.Function] = {}
@@ -322,8 +321,15 @@ class Stepper:
         """For etd: the right-hand sides its loop has evaluated (outputs with xdot, and ode)."""
         return int(self._etd.calls.sum())
 
+    def _say_note(self) -> None:
+        """Log, once, the line saying why "auto" fell back to CVODES."""
+        if self.note and not self._noted:
+            log.warning(self.note)
+            self._noted = True
+
     def loop(self, n: int) -> ca.Function:
         """The CasADi loop over n ticks (CVODES and RK4; etd has its C loop)."""
+        self._say_note()
         if self.step is None:
             raise PlantError("integrator.method = 'etd' has no CasADi tick loop: use adams, bdf or rk4")
         if n not in self._loops:
@@ -338,6 +344,7 @@ class Stepper:
         discrete state, i.e. after the update of the tick); the last row is the final state.
         ``keep``: the returned Trajectory holds every sample; False (with a sink): only the
         final one, so that memory stays that of one chunk (the sink has the rest)."""
+        self._say_note()
         plant, s = self.plant, self.settings
         n_ticks = tick_count(duration, plant.base_tick)
         x = plant.states.nominal() if x0 is None else np.asarray(x0, dtype=float)
