@@ -191,7 +191,7 @@ def test_etd_stepper_agrees_with_cvodes_and_stays_stable_where_rk4_diverges(comp
     # within 35 % of the modal motion (measured 33 %: the multistep steps extrapolate the rest over
     # 0.128 s, where the boom's 2.9 Hz turns by 2.3 rad; ETD2RK alone was within 12 %)
     x0 = plant.states.vector({"boom.eta_dot": [0.01, -0.02, 0.01]})
-    coarse = Stepper(plant, IntegratorSettings(method="etd")).run(200.0, x0=x0)
+    coarse = Stepper(plant, IntegratorSettings(method="etd", etd_steps_per_substep=1)).run(200.0, x0=x0)
     fine = Stepper(plant, IntegratorSettings(reltol=1e-12, abstol=1e-14)).run(200.0, x0=x0)
     eta_ref = fine.signal("boom.eta")
     error = np.max(np.abs(coarse.signal("boom.eta") - eta_ref), axis=1)
@@ -229,10 +229,28 @@ def test_etd_steps_do_not_depend_on_the_chunks(compile_plant):
     np.testing.assert_array_equal(runs[0].x_final, runs[1].x_final)
 
 
-def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
+def test_etd_refuses_derivatives_and_auto_says_why_it_falls_back(compile_plant, caplog):
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     with pytest.raises(PlantError, match="'etd' has no derivatives"):
         Stepper(plant, IntegratorSettings(method="etd"), differentiable=True)
+    assert Stepper(plant).settings.method == "etd" and Stepper(plant).note is None  # the default: auto
+    for settings, differentiable, why in (
+        (IntegratorSettings(), True, "derivatives are requested"),
+        (IntegratorSettings(reltol=1e-12), False, "reltol 1e-12 / abstol 1e-10 are asked for"),
+    ):
+        caplog.clear()
+        stepper = Stepper(plant, settings, differentiable=differentiable)
+        assert stepper.settings.method == "adams" and why in stepper.note
+        assert not caplog.records  # said when the loop first runs, after the caller's own checks
+        stepper.loop(2)
+        stepper.loop(3)
+        assert [r.getMessage() for r in caplog.records] == [stepper.note]  # said once, in one line
+        assert "\n" not in stepper.note
+    for method in ("adams", "bdf", "rk4", "etd"):  # the others stay selectable as they were
+        assert Stepper(plant, IntegratorSettings(method=method)).settings.method == method
+
+
+def test_held_by_ode_counts_a_stepper_block_only_while_it_drives(compile_plant):
     craft = observatory(kinematic=False, damping=0.01)
     drive = next(j for j in craft.joints if j.drives and j.drives[0].kind == "dynamic")
     pulses = Block(
@@ -244,8 +262,6 @@ def test_etd_refuses_derivatives_and_running_steppers(compile_plant):
         {"step_angle": 0.01, "step_time": 0.02, "pulse_rate": 5.0},
     )
     stepped = compile_plant(dataclasses.replace(craft, blocks=(pulses,)))
-    with pytest.raises(PlantError, match="cannot follow the pulses of stepper block 'pan_drive'"):
-        Stepper(stepped, IntegratorSettings(method="etd")).run(1.0)
     p = stepped.parameters.nominal()
     p[stepped.parameters.scalar_index("pan_drive.enabled")] = 0.0
     assert np.isfinite(Stepper(stepped, IntegratorSettings(method="etd")).run(1.0, p=p).y).all()
@@ -291,3 +307,24 @@ def test_kink_plan_marks_the_steps_with_a_kink():
     plan = kink_plan([2 * h * (1 + 1e-12), (3 + 3 / 8) * h, (5 + 0.5) * h, (5 + 0.25) * h, -0.01, 8 * h], 0.0, h, 8)
     assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4, -1, -1]
     assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
+
+
+def test_a_streamed_run_keeps_one_chunk_and_gives_the_sink_every_sample(compile_plant):
+    """Stepper.run(keep=False), as `csi simulate` runs: the same samples reach the sink as in a
+    run that keeps them, chunk by chunk (a run of 25 chunks of 20 ticks), and the returned
+    Trajectory holds the final sample only."""
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    settings = IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=20)
+    kept = Stepper(plant, settings).run(64.0)
+    seen = []
+    streamed = Stepper(plant, settings).run(
+        64.0, sink=lambda t, y, x, zd: seen.append((t.copy(), y.copy())), keep=False
+    )
+    np.testing.assert_array_equal(np.concatenate([t for t, _ in seen]), kept.time)
+    np.testing.assert_array_equal(np.vstack([y for _, y in seen]), kept.y)
+    assert streamed.time.shape == (1,) and streamed.y.shape == (1, plant.outputs.size)
+    np.testing.assert_array_equal(streamed.x_final, kept.x_final)
+    np.testing.assert_array_equal(streamed.y[0], kept.y[-1])
+    assert max(len(t) for t, _ in seen) == 20 * 2  # the sink's chunks: one chunk of samples at a time
+    with pytest.raises(ValueError, match="needs a sink"):
+        Stepper(plant, settings).run(1.0, keep=False)

@@ -10,9 +10,10 @@ import casadi as ca
 import numpy as np
 
 from csisynth.modelgen.blocks.base import Block, BlockKind, Clock, Scope, Setting, check_positive, register
+from csisynth.modelgen.contract.descriptors import STEPPER_IDLE_SLOT
 from csisynth.modelgen.contract.errors import ModelError
 
-NEVER = 1e30  # start time of an unused stepper pulse slot, s
+NEVER = STEPPER_IDLE_SLOT  # start time of an unused pulse slot, s
 
 
 class Schedule(NamedTuple):

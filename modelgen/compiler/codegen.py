@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 
 from csisynth.modelgen.compiler.synthesis import System, synthesise
-from csisynth.modelgen.contract.descriptors import BlockDescriptor, FlexibleBodyDescriptor
+from csisynth.modelgen.contract.descriptors import FlexibleBodyDescriptor
 from csisynth.modelgen.contract.errors import CompilerNotFound, ToolchainError
 from csisynth.modelgen.contract.manifest import BuildTiming, Manifest, ManifestError
 from csisynth.modelgen.contract.toolchain import CFLAGS, HOT_CFLAGS, HOT_FUNCTIONS, TICK_LOOP_CFLAGS
@@ -271,10 +271,7 @@ def _manifest(craft: Spacecraft, system: System, digest: str, lib: str, c_bytes:
             for fb in craft.flexible_bodies
         ),
         # the synthesis's block records, typed
-        blocks=tuple(
-            BlockDescriptor(b["name"], b["kind"], float(b["period"]), int(b["ticks"]), tuple(b.get("modes", ())))
-            for b in system.blocks
-        ),
+        blocks=tuple(system.blocks),
         drivers=tuple(system.drivers),
         c_bytes=c_bytes,
         cflags=HOT_CFLAGS,

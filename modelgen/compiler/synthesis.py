@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 
 from csisynth.modelgen.blocks import BlockKind, Clock, build_block
-from csisynth.modelgen.contract.descriptors import DriverDescriptor, block_switch
+from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, block_switch
 from csisynth.modelgen.contract.errors import ModelError
 from csisynth.modelgen.contract.labels import Label, LabelError
 from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
@@ -39,7 +39,7 @@ class System:
     z_next: ca.SX
     tick: ca.SX
     mass_matrix: ca.SX
-    blocks: list[dict] = field(default_factory=list)
+    blocks: list[BlockDescriptor] = field(default_factory=list)
     drivers: list[DriverDescriptor] = field(default_factory=list)
     base_tick: float = 0.128
 
@@ -166,13 +166,14 @@ def synthesise(craft: Spacecraft) -> System:
             z_next = ca.if_else(ca.fmod(tick, bm.ticks(h)) == 0, z_next, bm.z)
         z_cur = _assign(z_cur, z_labels, name, z_next)
     blocks = [
-        {
-            "name": b.name,
-            "kind": b.kind,
-            "period": b.period,
-            "ticks": round(b.period / h),
-            **({"modes": list(b.settings["modes"])} if b.kind == "mode_logic" else {}),
-        }
+        BlockDescriptor(
+            b.name,
+            b.kind,
+            b.period,
+            round(b.period / h),
+            tuple(b.settings["modes"]) if b.kind == "mode_logic" else (),
+            float(b.settings["step_time"]) if b.kind == "stepper" else 0.0,
+        )
         for b in craft.blocks
     ]
     drivers = [

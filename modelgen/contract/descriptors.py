@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 __all__ = ["BlockDescriptor", "DriverDescriptor", "FlexibleBodyDescriptor", "block_switch", "driver_scale"]
 
+# the start time (s) a stepper block's unused pulse slot holds (a pulse that never comes)
+STEPPER_IDLE_SLOT = 1e30
+
 
 def block_switch(block: str) -> str:
     """Label of the parameter that switches the commands of block ``block`` to the plant (1 on, 0 off)."""
@@ -33,6 +36,9 @@ class BlockDescriptor:
         Sampling period in base ticks (period / base_tick; 0 for a continuous block).
     modes : tuple of str
         Mode names of a ``mode_logic`` block, in the order of its mode index; empty otherwise.
+    step_time : float
+        A ``stepper`` block's pulse length, s (the etd loop integrates its rate pulses in closed form
+        between their edges); 0 otherwise.
     """
 
     name: str
@@ -40,6 +46,7 @@ class BlockDescriptor:
     period: float
     ticks: int
     modes: tuple[str, ...] = ()
+    step_time: float = 0.0
 
     @property
     def switch(self) -> str:

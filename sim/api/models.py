@@ -147,6 +147,7 @@ def simulate(
     overwrite: bool = False,
     progress: bool = False,
     log=None,
+    keep: bool = True,
     **integrator,
 ) -> Trajectory:
     """Run a scenario; optionally stream every output to an HDF5 result file as it goes.
@@ -171,6 +172,9 @@ def simulate(
         A progress bar on stderr.
     log : callable, optional
         ``log(message)`` for the closing message (default: silent).
+    keep : bool
+        Keep every sample in the returned Trajectory; False (with ``out``): only the final one, so
+        that memory holds one chunk of samples whatever the duration (the file has them all).
     **integrator
         Integrator settings (``method="rk4"``, ``log_substeps=2``, ``reltol=1e-9``, ...), as
         ``integrator.<setting>`` overrides.
@@ -184,4 +188,4 @@ def simulate(
     if integrator:
         sc = sc.with_overrides({f"integrator.{key}": value for key, value in integrator.items()})
     out = None if out is None else Path(out)
-    return run_scenario(plant, sc, out, overwrite=overwrite, progress=progress, log=log or silent)
+    return run_scenario(plant, sc, out, overwrite=overwrite, progress=progress, log=log or silent, keep=keep)

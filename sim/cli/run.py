@@ -15,7 +15,7 @@ def cmd_simulate(args) -> int:
     plant = api.generate(args.model, args.generated, log=say(args))
     sc = api.scenario(args.name, args.model, args.set, args.duration)
     out = Path(args.out or f"out/{sc.name}.h5")
-    api.simulate(plant, sc, out=out, overwrite=args.overwrite, progress=not args.quiet, log=say(args))
+    api.simulate(plant, sc, out=out, overwrite=args.overwrite, progress=not args.quiet, log=say(args), keep=False)
     if args.plots:
         files = plot_result(api.read_result(out), Path(args.plots))
         say(args)(f"{len(files)} plots -> {args.plots}")

@@ -17,7 +17,7 @@ def cmd_validate(args) -> int:
     for case, reduce in validation.CASES.items():
         out = Path(args.out) / f"{case}.h5"
         sc = api.scenario(case, args.model, duration=args.duration)
-        api.simulate(plant, sc, out=out, overwrite=True, progress=not args.quiet, log=say(args))
+        api.simulate(plant, sc, out=out, overwrite=True, progress=not args.quiet, log=say(args), keep=False)
         arguments = validation.case_arguments(case, api.read_result(out), plant.blocks)
         print(validation.format_checks(case, reduce(*arguments), out))
         files = study_figures.FIGURES[case](*arguments, Path(args.out))
