@@ -269,8 +269,8 @@ def _located_reference(plant, duration: float, substeps: int, rtol: float = 1e-1
     piece. Independent of both CVODES and etd. (x at the end, outputs at the substeps)."""
     x, zd = plant.states.nominal(), plant.discrete.nominal()
     u, p = plant.inputs.nominal(), plant.parameters.nominal()
-    slots = [plant.discrete.entry(f"{b['name']}.slots") for b in plant.blocks if b["kind"] == "stepper"]
-    lengths = [b["step_time"] for b in plant.blocks if b["kind"] == "stepper"]
+    slots = [plant.discrete.entry(f"{b.name}.slots") for b in plant.blocks if b.kind == "stepper"]
+    lengths = [b.step_time for b in plant.blocks if b.kind == "stepper"]
     dt, ys = plant.base_tick, []
     for k in range(round(duration / dt)):
         tk = k * dt
