@@ -645,3 +645,68 @@ def plot_interaction(table: InteractionTable, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# --------------------------------------------------------------------------- per-tick maps of the sampled loop
+
+
+@dataclass(frozen=True)
+class TickMaps:
+    """The sampled closed loop tick by tick over one hyper-period (module doc: multirate), state
+    ξ = [x; zd] before the updates of a tick. The update of tick j is zd+ = Fx[j] x + Fz[j] zd + Fu[j] u
+    (u: the ``inputs`` asked); over the tick x+ = Ad x + Bdz zd+ + Bdu u (ZOH, base tick h, s); the
+    outputs asked read y = Cx x + Dz zd+ + Du u at the start of the tick (after its update)."""
+
+    h: float
+    Ad: np.ndarray
+    Bdz: np.ndarray
+    Bdu: np.ndarray
+    Cx: np.ndarray
+    Dz: np.ndarray
+    Du: np.ndarray
+    Fx: tuple[np.ndarray, ...]
+    Fz: tuple[np.ndarray, ...]
+    Fu: tuple[np.ndarray, ...]
+    input_labels: tuple[str, ...]
+    output_labels: tuple[str, ...]
+
+    @property
+    def ticks(self) -> int:
+        return len(self.Fx)
+
+    def transition(self, j: int) -> np.ndarray:
+        """ξ_{j+1} = Φ_j ξ_j (+ the inputs): Φ_j = [[Ad + Bdz Fx, Bdz Fz], [Fx, Fz]]."""
+        Bdz, Fx, Fz = self.Bdz, self.Fx[j], self.Fz[j]
+        return np.block([[self.Ad + Bdz @ Fx, Bdz @ Fz], [Fx, Fz]])
+
+
+def tick_maps(plant: Plant, op: OperatingPoint, inputs=(), outputs=()) -> TickMaps:
+    """The Jacobians of one hyper-period of the sampled loop at ``op``, tick by tick (`TickMaps`);
+    ``inputs``: external inputs (default none), ``outputs``: output labels (default none)."""
+    in_names, cols = input_columns(plant, list(inputs))
+    if any(kind == "zd" for kind, _ in cols):
+        raise PlantError("discrete states are states of the sampled closed loop, not inputs")
+    out_names, S = output_rows(plant, op, list(outputs))
+    A, Bz, Bu, Cx, Dz, Du = _plant_matrices(plant, op, S)
+    nz = Bz.shape[1]
+    sel = np.eye(plant.inputs.size)[:, [i for _, i in cols]]
+    Ad, Bd = zoh(A, np.hstack([Bz, Bu @ sel]), plant.base_tick)
+    _, disc = _jacobian_fns(plant)
+    jac = [
+        [np.array(m) for m in disc(op.t + j * plant.base_tick, op.tick + j, op.x, op.zd, op.u, op.p)]
+        for j in range(hyper_period(plant))
+    ]
+    return TickMaps(
+        plant.base_tick,
+        Ad,
+        Bd[:, :nz],
+        Bd[:, nz:],
+        Cx,
+        Dz,
+        Du @ sel,
+        tuple(m[0] for m in jac),
+        tuple(m[1] for m in jac),
+        tuple(m[2] @ sel for m in jac),
+        tuple(in_names),
+        tuple(out_names),
+    )

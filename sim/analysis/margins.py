@@ -1,0 +1,601 @@
+"""Stability margins of the sampled multirate closed loop, broken at its actuators.
+
+The loop. `csisynth.analysis.linear.tick_maps` gives the closed loop tick by tick, state ξ = [x; zd]
+before the updates of a tick. An actuator is a held block output ``<block>.output[i]`` (a discrete
+state) that drives the plant (a non-zero column of the ZOH input matrix). Breaking the loop there: the
+plant sees a = r + d, r the command the block computed, d a perturbation at the block's rate (held over
+the block's period, as the command is). Over one hyper-period of L base ticks (h s), an actuator of a
+block firing every n ticks has M = L / n samples; stacking them, the lifted map d -> r is a discrete
+system H(z) (dt = L h) with the other loops closed. At the break, the input sensitivity is
+S = I + H, the complementary sensitivity T = I - S = -H and the loop transfer L = S⁻¹ - I (a = S d).
+Evaluated on the unit circle z = exp(jωLh), 0 <= ω <= π/(Lh).
+
+Loop at a time (one actuator, the other loops closed). For M = 1 (the actuator's block is the slowest
+of the loop: every single-rate loop) L(z) is the classical scalar loop transfer; for M > 1 the loop is
+periodic and the M x M lifted L(z) with the perturbation repeated at every sample (g I_M) is analysed
+through its characteristic loci (the eigenvalues of L(e^jθ)), which is exact for a gain g, a phase
+e^jφ and a disk perturbation repeated over the hyper-period. A locus ℓ crossing the real axis at ℓ < 0
+gives the gain margin g = -1/ℓ (upper: g > 1, lower: 0 < g < 1); crossing |ℓ| = 1 gives the phase
+margin 180° + arg ℓ. Crossings are bracketed on a frequency grid and solved (Brent) on the locus; the
+band edge ω = π/(Lh), where a real loop's ℓ is real without its imaginary part changing sign, is a
+crossing too (for L(z) = a/(z - 1): ℓ = -a/2 there, the gain margin 2/a; python-control's `margin`
+misses it).
+
+Disk margin (Seiler, Packard and Gahinet 2020, balanced: skew σ = 0). The largest α such that the loop
+stays stable for every complex gain f = (1 + δ/2)/(1 - δ/2), |δ| < α, at the actuator:
+α = 1 / max_ω μ(S - I/2). Loop at a time μ is the spectral radius (the perturbation δ I_M is a repeated
+scalar: μ = ρ, exact); at all actuators together (independent δ_k per actuator) μ is bounded above by
+min_D σ̄(D (S - I/2) D⁻¹), D = diag(d_k I_{M_k}) > 0 (log σ̄ is convex in log d): the margin returned
+is a guaranteed lower bound, exact for up to three single-sample actuators. The disk gives the
+simultaneous gain range [(1 - α/2)/(1 + α/2), (1 + α/2)/(1 - α/2)] and phase ±2 atan(α/2).
+
+Peaks: max_ω σ̄(S) and σ̄(T) per loop (|S|, |T| for M = 1) and at all actuators together.
+Spectral radius: of the lifted closed loop (the monodromy matrix), and of its modes the actuators excite
+and the commands see (module `_Response`: the modes on or outside the circle count if any Markov parameter
+through them is above round-off): the rigid modes that no loop acts on
+(the quaternion norm, the orbit, a free gimbal, a held mode state) sit on the unit circle without
+making the loops unstable. Margins of a loop with a visible mode on or outside the unit circle are
+reported, but flagged unstable: a margin measures the distance to instability from a stable loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import control
+import numpy as np
+from scipy import linalg, optimize
+
+from csisynth.analysis import linear
+from csisynth.runtime.plant import Plant, PlantError
+
+_MAX_CONDITION = 1e8  # of the lifted loop's eigenvectors, beyond which the modal sum gives way to solves
+_VISIBLE = 1e-9  # Hankel products, relative to their scale, below which modes are outside the loops
+_EDGE = 1 - 1e-9  # |z| from which a mode counts as on the unit circle (free motion, held states)
+_REAL = 1e-9  # |Im ℓ| / |ℓ| below which a locus at the band edge is on the real axis
+_PER_BANDWIDTH = 6  # grid points per half-power bandwidth of each mode; maxima are refined after
+
+
+@dataclass(frozen=True)
+class LoopMargins:
+    """Margins of one break (frequencies in rad/s; gain margins as factors, phases in degrees).
+
+    ``gain_margin`` > 1 (inf if no locus crosses the negative real axis between -1 and 0),
+    ``lower_gain_margin`` < 1 (0 if none), ``phase_margin`` the one of least magnitude (inf if no
+    locus crosses the unit circle), ``disk_margin`` the balanced α (module doc)."""
+
+    loop: str
+    samples: int  # M: samples of this break per hyper-period
+    gain_margin: float
+    gain_margin_frequency: float
+    lower_gain_margin: float
+    lower_gain_margin_frequency: float
+    phase_margin: float
+    phase_margin_frequency: float
+    disk_margin: float
+    disk_margin_frequency: float
+    peak_sensitivity: float
+    peak_sensitivity_frequency: float
+    peak_complementary: float
+    peak_complementary_frequency: float
+
+    @property
+    def disk_gain_margin_db(self) -> float:
+        """The disk's gain range as ± dB: 20 log10((1 + α/2)/(1 - α/2)) (inf for α >= 2)."""
+        return disk_gain_db(self.disk_margin)
+
+    @property
+    def disk_phase_margin_deg(self) -> float:
+        """The disk's phase range, ± degrees: 2 atan(α/2)."""
+        return disk_phase_deg(self.disk_margin)
+
+
+def disk_gain_db(alpha: float) -> float:
+    """± dB of the balanced disk of size α: 20 log10((1 + α/2)/(1 - α/2)), inf for α >= 2."""
+    return math.inf if alpha >= 2 else 20 * math.log10((1 + alpha / 2) / (1 - alpha / 2))
+
+
+def disk_phase_deg(alpha: float) -> float:
+    """± degrees of the balanced disk of size α: 2 atan(α/2)."""
+    return math.degrees(2 * math.atan(alpha / 2))
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Margins of every break and of all actuators together, with what the plots draw.
+
+    ``omega`` (rad/s) is the grid; ``loci[name]`` (n_omega, M) the characteristic loci of L per loop;
+    ``sigma_s[name]``, ``sigma_t[name]`` (n_omega,) σ̄ of S and T per loop and (name "all") at all
+    actuators together."""
+
+    loops: tuple[LoopMargins, ...]
+    dt: float  # s: the hyper-period L h
+    multi_loop_disk_margin: float
+    multi_loop_disk_margin_frequency: float
+    peak_sensitivity: float
+    peak_complementary: float
+    spectral_radius: float
+    loop_spectral_radius: float
+    omega: np.ndarray
+    loci: dict
+    sigma_s: dict
+    sigma_t: dict
+
+    @property
+    def stable(self) -> bool:
+        """Every mode the loops see strictly inside the unit circle."""
+        return self.loop_spectral_radius < 1.0
+
+    def loop(self, name: str) -> LoopMargins:
+        for m in self.loops:
+            if m.loop == name:
+                return m
+        raise PlantError(f"no loop {name!r} (loops: {', '.join(m.loop for m in self.loops)})")
+
+    def format(self) -> str:
+        """A table: one row per loop, frequencies in Hz."""
+
+        def hz(w: float) -> str:
+            return f"{w / (2 * math.pi):9.4g}" if math.isfinite(w) else f"{'-':>9}"
+
+        def db(g: float) -> str:
+            return f"{20 * math.log10(g):8.2f}" if 0 < g < math.inf else f"{'inf' if g else '-inf':>8}"
+
+        head = (
+            f"{'loop':24} {'GM [dB]':>8} {'at [Hz]':>9} {'GM- [dB]':>8} {'at [Hz]':>9} {'PM [deg]':>8} "
+            f"{'at [Hz]':>9} {'disk α':>7} {'±dB':>6} {'±deg':>6} {'|S|max':>7} {'|T|max':>7}"
+        )
+        rows = [
+            f"{m.loop:24} {db(m.gain_margin)} {hz(m.gain_margin_frequency)} {db(m.lower_gain_margin)} "
+            f"{hz(m.lower_gain_margin_frequency)} {m.phase_margin:8.2f} {hz(m.phase_margin_frequency)} "
+            f"{m.disk_margin:7.3f} {m.disk_gain_margin_db:6.2f} {m.disk_phase_margin_deg:6.1f} "
+            f"{m.peak_sensitivity:7.3f} {m.peak_complementary:7.3f}"
+            for m in self.loops
+        ]
+        alpha = self.multi_loop_disk_margin
+        tail = [
+            f"all {len(self.loops)} actuators together: disk α >= {alpha:.4g} (±{disk_gain_db(alpha):.2f} dB, "
+            f"±{disk_phase_deg(alpha):.1f} deg) at {hz(self.multi_loop_disk_margin_frequency).strip()} Hz; "
+            f"σ̄(S) max {self.peak_sensitivity:.4g}, σ̄(T) max {self.peak_complementary:.4g}",
+            f"closed-loop spectral radius {self.spectral_radius:.8f} (all modes), "
+            f"{self.loop_spectral_radius:.8f} (modes in the loops): "
+            + ("stable" if self.stable else "UNSTABLE: the margins are not distances to instability"),
+        ]
+        return "\n".join([head, *rows, *tail])
+
+
+# --------------------------------------------------------------------------- frequency response
+
+
+@dataclass(frozen=True)
+class _Part:
+    """C (zI - T)⁻¹ B of one diagonal block of the split: modal sums, or solves when its eigenvectors
+    are ill-conditioned (a defective block)."""
+
+    T: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    lam: np.ndarray
+    cv: np.ndarray | None  # C V
+    vb: np.ndarray | None  # V⁻¹ B
+
+    @classmethod
+    def of(cls, T, B, C) -> _Part:
+        lam, V = np.linalg.eig(T)
+        if T.shape[0] and np.linalg.cond(V) < _MAX_CONDITION:
+            return cls(T, B, C, lam, C @ V, np.linalg.solve(V, B))
+        return cls(T, B, C, lam, None, None)
+
+    def channels(self, sl: slice) -> _Part:
+        cv, vb = (None, None) if self.cv is None else (self.cv[sl], self.vb[:, sl])
+        return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, cv, vb)
+
+    def __call__(self, z: np.ndarray, dt: float) -> np.ndarray:
+        if self.T.shape[0] == 0:
+            return np.zeros((z.size, self.C.shape[0], self.B.shape[1]), complex)
+        if self.cv is not None:
+            return np.einsum("ik,wk,kj->wij", self.cv, 1.0 / (z[:, None] - self.lam), self.vb, optimize=True)
+        zero = np.zeros((self.C.shape[0], self.B.shape[1]))
+        return linear.frequency_response(control.ss(self.T, self.B, self.C, zero, dt), np.angle(z) / dt)
+
+    def visible(self, scale: float) -> bool:
+        """Whether the inputs reach the outputs through this block: some Markov parameter C T^i B
+        (i < n) above _VISIBLE of ``scale`` ‖T^i‖ (``scale``: ‖C‖ ‖B‖ of the whole system; a transfer
+        that is zero leaves round-off only)."""
+        k, power = self.B, np.eye(self.T.shape[0])
+        for _ in range(self.T.shape[0]):
+            if np.linalg.norm(self.C @ k) > _VISIBLE * scale * max(1.0, np.linalg.norm(power, 2)):
+                return True
+            k, power = self.T @ k, self.T @ power
+        return False
+
+
+@dataclass(frozen=True)
+class _Response:
+    """H(z) = C (zI - A)⁻¹ B + D of a discrete system, split by an ordered real Schur form of the
+    balanced A into the strictly stable modes (|z| < 1 - 1e-9) and the rest (on or outside the circle,
+    possibly defective: free rigid-body motion, held states), decoupled by a Sylvester equation as
+    `linear.SchurSplit`; a part of the rest that the inputs do not reach at the outputs is left out.
+    The sensitivity is S = I + H, or S = (I + L)⁻¹ if ``loop`` ((A, B, C, D) is then the loop L)."""
+
+    D: np.ndarray
+    dt: float
+    loop: bool
+    stable: _Part
+    rest: _Part  # empty when invisible
+    lam: np.ndarray  # every eigenvalue of A
+    rest_visible: bool
+
+    @classmethod
+    def of(cls, A, B, C, D, dt: float, loop: bool) -> _Response:
+        _, (d, _) = linalg.matrix_balance(A, permute=False, separate=True)
+        T, U, ns = linalg.schur(A * (1 / d)[:, None] * d, output="real", sort=lambda re, im: math.hypot(re, im) < _EDGE)
+        X = (
+            linalg.solve_sylvester(T[:ns, :ns], -T[ns:, ns:], T[:ns, ns:])
+            if 0 < ns < T.shape[0]
+            else np.zeros((ns, T.shape[0] - ns))
+        )
+        bt, ct = U.T @ (B / d[:, None]), (C * d) @ U  # Q = D U [[I, -X], [0, I]]: Q⁻¹ B, C Q
+        stable = _Part.of(T[:ns, :ns], bt[:ns] + X @ bt[ns:], ct[:, :ns])
+        rest = _Part.of(T[ns:, ns:], bt[ns:], ct[:, ns:] - ct[:, :ns] @ X)
+        visible = rest.visible(np.linalg.norm(ct) * np.linalg.norm(bt))
+        if not visible:
+            rest = _Part.of(np.zeros((0, 0)), np.zeros((0, B.shape[1])), np.zeros((C.shape[0], 0)))
+        return cls(D, dt, loop, stable, rest, np.linalg.eigvals(A), visible)
+
+    def channels(self, sl: slice) -> _Response:
+        """The same system restricted to the inputs and outputs ``sl`` (no new decomposition)."""
+        return _Response(
+            self.D[sl, sl],
+            self.dt,
+            self.loop,
+            self.stable.channels(sl),
+            self.rest.channels(sl),
+            self.lam,
+            self.rest_visible,
+        )
+
+    def __call__(self, theta) -> np.ndarray:
+        """(n_theta, m, m) sensitivity at z = exp(jθ)."""
+        z = np.exp(1j * np.atleast_1d(np.asarray(theta, float)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            H = self.stable(z, self.dt) + self.rest(z, self.dt) + self.D
+        eye = np.eye(self.D.shape[0])
+        if self.loop:
+            S = np.linalg.inv(eye + np.where(np.isfinite(H), H, 0.0))
+            S[~np.all(np.isfinite(H), axis=(1, 2))] = 0.0  # a pole of L on the circle: S = 0 there
+            return S
+        return eye + H
+
+    def visible_radius(self) -> float:
+        """Spectral radius of the modes in the loops: the strictly stable ones, and the others if the
+        inputs reach the outputs through them."""
+        parts = [self.stable.lam, self.rest.lam] if self.rest_visible else [self.stable.lam]
+        return float(np.max(np.abs(np.concatenate(parts)), initial=0.0))
+
+
+def _grid(sens: _Response) -> np.ndarray:
+    """θ = ω dt on [0, π]: `linear.frequency_grid` of the modes s = ln(z)/dt, with the band edge π and
+    θ = 0 unless the response has a pole there (an integrator in the loop: z = 1)."""
+    lam, dt = sens.lam, sens.dt
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.log(lam.astype(complex)) / dt
+    s = s[np.isfinite(s) & (np.abs(s) > 0)]
+    if s.size == 0:
+        s = np.array([1j * math.pi / dt])
+    theta = linear.frequency_grid(s, per_bandwidth=_PER_BANDWIDTH, above=10.0) * dt
+    theta = theta[(theta > 0) & (theta < math.pi)]
+    if theta.size < 200:  # a smooth loop with far-off modes: keep a floor of resolution across the band
+        theta = np.union1d(theta, np.geomspace(1e-4, math.pi, 200, endpoint=False))
+    theta = np.append(theta, math.pi)
+    return np.insert(theta, 0, 0.0) if np.all(np.isfinite(sens(0.0))) else theta
+
+
+# --------------------------------------------------------------------------- loci and their crossings
+
+
+def _eig_loci(S: np.ndarray) -> np.ndarray:
+    """(n_theta, m) eigenvalues of each S(θ), ordered along θ by nearest continuation."""
+    ev = np.linalg.eigvals(S)
+    for i in range(1, ev.shape[0]):
+        if ev.shape[1] > 1:
+            cost = np.abs(ev[i][None, :] - ev[i - 1][:, None])
+            _, cols = optimize.linear_sum_assignment(cost)
+            ev[i] = ev[i][cols]
+    return ev
+
+
+def _loop_eigs(s: np.ndarray) -> np.ndarray:
+    """ℓ = 1/s - 1 for the eigenvalues s of S (inf where S is singular: a pole of L on the circle)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(s == 0, np.inf, 1.0 / s - 1.0)
+
+
+def _tracked(sens: _Response, theta: float, near: complex) -> complex:
+    """The eigenvalue ℓ of L(e^jθ) closest to ``near``."""
+    ell = _loop_eigs(np.linalg.eigvals(sens(theta)[0]))
+    return complex(ell[np.argmin(np.abs(ell - near))])
+
+
+def _on_locus(sens: _Response, theta: np.ndarray, ell: np.ndarray, i: int, t: float) -> complex:
+    """The locus ``ell`` (sampled on ``theta``) at θ = t inside [θ_i, θ_i+1], tracked from the chord."""
+    frac = (t - theta[i]) / (theta[i + 1] - theta[i])
+    return _tracked(sens, t, ell[i] + frac * (ell[i + 1] - ell[i]))
+
+
+def _crossings(sens: _Response, theta: np.ndarray, loci: np.ndarray, f) -> list[tuple[float, complex]]:
+    """(θ, ℓ) where f(ℓ) (real) changes sign along a locus, solved by Brent on the tracked locus."""
+    out = []
+    for ell in loci.T:
+        ok = np.isfinite(ell)
+        val = np.where(ok, f(np.where(ok, ell, 0)), np.nan)
+        for i in np.flatnonzero((val[:-1] * val[1:] < 0) & ok[:-1] & ok[1:]):
+            try:
+                t = optimize.brentq(
+                    lambda t, i=i, ell=ell: float(f(_on_locus(sens, theta, ell, i, t))),
+                    theta[i],
+                    theta[i + 1],
+                    xtol=1e-14 * max(1.0, theta[i]),
+                    rtol=1e-13,
+                )
+            except ValueError:  # the tracked branch jumped inside the bracket: keep the bracket's nearer end
+                t = theta[i] if abs(val[i]) < abs(val[i + 1]) else theta[i + 1]
+            out.append((t, _on_locus(sens, theta, ell, i, t)))
+    return out
+
+
+def _refined_max(f, theta: np.ndarray, values: np.ndarray) -> tuple[float, float]:
+    """(max, θ at max) of a smooth f(θ) sampled as ``values``: the grid maximum, refined between its
+    neighbours (bounded Brent)."""
+    i = int(np.nanargmax(values))
+    best, at = float(values[i]), float(theta[i])
+    lo, hi = theta[max(i - 1, 0)], theta[min(i + 1, theta.size - 1)]
+    if hi > lo:
+        r = optimize.minimize_scalar(lambda t: -f(t), bounds=(lo, hi), method="bounded", options={"xatol": 1e-12})
+        if r.success and -r.fun > best:
+            best, at = float(-r.fun), float(r.x)
+    return best, at
+
+
+def _sigma_max(S: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(S, ord=2, axis=(-2, -1))
+
+
+def _analyse(name: str, sens: _Response, theta: np.ndarray) -> tuple[LoopMargins, np.ndarray]:
+    """Margins of one break from its sensitivity on the grid θ (module doc); also its loci of L."""
+    S = sens(theta)
+    m = S.shape[1]
+    loci = _loop_eigs(_eig_loci(S))
+    w = 1.0 / sens.dt  # ω = θ / dt
+    gains, phases = [], []
+    for t, ell in _crossings(sens, theta, loci, np.imag):
+        if ell.real < 0:
+            gains.append((-1.0 / ell.real, t))
+    for k in (0, theta.size - 1):  # the ends of the band, where a real loop's loci are real
+        for ell in loci[k]:
+            if np.isfinite(ell) and ell.real < 0 and abs(ell.imag) <= _REAL * abs(ell):
+                gains.append((-1.0 / ell.real, theta[k]))
+    for t, ell in _crossings(sens, theta, loci, lambda v: np.abs(v) - 1.0):
+        phases.append((math.degrees(np.angle(-ell)), t))
+    upper = min(((g, t) for g, t in gains if g > 1), default=(math.inf, math.nan))
+    lower = max(((g, t) for g, t in gains if 0 < g < 1), default=(0.0, math.nan))
+    pm = min(phases, key=lambda p: abs(p[0]), default=(math.inf, math.nan))
+    eye = np.eye(m)
+
+    def rho_disk(t):
+        return float(np.max(np.abs(np.linalg.eigvals(sens(t)[0] - eye / 2))))
+
+    def sig(t, comp=False):
+        s = sens(t)[0]
+        return float(np.linalg.norm(eye - s if comp else s, 2))
+
+    mu, t_mu = _refined_max(rho_disk, theta, np.max(np.abs(np.linalg.eigvals(S - eye / 2)), axis=1))
+    ps, t_s = _refined_max(sig, theta, _sigma_max(S))
+    pt, t_t = _refined_max(lambda t: sig(t, True), theta, _sigma_max(eye - S))
+    margins = LoopMargins(
+        name,
+        m,
+        upper[0],
+        upper[1] * w,
+        lower[0],
+        lower[1] * w,
+        pm[0],
+        pm[1] * w,
+        1.0 / mu if mu > 0 else math.inf,
+        t_mu * w,
+        ps,
+        t_s * w,
+        pt,
+        t_t * w,
+    )
+    return margins, loci
+
+
+# --------------------------------------------------------------------------- structured singular value
+
+
+def mu_upper_bound(M: np.ndarray, blocks, start=None) -> tuple[float, np.ndarray]:
+    """Upper bound on the structured singular value of ``M`` (square, complex) for a block-diagonal
+    perturbation diag(δ_k I_{n_k}), δ_k complex scalars, n_k = ``blocks``: min over D = diag(d_k I_{n_k})
+    of σ̄(D M D⁻¹) (log σ̄ convex in log d; exact for single scalars, up to three blocks), by BFGS on
+    log d from ``start`` (d_1 = 1). Any D bounds μ: stopping at gtol 1e-7 errs on the safe side.
+    Returns the bound and log d."""
+    blocks = list(blocks)
+    if sum(blocks) != M.shape[0]:
+        raise ValueError(f"blocks {blocks} do not add up to the size {M.shape[0]}")
+    if len(blocks) == 1:
+        return float(np.max(np.abs(np.linalg.eigvals(M)))), np.zeros(0)
+    owner = np.repeat(np.arange(len(blocks)), blocks)
+
+    def f(x):
+        """log σ̄(D M D⁻¹) and its gradient: with σ̄ u = A v, ∂ log σ̄ / ∂ log d_k = Σ_block k |u|² - |v|²."""
+        d = np.exp(np.concatenate([[0.0], x]))[owner]
+        U, sv, Vh = np.linalg.svd(M * d[:, None] / d[None, :])
+        g = np.bincount(owner, np.abs(U[:, 0]) ** 2 - np.abs(Vh[0]) ** 2, len(blocks))
+        return math.log(max(sv[0], 1e-300)), g[1:]
+
+    x0 = np.zeros(len(blocks) - 1) if start is None else start
+    r = optimize.minimize(f, x0, jac=True, method="BFGS", options={"gtol": 1e-7, "maxiter": 200})
+    return float(math.exp(r.fun)), r.x
+
+
+def _multi_loop_disk(sens: _Response, theta: np.ndarray, S: np.ndarray, blocks) -> tuple[float, float]:
+    """(α, ω) at all breaks together: 1 / max_θ μ_ub(S - I/2), branch and bound over the grid: any D
+    bounds μ at every frequency, so σ̄(D S D⁻¹) with the D of the worst point so far prunes the others;
+    refined around the worst grid point."""
+    eye = np.eye(S.shape[1])
+    owner = np.repeat(np.arange(len(blocks)), blocks)
+    best, at, x = 0.0, 0, np.zeros(len(blocks) - 1)
+    todo = np.ones(theta.size, bool)
+    while todo.any():
+        d = np.exp(np.concatenate([[0.0], x]))[owner]
+        bound = np.where(todo, _sigma_max((S - eye / 2) * d[:, None] / d[None, :]), -np.inf)
+        i = int(np.argmax(bound))
+        if bound[i] <= best:
+            break
+        todo[i] = False
+        mu, xi = mu_upper_bound(S[i] - eye / 2, blocks, x)
+        if mu > best:
+            best, at, x = mu, i, xi
+    lo, hi = theta[max(at - 1, 0)], theta[min(at + 1, theta.size - 1)]
+    t_best = theta[at]
+    if hi > lo:
+        r = optimize.minimize_scalar(
+            lambda t: -mu_upper_bound(sens(t)[0] - eye / 2, blocks, x)[0], bounds=(lo, hi), method="bounded"
+        )
+        if r.success and -r.fun > best:
+            best, t_best = -r.fun, r.x
+    return (1.0 / best if best > 0 else math.inf), float(t_best) / sens.dt
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def loop_margins(loop: control.StateSpace, name: str = "loop") -> LoopMargins:
+    """Margins of a discrete loop transfer L(z) (negative feedback, square; python-control
+    StateSpace with dt > 0), its loci analysed as in the module doc (for MIMO L: the perturbation
+    repeated at every channel)."""
+    if not loop.isdtime(strict=True):
+        raise PlantError("loop_margins needs a discrete loop transfer (dt > 0)")
+    if loop.ninputs != loop.noutputs:
+        raise PlantError(f"a loop transfer is square: {loop.noutputs} outputs, {loop.ninputs} inputs")
+    sens = _Response.of(loop.A, loop.B, loop.C, loop.D, loop.dt, loop=True)
+    return _analyse(name, sens, _grid(sens))[0]
+
+
+@dataclass(frozen=True)
+class Break:
+    """An actuator: the scalar held block output ``label`` (discrete-state index ``index``) of a block
+    firing every ``ticks`` base ticks."""
+
+    label: str
+    index: int
+    ticks: int
+
+
+def actuators(plant: Plant, maps: linear.TickMaps) -> list[Break]:
+    """The default breaks: every scalar ``<block>.output`` that drives the plant (non-zero column of
+    the ZOH input matrix) and reads it (its update depends on the plant's state at a firing tick)."""
+    out = []
+    for b in plant.blocks:
+        label = f"{b['name']}.output"
+        if label not in plant.discrete:
+            continue
+        for brk in _breaks(plant, [label]):
+            fires = [j for j in range(maps.ticks) if j % brk.ticks == 0]
+            drives = np.any(maps.Bdz[:, brk.index] != 0)
+            reads = any(np.any(maps.Fx[j][brk.index] != 0) for j in fires)
+            if drives and reads:
+                out.append(brk)
+    return out
+
+
+def _breaks(plant: Plant, labels) -> list[Break]:
+    ticks = {b["name"]: int(b["ticks"]) for b in plant.blocks}
+    out = []
+    for label in labels:
+        base = label.partition("[")[0]
+        block = base.removesuffix(".output")
+        if not base.endswith(".output") or block not in ticks or base not in plant.discrete:
+            raise PlantError(
+                f"{label!r} is not a block output (actuators are held block outputs '<block>.output[i]': "
+                f"{', '.join(f'{b}.output' for b in ticks)})"
+            )
+        idx = plant.discrete.index(label)
+        names = plant.discrete.scalar_labels()
+        for i in [idx] if isinstance(idx, int) else range(idx.start, idx.stop):
+            out.append(Break(names[i], i, ticks[block]))
+    return out
+
+
+def lifted_break(maps: linear.TickMaps, breaks: list[Break]) -> control.StateSpace:
+    """H(z): perturbations d added to the commands the plant sees (each held over its block's period)
+    -> the commands r, lifted over the hyper-period (module doc); inputs and outputs ``label@m``,
+    m = 0..M-1 the firing of the block within the hyper-period (at tick m n)."""
+    L, nx, nz = maps.ticks, maps.Ad.shape[0], maps.Bdz.shape[1]
+    n = nx + nz
+    cols = [(b, m) for b in breaks for m in range(L // b.ticks)]
+    Phi, Gam = np.eye(n), np.zeros((n, len(cols)))
+    C, D = np.zeros((len(cols), n)), np.zeros((len(cols), len(cols)))
+    for j in range(L):
+        update = np.hstack([maps.Fx[j], maps.Fz[j]])
+        for r, (b, m) in enumerate(cols):
+            if j == m * b.ticks:
+                C[r], D[r] = update[b.index] @ Phi, update[b.index] @ Gam
+        phi = maps.transition(j)
+        Phi, Gam = phi @ Phi, phi @ Gam
+        for c, (b, m) in enumerate(cols):
+            if j // b.ticks == m:
+                Gam[:nx, c] += maps.Bdz[:, b.index]
+    names = [f"{linear.signal_name(b.label)}@{m}" for b, m in cols]
+    return control.ss(Phi, Gam, C, D, L * maps.h, inputs=names, outputs=names, name="break")
+
+
+def margins(plant: Plant, op: linear.OperatingPoint, loops=None) -> Margins:
+    """Stability margins of the sampled closed loop at ``op``, broken at each actuator in ``loops``
+    (labels of held block outputs, ``acs.output`` or ``acs.output[1]``; default `actuators`) and at
+    all of them together (module doc). Frequencies in rad/s.
+
+    Raises PlantError for an unknown loop, a block output that does not act on the plant, or an
+    operating point off the hyper-period's start (multirate models)."""
+    L = linear.hyper_period(plant)
+    if L > 1 and op.tick % L:
+        raise PlantError(f"linearise a multirate loop at a tick that is a multiple of its hyper-period ({L} ticks)")
+    maps = linear.tick_maps(plant, op)
+    breaks = actuators(plant, maps) if loops is None else _breaks(plant, loops)
+    if not breaks:
+        raise PlantError(f"{plant.name}: no block output acts on the plant in a closed loop: no loop to break")
+    for b in breaks:
+        if not np.any(maps.Bdz[:, b.index] != 0):
+            raise PlantError(f"{b.label} does not act on the plant (it drives no plant input): no loop to break")
+    H = lifted_break(maps, breaks)
+    sens = _Response.of(H.A, H.B, H.C, H.D, H.dt, loop=False)
+    theta = _grid(sens)
+    S = sens(theta)
+    sizes = [L // b.ticks for b in breaks]
+    offsets = np.cumsum([0, *sizes])
+    eye = np.eye(S.shape[1])
+    results, loci = [], {}
+    sigma_s, sigma_t = {"all": _sigma_max(S)}, {"all": _sigma_max(eye - S)}
+    for k, b in enumerate(breaks):
+        sl = slice(offsets[k], offsets[k + 1])
+        res, loci[b.label] = _analyse(b.label, sens.channels(sl), theta)
+        results.append(res)
+        sigma_s[b.label], sigma_t[b.label] = _sigma_max(S[:, sl, sl]), _sigma_max(eye[sl, sl] - S[:, sl, sl])
+    alpha, w_alpha = _multi_loop_disk(sens, theta, S, sizes)
+    rho = float(np.max(np.abs(sens.lam), initial=0.0))
+    return Margins(
+        tuple(results),
+        H.dt,
+        alpha,
+        w_alpha,
+        float(np.max(sigma_s["all"])),
+        float(np.max(sigma_t["all"])),
+        rho,
+        sens.visible_radius(),
+        theta / H.dt,
+        loci,
+        sigma_s,
+        sigma_t,
+    )

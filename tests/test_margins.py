@@ -1,0 +1,216 @@
+"""Stability margins of the sampled loop: closed forms, python-control, and a lifted loop written here."""
+
+from __future__ import annotations
+
+import math
+
+import control
+import models
+import numpy as np
+import pytest
+
+from csisynth.analysis import linear, margins
+from csisynth.modelgen.description.spec import Block, RigidBody, Spacecraft
+from csisynth.runtime.plant import PlantError
+
+H = 0.128  # s, the base tick
+INERTIA = (40.0, 60.0, 90.0)  # kg m², principal: the three axes decouple
+KP, KD = (4.0, 5.0, 9.0), (30.0, 40.0, 60.0)  # N m/rad, N m s/rad
+
+
+def _pd_craft() -> Spacecraft:
+    """A rigid bus, principal axes, under a sampled PD law on its body torque: u = -(kp θ + kd ω)."""
+    bus = RigidBody("bus", 100.0, (0.0, 0.0, 0.0), tuple(tuple(np.diag(INERTIA)[i]) for i in range(3)))
+    gain = np.hstack([-np.diag(KP), -np.diag(KD)])
+    pd = Block("acs", "gain", H, ("bus.attitude", "bus.rate"), ("bus.torque",), {"gain": gain.tolist()})
+    return Spacecraft("pd", bus, blocks=(pd,), base_tick=H)
+
+
+def _pd_loop(axis: int) -> control.StateSpace:
+    """Closed form: θ'' = u/J sampled with ZOH, the command computed at the tick from θ, ω and held:
+    L(z) = [kp, kd] (zI - Φ)⁻¹ Γ, Φ = [[1, h], [0, 1]], Γ = [h²/2J, h/J]."""
+    J = INERTIA[axis]
+    return control.ss([[1.0, H], [0.0, 1.0]], [[H * H / (2 * J)], [H / J]], [[KP[axis], KD[axis]]], [[0.0]], H)
+
+
+@pytest.fixture(scope="module")
+def pd_plant(compile_plant):
+    return compile_plant(_pd_craft())
+
+
+def test_pd_loop_matches_closed_form_and_python_control(pd_plant):
+    op = linear.OperatingPoint.nominal(pd_plant)
+    got = margins.margins(pd_plant, op)
+    assert [m.loop for m in got.loops] == ["acs.output[0]", "acs.output[1]", "acs.output[2]"]
+    # the loops see the attitude and rate only: the quaternion norm mode (z = 1) is outside them
+    assert got.stable and got.spectral_radius == pytest.approx(1.0, abs=1e-12) and got.loop_spectral_radius < 1
+    for axis, m in enumerate(got.loops):
+        J = INERTIA[axis]
+        # closed form: the phase crossover is at the band edge z = -1, L(-1) = -kd h / (2 J)
+        assert m.gain_margin == pytest.approx(2 * J / (KD[axis] * H), rel=1e-9)
+        assert m.gain_margin_frequency == pytest.approx(math.pi / H, rel=1e-12)
+        loop = _pd_loop(axis)
+        gm, pm, _, wpm = control.margin(loop)
+        # python-control on the closed-form loop: same phase margin and crossover (its root finding
+        # on the polynomial and our Brent on the locus: 1e-8); its gain margin is not the band edge's
+        assert m.phase_margin == pytest.approx(pm, rel=1e-8)
+        assert m.phase_margin_frequency == pytest.approx(wpm, rel=1e-8)
+        omega = np.linspace(1e-4, math.pi / H, 40001)
+        dm, _, _ = control.disk_margins(loop, omega)
+        # python-control takes the minimum on its grid (spacing 1e-3 rad/s); ours is refined between
+        # grid points, so at or below it by the grid's quadratic error (~(1e-3 / 0.1)² / 2 ≈ 5e-5 at most)
+        assert dm * (1 - 1e-5) <= m.disk_margin <= dm * (1 + 1e-12)
+        # S = 1 / (1 + L) by hand at the peak frequencies
+        z = np.exp(1j * m.peak_sensitivity_frequency * H)
+        assert m.peak_sensitivity == pytest.approx(abs(1 / (1 + complex(loop(z)))), rel=1e-9)
+        z = np.exp(1j * m.peak_complementary_frequency * H)
+        assert m.peak_complementary == pytest.approx(abs(complex(loop(z)) / (1 + complex(loop(z)))), rel=1e-9)
+        grid = np.exp(1j * omega * H)
+        ell = np.array([complex(loop(zz)) for zz in grid[::40]])
+        assert m.peak_sensitivity >= np.max(np.abs(1 / (1 + ell))) * (1 - 1e-12)
+    # decoupled axes: μ of a diagonal S - I/2 is its largest entry, the multi-loop margin the smallest
+    assert got.multi_loop_disk_margin == pytest.approx(min(m.disk_margin for m in got.loops), rel=1e-6)
+
+
+def test_integrator_loop_gain_margin_at_the_band_edge():
+    """DESIGN note: L(z) = a/(z - 1) crosses the real axis only at z = -1, L = -a/2: gain margin 2/a,
+    where python-control's `margin` returns infinity. S = (z - 1)/(z - 1 + a): disk α = 1/|S(-1) - 1/2|."""
+    a, dt = 0.5, 0.1
+    m = margins.loop_margins(control.ss([[1.0]], [[1.0]], [[a]], [[0.0]], dt))
+    assert m.gain_margin == pytest.approx(2 / a, rel=1e-12) and m.gain_margin_frequency == pytest.approx(math.pi / dt)
+    assert math.isinf(control.margin(control.ss([[1.0]], [[1.0]], [[a]], [[0.0]], dt))[0])
+    assert m.disk_margin == pytest.approx(1 / abs(2 / (2 - a) - 0.5), rel=1e-9)
+    # phase crossover |a/(e^jθ - 1)| = 1: 2 sin(θ/2) = a; phase of L there -(π + θ)/2, margin (π - θ)/2
+    theta = 2 * math.asin(a / 2)
+    assert m.phase_margin == pytest.approx(math.degrees((math.pi - theta) / 2), rel=1e-9)
+    assert m.phase_margin_frequency == pytest.approx(theta / dt, rel=1e-9)
+
+
+def test_structured_singular_value_bound_is_exact_for_two_and_three_scalars():
+    """For diagonal complex scalars μ(M) = max over unitary diagonal Q of ρ(Q M) (exact lower bound), by
+    a brute-force search over the phases; the D-scaled bound equals it for up to three blocks."""
+    rng = np.random.default_rng(4)
+    phases = np.linspace(0, 2 * math.pi, 721)
+    for n in (2, 3):
+        M = rng.normal(size=(n, n)) + 1j * rng.normal(size=(n, n))
+        grids = np.meshgrid(*[phases] * (n - 1), indexing="ij")
+        qs = np.stack([np.ones_like(grids[0])] + [np.exp(1j * g) for g in grids], -1).reshape(-1, n)
+        lower = max(np.max(np.abs(np.linalg.eigvals(q[:, None] * M))) for q in qs[:: 1 if n == 2 else 7])
+        upper = margins.mu_upper_bound(M, [1] * n)[0]
+        # the brute force is a lower bound on a 0.5 deg (n = 2) / coarser (n = 3) grid of phases
+        assert lower <= upper * (1 + 1e-9)
+        assert upper == pytest.approx(lower, rel=1e-4 if n == 2 else 2e-3)
+        assert upper < np.linalg.norm(M, 2)
+
+
+# three rates: roll and pitch on the wheels every 2 ticks, yaw on the bus torque every 3, the gimbal's
+# two axes damped every 3: a hyper-period of 6 ticks
+MULTIRATE = (
+    Block(
+        "acs",
+        "gain",
+        2 * H,
+        ("bus.attitude", "bus.rate"),
+        ("rw_x.torque", "rw_y.torque"),
+        {"gain": [[2.0, 0.0, 0.0, 40.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 40.0, 0.0]]},
+    ),
+    Block("yaw", "gain", 3 * H, ("bus.attitude[2]", "bus.rate[2]"), ("bus.torque[2]",), {"gain": [[-2.0, -40.0]]}),
+    Block(
+        "damper",
+        "gain",
+        3 * H,
+        ("gimbal.rate",),
+        ("gimbal.axis0.torque", "gimbal.axis1.torque"),
+        {"gain": [[-0.5, 0.0], [0.0, -0.5]]},
+    ),
+)
+
+
+@pytest.fixture(scope="module")
+def multirate(compile_plant):
+    """test_linear's observatory (flexible boom and array, a gimbaled payload, two wheels) under MULTIRATE."""
+    return compile_plant(models.observatory(kinematic=False, damping=0.01, blocks=MULTIRATE))
+
+
+def _moving(plant, op, label, gains):
+    """Spectral radius over the modes that move with a complex gain g on the command ``label`` (the
+    plant sees g r), from the monodromy written here: Π_j [[Ad + Bdz G Fx, Bdz G Fz], [Fx, Fz]]."""
+    maps = linear.tick_maps(plant, op)
+    k = plant.discrete.scalar_index(label)
+
+    def monodromy(g):
+        G = np.eye(maps.Bdz.shape[1], dtype=complex)
+        G[k, k] = g
+        P = np.eye(maps.Ad.shape[0] + maps.Bdz.shape[1], dtype=complex)
+        for j in range(maps.ticks):
+            B = maps.Bdz @ G
+            P = np.block([[maps.Ad + B @ maps.Fx[j], B @ maps.Fz[j]], [maps.Fx[j], maps.Fz[j]]]) @ P
+        return np.linalg.eigvals(P)
+
+    fixed = monodromy(0.37)  # modes the break does not see: the same at any gain (to round-off)
+    other = monodromy(1.91)
+    fixed = fixed[np.min(np.abs(fixed[:, None] - other[None, :]), axis=1) < 1e-9]
+    out = []
+    for g in gains:
+        ev = monodromy(g)
+        keep = np.ones(ev.size, bool)
+        for f in fixed:  # remove one match per fixed mode
+            i = np.argmin(np.where(keep, np.abs(ev - f), np.inf))
+            keep[i] = False
+        out.append(np.max(np.abs(ev[keep])))
+    return np.array(out)
+
+
+def _crossing(f, lo, hi):
+    """The root of f(x) - 1 bracketed in [lo, hi] by bisection."""
+    flo = f(lo) - 1
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if (f(mid) - 1) * flo > 0:
+            lo, flo = mid, f(mid) - 1
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def test_multirate_margins_match_a_lifted_loop_written_here(multirate):
+    """Periods 2 and 3 ticks (hyper-period 6): each break has M = 3 or 2 samples per hyper-period. The
+    gain margin is the gain on the command at which the closed loop's moving modes reach the unit circle,
+    the phase margin the phase e^{jφ} of a complex gain at which they do: found here by bisection on the
+    monodromy (independent of the loci and the frequency grid)."""
+    op = linear.OperatingPoint.nominal(multirate)
+    got = margins.margins(multirate, op)
+    want = {"acs.output[0]": 3, "acs.output[1]": 3, "yaw.output": 2, "damper.output[0]": 2, "damper.output[1]": 2}
+    assert {m.loop: m.samples for m in got.loops} == want
+    assert got.stable
+    assert got.spectral_radius == pytest.approx(np.max(np.abs(linear.sampled_closed_loop(multirate, op).poles())))
+    for m in got.loops:
+
+        def rho(g, m=m):
+            return _moving(multirate, op, m.loop, [g])[0]
+
+        assert rho(1.0) < 1
+        if math.isfinite(m.gain_margin):
+            g = _crossing(rho, 1.0, m.gain_margin * 1.5 if rho(m.gain_margin * 1.5) > 1 else 1e4)
+            # bisection to 1e-12, Brent on the loci to 1e-13: the two agree to the loci's conditioning
+            assert m.gain_margin == pytest.approx(g, rel=1e-7)
+        else:
+            assert np.all(_moving(multirate, op, m.loop, np.geomspace(1.01, 1e3, 30)) < 1)
+        phi = _crossing(lambda p, m=m: _moving(multirate, op, m.loop, [np.exp(-1j * math.radians(p))])[0], 0.0, 180)
+        phi_plus = _crossing(lambda p, m=m: _moving(multirate, op, m.loop, [np.exp(1j * math.radians(p))])[0], 0.0, 180)
+        assert abs(m.phase_margin) == pytest.approx(min(phi, phi_plus), rel=1e-6)
+        # the disk contains the gain and the phase margins it guarantees
+        assert m.disk_gain_margin_db <= 20 * math.log10(m.gain_margin) + 1e-9
+        assert m.disk_phase_margin_deg <= abs(m.phase_margin) + 1e-9
+    assert got.multi_loop_disk_margin <= min(m.disk_margin for m in got.loops) * (1 + 1e-9)
+
+
+def test_bad_loop_names_are_user_errors(pd_plant, multirate):
+    op = linear.OperatingPoint.nominal(pd_plant)
+    with pytest.raises(PlantError, match="not a block output"):
+        margins.margins(pd_plant, op, ["bus.torque[0]"])
+    with pytest.raises(PlantError, match="unknown|out of range"):
+        margins.margins(pd_plant, op, ["acs.output[7]"])
+    off = linear.OperatingPoint.nominal(multirate, t=2 * multirate.base_tick)
+    with pytest.raises(PlantError, match="hyper-period"):
+        margins.margins(multirate, off)
