@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import control
 import models
 import numpy as np
 import pytest
+from conftest import GENERATED
 
 from csisynth.analysis import linear, margins
+from csisynth.cli import margins as margins_cli
 from csisynth.modelgen.description.spec import Block, RigidBody, Spacecraft
 from csisynth.runtime.plant import PlantError
 
@@ -214,3 +217,25 @@ def test_bad_loop_names_are_user_errors(pd_plant, multirate):
     off = linear.OperatingPoint.nominal(multirate, t=2 * multirate.base_tick)
     with pytest.raises(PlantError, match="hyper-period"):
         margins.margins(multirate, off)
+
+
+def test_uars_margins_command(uars_plant, tmp_path, capsys):
+    """`csi margins` on the embedded UARS: the three wheel loops (the other blocks do not read the
+    plant at the nominal point: open-loop schedules and steppers), a stable loop, a PNG."""
+    parser = argparse.ArgumentParser()
+    margins_cli.register(parser.add_subparsers())
+    png = tmp_path / "margins.png"
+    args = parser.parse_args(["margins", "--generated", str(GENERATED), "--plot", str(png), "--chart", "nichols"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert all(f"acs.output[{i}]" in out for i in range(3)) and "stable" in out and "UNSTABLE" not in out
+    assert png.stat().st_size > 10_000
+    got = margins.margins(uars_plant, linear.OperatingPoint.nominal(uars_plant))
+    assert [m.loop for m in got.loops] == ["acs.output[0]", "acs.output[1]", "acs.output[2]"]
+    # pitch decouples from roll and yaw: its loop is near the PD design (0.05 rad/s, damping 0.7)
+    pitch = got.loop("acs.output[1]")
+    assert 55 < pitch.phase_margin < 75 and pitch.disk_margin > 1
+    with pytest.raises(PlantError, match="no loop"):
+        got.loop("acs.output[5]")
+    with pytest.raises(PlantError, match="drives no plant input|not a block output"):
+        margins.margins(uars_plant, linear.OperatingPoint.nominal(uars_plant), ["sspp_control.output[0]"])
