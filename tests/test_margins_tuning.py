@@ -1,0 +1,173 @@
+"""Constrained tuning with IPOPT: exact margin and objective gradients against central differences,
+a tuned loop that meets its requirement, refusals of bad input and of an unstable start."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import models
+import numpy as np
+import pytest
+from test_margins import H, _pd_craft
+
+from csisynth.analysis import frequency_tuning as ft
+from csisynth.analysis import jitter, linear, margins, sensitivity
+from csisynth.modelgen.description.spec import Block
+from csisynth.runtime.plant import PlantError
+
+# acs.gain is 3 x 6, stored by columns: [0] is -kp of roll, [9] -kd of roll
+KP_ROLL, KD_ROLL = "acs.gain[0]", "acs.gain[9]"
+
+
+@pytest.fixture(scope="module")
+def pd_plant(compile_plant):
+    return compile_plant(_pd_craft())
+
+
+def _richardson(g, h):
+    """d/dt g(t) at 0 by central differences at steps h and h/2, Richardson-extrapolated: truncation
+    O(h⁴) (~1e-12 relative at h = 2e-3), and the margins' evaluation noise (~1e-12 relative: modal sums,
+    a peak refined to ~1e-8 of its frequency) divided by h: ~1e-9. Plain central differences at 1e-5
+    would see that noise at 1e-7 and their truncation at 1e-10: not enough margin for a 1e-6 check."""
+
+    def central(step):
+        return (g(step) - g(-step)) / (2 * step)
+
+    return (4 * central(h / 2) - central(h)) / 3
+
+
+def _fd(plant, op, label, f, rel=2e-3):
+    j = plant.parameters.scalar_index(label)
+
+    def g(step):
+        p = op.p.copy()
+        p[j] += step
+        return f(dataclasses.replace(op, p=p))
+
+    return _richardson(g, rel * max(1.0, abs(op.p[j])))
+
+
+@pytest.mark.parametrize("quantity", list(ft.QUANTITIES))
+def test_margin_gradients_equal_central_differences(pd_plant, quantity):
+    """Gains of the block (in the update) and an inertia (in the ode, through expm's Fréchet
+    derivative): the envelope-theorem derivative against differences of the refined margin."""
+    op = linear.OperatingPoint.nominal(pd_plant)
+    labels = [KP_ROLL, KD_ROLL, "bus.inertia_xx", "bus.inertia_yy"]
+    got = ft.margin_sensitivities(pd_plant, op, "acs.output[0]", quantity, labels)
+    attr = ft.QUANTITIES[quantity][1]
+    for lab, d in zip(labels, got.derivative):
+        fd = _fd(pd_plant, op, lab, lambda o: getattr(margins.margins(pd_plant, o, ["acs.output[0]"]).loops[0], attr))
+        # 1e-6 relative to the quantity's scale (|d| alone may be 0: inertia_yy does not reach roll)
+        assert d == pytest.approx(fd, rel=1e-6, abs=1e-9 * got.value)
+    assert np.count_nonzero(np.abs(got.derivative) > 1e-6) >= 2
+
+
+SINGLE_RATE = (
+    Block(
+        "acs",
+        "gain",
+        H,
+        ("bus.attitude", "bus.rate"),
+        ("rw_x.torque", "rw_y.torque"),
+        {"gain": [[2.0, 0.0, 0.0, 40.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 40.0, 0.0]]},
+    ),
+    Block("yaw", "gain", H, ("bus.attitude[2]", "bus.rate[2]"), ("bus.torque[2]",), {"gain": [[-2.0, -40.0]]}),
+    Block(
+        "damper",
+        "gain",
+        H,
+        ("gimbal.rate",),
+        ("gimbal.axis0.torque", "gimbal.axis1.torque"),
+        {"gain": [[-0.5, 0.0], [0.0, -0.5]]},
+    ),
+)
+
+
+def test_objective_and_requirement_gradients_on_a_flexible_craft(compile_plant):
+    """The observatory (flexible boom and array) under single-rate loops: the problem IPOPT sees, a
+    jitter term (exact, `sensitivity`) plus a disk margin, and a requirement on a peak; its gradient in
+    the scaled parameters against central differences (1e-6 relative)."""
+    plant = compile_plant(models.observatory(kinematic=False, damping=0.01, blocks=SINGLE_RATE))
+    op = linear.OperatingPoint.nominal(plant)
+    labels = ("acs.gain[0]", "damper.gain[0]", "boom.damping[0]")
+    terms = (
+        ft.JitterTerm("damper.output[1]", "antenna_los.los_angle[0]", jitter.Weight("rpe", window=2.0), 1.0, 1e3),
+        ft.MarginTerm("damper.output[0]", "disk_margin", -1.0),
+    )
+    reqs = (ft.Requirement("acs.output[0]", "peak_sensitivity", 3.0),)
+    cols = [plant.parameters.scalar_index(lab) for lab in labels]
+    scale = np.abs(op.p[cols])
+    x0 = op.p[cols] / scale
+    jitter_only = ft._Problem(plant, op, labels, terms[:1], (), scale)
+    margins_only = ft._Problem(plant, op, labels, terms[1:], reqs, scale)
+    problem = ft._Problem(plant, op, labels, terms, reqs, scale)
+    f, df, _, jac = problem.evaluate(x0)
+    fj, dfj, _, _ = jitter_only.evaluate(x0)
+    term = terms[0]
+    chain = sensitivity.sensitivities(plant, op, term.input, term.output, term.weight, labels, term.q).chain
+    fm, dfm, _, jacm = margins_only.evaluate(x0)
+    np.testing.assert_allclose([f, *df], [fj + fm, *(dfj + dfm)], rtol=1e-12)
+    np.testing.assert_allclose(jac, jacm, rtol=1e-12)
+    for i in range(len(labels)):
+        e = np.eye(len(labels))[i]
+        # the jitter term is exact for the frequency grid frozen at its point (`sensitivity.Chain`);
+        # central differences at 1e-5 of that σ(p) (its test's convention; rounding noise ~1e-10)
+        fd_j = (chain(jitter_only.point(x0 + 1e-5 * e).p) - chain(jitter_only.point(x0 - 1e-5 * e).p)) / 2e-5
+        assert dfj[i] == pytest.approx(1e3 * fd_j, rel=1e-6, abs=1e-9 * abs(fj))
+        # each evaluation re-chooses the grid: the value IPOPT sees agrees with that gradient to ~1e-3
+        fd_regridded = (jitter_only.evaluate(x0 + 1e-5 * e)[0] - jitter_only.evaluate(x0 - 1e-5 * e)[0]) / 2e-5
+        assert dfj[i] == pytest.approx(fd_regridded, rel=1e-3, abs=1e-9 * abs(fj))
+        fd_m = _richardson(lambda t, e=e: margins_only.evaluate(x0 + t * e)[0], 2e-3)
+        fd_v = _richardson(lambda t, e=e: margins_only.evaluate(x0 + t * e)[2][0], 2e-3)
+        # abs: the boom damping barely moves the wheel loop's peak (1e-8): there the noise decides
+        assert dfm[i] == pytest.approx(fd_m, rel=1e-6, abs=1e-9 * abs(fm))
+        assert jacm[0, i] == pytest.approx(-fd_v, rel=1e-6, abs=1e-9)  # the slack of "<=": bound - value
+    assert np.count_nonzero(df) == len(labels)
+
+
+def test_tuning_maximises_a_disk_margin_under_a_peak_requirement(pd_plant):
+    """Roll kp, kd tuned for the largest disk margin with |T| <= 1.3: IPOPT converges, the requirement
+    holds, and the optimum is a KKT point (kp on its bound, the margin stationary in kd)."""
+    op = linear.OperatingPoint.nominal(pd_plant)
+    result = ft.tune(
+        pd_plant,
+        op,
+        [(KP_ROLL, -40.0, -0.5), (KD_ROLL, -200.0, -5.0)],
+        [ft.MarginTerm("acs.output[0]", "disk_margin", -1.0)],
+        [ft.Requirement("acs.output[0]", "peak_complementary", 1.3)],
+    )
+    assert result.status == "Solve_Succeeded" and result.met and result.feasible_start
+    assert result.objective_tuned < result.objective_initial - 0.2
+    assert result.tuned[0] == pytest.approx(-0.5, abs=1e-6)
+    tuned = dataclasses.replace(op, p=op.p.copy())
+    tuned.p[[pd_plant.parameters.scalar_index(KP_ROLL), pd_plant.parameters.scalar_index(KD_ROLL)]] = result.tuned
+    g = ft.margin_sensitivities(pd_plant, tuned, "acs.output[0]", "disk_margin", [KP_ROLL, KD_ROLL]).derivative
+    assert g[0] < 0  # raising kp (towards 0) would raise the margin further: the bound holds it
+    assert abs(g[1] * result.tuned[1]) < 1e-5 * result.objective_tuned * -1
+    assert "acs.gain[9]" in result.format()
+
+
+def test_bad_tuning_input_and_unstable_start(pd_plant):
+    op = linear.OperatingPoint.nominal(pd_plant)
+    margin = [ft.MarginTerm("acs.output[0]", "disk_margin", -1.0)]
+    with pytest.raises(PlantError, match=r"lower -1 > upper -2"):
+        ft.tune(pd_plant, op, [(KP_ROLL, -1.0, -2.0)], margin)
+    with pytest.raises(PlantError, match="unknown parameter"):
+        ft.tune(pd_plant, op, [("acs.gian[0]", -1.0, 1.0)], margin)
+    with pytest.raises(PlantError, match="outside its bounds"):
+        ft.tune(pd_plant, op, [(KP_ROLL, 1.0, 2.0)], margin)
+    with pytest.raises(PlantError, match="unknown requirement"):
+        ft.Requirement("acs.output[0]", "disk", 0.5)
+    with pytest.raises(PlantError, match="not a block output"):
+        ft.tune(pd_plant, op, [(KP_ROLL, -40.0, -0.5)], margin, [ft.Requirement("bus.rate", "disk_margin", 0.5)])
+    # roll's gain margin is 2 J / (kd h) = 20.8: kd x 25 is past it
+    p = op.p.copy()
+    p[pd_plant.parameters.scalar_index(KD_ROLL)] *= 25
+    with pytest.raises(PlantError, match="starting point is unstable"):
+        ft.tune(
+            pd_plant,
+            dataclasses.replace(op, p=p),
+            [(KP_ROLL, -40.0, -0.5)],
+            margin,
+            [ft.Requirement("acs.output[0]", "disk_margin", 0.5)],
+        )
