@@ -142,8 +142,9 @@ def test_tuning_maximises_a_disk_margin_under_a_peak_requirement(pd_plant):
     tuned = dataclasses.replace(op, p=op.p.copy())
     tuned.p[[pd_plant.parameters.scalar_index(KP_ROLL), pd_plant.parameters.scalar_index(KD_ROLL)]] = result.tuned
     g = ft.margin_sensitivities(pd_plant, tuned, "acs.output[0]", "disk_margin", [KP_ROLL, KD_ROLL]).derivative
-    assert g[0] < 0  # raising kp (towards 0) would raise the margin further: the bound holds it
-    assert abs(g[1] * result.tuned[1]) < 1e-5 * result.objective_tuned * -1
+    assert g[0] > 0  # gain[0] = -kp up towards 0 would raise the margin further: its upper bound holds it
+    # stationary in kd: the scaled gradient at IPOPT's tolerance (1e-8, the margin ~1.9)
+    assert abs(g[1] * result.tuned[1]) < 1e-5 * abs(result.objective_tuned)
     assert "acs.gain[9]" in result.format()
 
 

@@ -93,7 +93,7 @@ def margin_sensitivities(
     if not math.isfinite(value) or not math.isfinite(omega):
         return MarginSensitivity(m.loop, quantity, value, labels, np.zeros(len(labels)))
     maps = linear.tick_maps(plant, op)
-    (brk,) = margins._breaks(plant, [m.loop])
+    (brk,) = margins.breaks(plant, [m.loop])
     k, nx = brk.index, maps.Ad.shape[0]
     Phi = maps.transition(0)
     update = np.hstack([maps.Fx[0], maps.Fz[0]])
@@ -108,8 +108,7 @@ def margin_sensitivities(
         quantity
     ]
     # the ZOH of the continuous plant at op and its Fréchet derivative
-    cont, _ = linear._jacobian_fns(plant)
-    A, Bz, _ = (np.array(v) for v in cont(op.t, op.x, op.zd, op.u, op.p))
+    A, Bz = maps.A, maps.Bz
     nz = Bz.shape[1]
     M = np.zeros((nx + nz, nx + nz))
     M[:nx, :nx], M[:nx, nx:] = A, Bz

@@ -655,9 +655,12 @@ class TickMaps:
     """The sampled closed loop tick by tick over one hyper-period (module doc: multirate), state
     ξ = [x; zd] before the updates of a tick. The update of tick j is zd+ = Fx[j] x + Fz[j] zd + Fu[j] u
     (u: the ``inputs`` asked); over the tick x+ = Ad x + Bdz zd+ + Bdu u (ZOH, base tick h, s); the
-    outputs asked read y = Cx x + Dz zd+ + Du u at the start of the tick (after its update)."""
+    outputs asked read y = Cx x + Dz zd+ + Du u at the start of the tick (after its update). ``A``,
+    ``Bz``: the continuous plant's Jacobians at the operating point, of which Ad, Bdz are the ZOH."""
 
     h: float
+    A: np.ndarray
+    Bz: np.ndarray
     Ad: np.ndarray
     Bdz: np.ndarray
     Bdu: np.ndarray
@@ -698,6 +701,8 @@ def tick_maps(plant: Plant, op: OperatingPoint, inputs=(), outputs=()) -> TickMa
     ]
     return TickMaps(
         plant.base_tick,
+        A,
+        Bz,
         Ad,
         Bd[:, :nz],
         Bd[:, nz:],

@@ -10,6 +10,9 @@ system H(z) (dt = L h) with the other loops closed. At the break, the input sens
 S = I + H, the complementary sensitivity T = I - S = -H and the loop transfer L = S⁻¹ - I (a = S d).
 Evaluated on the unit circle z = exp(jωLh), 0 <= ω <= π/(Lh).
 
+Breaks at the sensor outputs (the plant outputs a block reads) are not implemented: the manifest does
+not record which outputs feed which block, and the update's Jacobian does not separate them.
+
 Loop at a time (one actuator, the other loops closed). For M = 1 (the actuator's block is the slowest
 of the loop: every single-rate loop) L(z) is the classical scalar loop transfer; for M > 1 the loop is
 periodic and the M x M lifted L(z) with the perturbation repeated at every sample (g I_M) is analysed
@@ -291,7 +294,11 @@ def _grid(sens: _Response) -> np.ndarray:
     if theta.size < 200:  # a smooth loop with far-off modes: keep a floor of resolution across the band
         theta = np.union1d(theta, np.geomspace(1e-4, math.pi, 200, endpoint=False))
     theta = np.append(theta, math.pi)
-    return np.insert(theta, 0, 0.0) if np.all(np.isfinite(sens(0.0))) else theta
+    try:
+        at_dc = bool(np.all(np.isfinite(sens(0.0))))
+    except np.linalg.LinAlgError:  # a pole at z = 1 of a defective part, solved exactly there
+        at_dc = False
+    return np.insert(theta, 0, 0.0) if at_dc else theta
 
 
 # --------------------------------------------------------------------------- loci and their crossings
@@ -504,7 +511,7 @@ def actuators(plant: Plant, maps: linear.TickMaps) -> list[Break]:
         label = f"{b['name']}.output"
         if label not in plant.discrete:
             continue
-        for brk in _breaks(plant, [label]):
+        for brk in breaks(plant, [label]):
             fires = [j for j in range(maps.ticks) if j % brk.ticks == 0]
             drives = np.any(maps.Bdz[:, brk.index] != 0)
             reads = any(np.any(maps.Fx[j][brk.index] != 0) for j in fires)
@@ -513,7 +520,8 @@ def actuators(plant: Plant, maps: linear.TickMaps) -> list[Break]:
     return out
 
 
-def _breaks(plant: Plant, labels) -> list[Break]:
+def breaks(plant: Plant, labels) -> list[Break]:
+    """The breaks at ``labels`` (held block outputs, vector or scalar); PlantError for anything else."""
     ticks = {b["name"]: int(b["ticks"]) for b in plant.blocks}
     out = []
     for label in labels:
@@ -565,22 +573,22 @@ def margins(plant: Plant, op: linear.OperatingPoint, loops=None) -> Margins:
     if L > 1 and op.tick % L:
         raise PlantError(f"linearise a multirate loop at a tick that is a multiple of its hyper-period ({L} ticks)")
     maps = linear.tick_maps(plant, op)
-    breaks = actuators(plant, maps) if loops is None else _breaks(plant, loops)
-    if not breaks:
+    cuts = actuators(plant, maps) if loops is None else breaks(plant, loops)
+    if not cuts:
         raise PlantError(f"{plant.name}: no block output acts on the plant in a closed loop: no loop to break")
-    for b in breaks:
+    for b in cuts:
         if not np.any(maps.Bdz[:, b.index] != 0):
             raise PlantError(f"{b.label} does not act on the plant (it drives no plant input): no loop to break")
-    H = lifted_break(maps, breaks)
+    H = lifted_break(maps, cuts)
     sens = _Response.of(H.A, H.B, H.C, H.D, H.dt, loop=False)
     theta = _grid(sens)
     S = sens(theta)
-    sizes = [L // b.ticks for b in breaks]
+    sizes = [L // b.ticks for b in cuts]
     offsets = np.cumsum([0, *sizes])
     eye = np.eye(S.shape[1])
     results, loci = [], {}
     sigma_s, sigma_t = {"all": _sigma_max(S)}, {"all": _sigma_max(eye - S)}
-    for k, b in enumerate(breaks):
+    for k, b in enumerate(cuts):
         sl = slice(offsets[k], offsets[k + 1])
         res, loci[b.label] = _analyse(b.label, sens.channels(sl), theta)
         results.append(res)
