@@ -26,6 +26,7 @@ __all__ = [
     "jitter",
     "linearize",
     "load",
+    "margins",
     "montecarlo",
     "operating_point",
     "read_result",

@@ -37,6 +37,7 @@ _HOME = {
     "frequency_response": "linear",
     "interaction_table": "linear",
     "linearize": "linear",
+    "margins": "linear",
     "operating_point": "linear",
     "jitter": "metrics",
     "sensitivity": "metrics",

@@ -11,7 +11,9 @@ import control
 import numpy as np
 
 from csisynth.analysis import linear
+from csisynth.analysis import margins as stability
 from csisynth.analysis.linear import InteractionTable, OperatingPoint
+from csisynth.analysis.margins import Margins
 from csisynth.api.models import Overrides
 from csisynth.modelgen.contract.errors import UsageError
 from csisynth.runtime.plant import Plant
@@ -232,3 +234,33 @@ def interaction_table(
     """
     op = operating_point(plant, overrides, result, time, "jitter --matrix")
     return linear.interaction_table(plant, op, _labels(sources), _labels(instruments), window=window)
+
+
+def margins(
+    plant: Plant,
+    loops: str | Iterable[str] | None = None,
+    *,
+    overrides: Overrides = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
+) -> Margins:
+    """Stability margins of the sampled closed loop, broken at each actuator (a held block output that
+    drives the plant) one loop at a time and at all of them together.
+
+    Parameters
+    ----------
+    plant : Plant
+    loops : str or list of str, optional
+        Held block outputs to break at (``acs.output`` or ``acs.output[1]``); default every block
+        output acting in a closed loop.
+    overrides, result, time
+        The operating point (`operating_point`); default nominal.
+
+    Returns
+    -------
+    Margins
+        Gain margins (factor) and phase margin (deg) with their frequencies (rad/s), disk margins,
+        the peaks of |S| and |T|, and the closed-loop spectral radius; ``format()`` tabulates them.
+    """
+    op = operating_point(plant, overrides, result, time, "margins")
+    return stability.margins(plant, op, _labels(loops))

@@ -142,6 +142,23 @@ def _linear_commands(sub) -> None:
 
     p = add_command(
         sub,
+        "margins",
+        "margins:cmd_margins",
+        "stability margins of each control loop: gain, phase, disk margins, |S| and |T| peaks",
+        "csi margins --loop acs.output --plot margins.png",
+    )
+    operating_point_options(p)
+    p.add_argument(
+        "--loop",
+        action="append",
+        metavar="BLOCK.output[i]",
+        help="break at this held block output (repeatable; default every block output acting in a closed loop)",
+    )
+    p.add_argument("--plot", metavar="FILE.png", help="Nyquist (or Nichols) chart and |S|, |T| against frequency")
+    p.add_argument("--chart", choices=("nyquist", "nichols"), default="nyquist", help="with --plot (default nyquist)")
+
+    p = add_command(
+        sub,
         "bode",
         "linear:cmd_bode",
         "frequency response of the linearised plant from one input to one output",

@@ -1,0 +1,20 @@
+"""``csi margins``: stability margins of the sampled closed loop, broken at its actuators."""
+
+from __future__ import annotations
+
+from csisynth.analysis.margins import plot_margins
+from csisynth.api import linear as linear_api
+from csisynth.api import models
+from csisynth.cli.commands import say
+
+__all__ = ["cmd_margins"]
+
+
+def cmd_margins(args) -> int:
+    plant = models.generate(args.model, args.generated, log=say(args))
+    result = linear_api.margins(plant, args.loop, overrides=args.set, result=args.at_result, time=args.time)
+    print(f"{plant.name}: sampled closed loop, hyper-period {result.dt:g} s, broken at each actuator")
+    print(result.format())
+    if args.plot:
+        plot_margins(result, args.plot, args.chart)
+    return 0
