@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import control
@@ -12,7 +11,7 @@ import pytest
 from conftest import GENERATED
 
 from csisynth.analysis import linear, margins
-from csisynth.cli import margins as margins_cli
+from csisynth.cli.main import main
 from csisynth.modelgen.description.spec import Block, RigidBody, Spacecraft
 from csisynth.runtime.plant import PlantError
 
@@ -222,11 +221,8 @@ def test_bad_loop_names_are_user_errors(pd_plant, multirate):
 def test_uars_margins_command(uars_plant, tmp_path, capsys):
     """`csi margins` on the embedded UARS: the three wheel loops (the other blocks do not read the
     plant at the nominal point: open-loop schedules and steppers), a stable loop, a PNG."""
-    parser = argparse.ArgumentParser()
-    margins_cli.register(parser.add_subparsers())
     png = tmp_path / "margins.png"
-    args = parser.parse_args(["margins", "--generated", str(GENERATED), "--plot", str(png), "--chart", "nichols"])
-    assert args.func(args) == 0
+    assert main(["margins", "--generated", str(GENERATED), "--plot", str(png), "--chart", "nichols", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert all(f"acs.output[{i}]" in out for i in range(3)) and "stable" in out and "UNSTABLE" not in out
     assert png.stat().st_size > 10_000

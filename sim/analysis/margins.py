@@ -508,7 +508,7 @@ def actuators(plant: Plant, maps: linear.TickMaps) -> list[Break]:
     the ZOH input matrix) and reads it (its update depends on the plant's state at a firing tick)."""
     out = []
     for b in plant.blocks:
-        label = f"{b['name']}.output"
+        label = f"{b.name}.output"
         if label not in plant.discrete:
             continue
         for brk in breaks(plant, [label]):
@@ -522,7 +522,7 @@ def actuators(plant: Plant, maps: linear.TickMaps) -> list[Break]:
 
 def breaks(plant: Plant, labels) -> list[Break]:
     """The breaks at ``labels`` (held block outputs, vector or scalar); PlantError for anything else."""
-    ticks = {b["name"]: int(b["ticks"]) for b in plant.blocks}
+    ticks = {b.name: b.ticks for b in plant.blocks}
     out = []
     for label in labels:
         base = label.partition("[")[0]
