@@ -11,16 +11,20 @@ complete.
 from __future__ import annotations
 
 import dataclasses
-import logging
+import functools
 import math
-from collections.abc import Iterator
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from dask.distributed import Client, as_completed
 from tqdm import tqdm
 
 from csisynth.analysis import jitter
+from csisynth.batch.cluster import SCHEDULER_ENV, dask_client, model_directory, slots
 from csisynth.batch.dispersion import (
     Dispersion,
     draw,
@@ -30,7 +34,7 @@ from csisynth.batch.dispersion import (
     scalar_index,
     scalar_target,
 )
-from csisynth.batch.table import TableWriter
+from csisynth.batch.table import TableWriter, check_definition
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.run import SimulationError, Stepper, Trajectory
 from csisynth.runtime.scenario import Scenario, ScenarioError
@@ -39,6 +43,8 @@ from csisynth.runtime.session import run_scenario
 TABLE = "montecarlo.h5"
 SIMPLE_KINDS = ("peak", "rms", "final")  # max |y|, sqrt(mean y^2), y at the end
 JITTER_KINDS = tuple(m for m in jitter.REPORT_METRICS if not m.startswith("ape_"))  # ape: peak and rms above
+TASKS_PER_SLOT = 4
+MAX_TASK_RUNS = 25
 
 
 # --------------------------------------------------------------------------- metrics
@@ -112,16 +118,21 @@ class RunOutcome:
     metrics: dict[str, float]
 
 
-_PLANTS: dict[tuple[str, str], Plant] = {}  # one compiled plant per process and generated system
+_PLANTS: dict[str, Plant] = {}  # one compiled plant per process and model hash
 
 
 def _plant(directory: str, model_hash: str) -> Plant:
-    if (directory, model_hash) not in _PLANTS:
-        plant = Plant(directory)
+    if model_hash not in _PLANTS:
+        plant = Plant(model_directory(directory, model_hash))  # the shipped copy on a remote worker
         if plant.manifest["model_hash"] != model_hash:
             raise PlantError(f"{directory}: regenerated during the batch (model hash changed)")
-        _PLANTS[directory, model_hash] = plant
-    return _PLANTS[directory, model_hash]
+        _PLANTS[model_hash] = plant
+    return _PLANTS[model_hash]
+
+
+def loaded_plants() -> dict[str, str]:
+    """Model hash -> the folder this process loaded it from (to check what a worker ran)."""
+    return {h: str(p.directory) for h, p in _PLANTS.items()}
 
 
 def run_file(folder: str | Path, index: int) -> Path:
@@ -150,29 +161,42 @@ def simulate(batch: Batch, index: int, scenario: Scenario) -> RunOutcome:
     )
 
 
-def outcomes(batch: Batch, scenarios: list[Scenario], workers: int) -> Iterator[RunOutcome]:
-    """The outcome of every run, in completion order: in this process if ``workers`` <= 1, else on
-    a local dask cluster of ``workers`` one-thread processes (started by spawning, so a calling
-    script needs the ``if __name__ == "__main__":`` guard)."""
-    if workers <= 1:
-        for i, sc in enumerate(scenarios):
-            yield simulate(batch, i, sc)
-        return
-    from dask.distributed import Client, LocalCluster, as_completed
+def simulate_task(batch: Batch, runs: list[tuple[int, Scenario]]) -> list[RunOutcome]:
+    """One dask task: several runs in a row (the plant loaded once per worker process)."""
+    return [simulate(batch, index, scenario) for index, scenario in runs]
 
-    with (
-        LocalCluster(
-            n_workers=min(workers, len(scenarios)),
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        ) as cluster,
-        Client(cluster) as client,
-    ):
-        futures = [client.submit(simulate, batch, i, sc, pure=False) for i, sc in enumerate(scenarios)]
-        for future in as_completed(futures):
-            yield future.result()
+
+def task_size(runs: int, slots: int) -> int:
+    """Runs per task: about TASKS_PER_SLOT tasks per worker thread (balance as runs differ in
+    length), at most MAX_TASK_RUNS (results stream back a task at a time)."""
+    return max(1, min(MAX_TASK_RUNS, runs // (TASKS_PER_SLOT * slots)))
+
+
+def _in_process(batch: Batch, runs: dict[int, Scenario]) -> Iterator[RunOutcome]:
+    for index, scenario in runs.items():
+        yield simulate(batch, index, scenario)
+
+
+def _on_dask(client: Client, batch: Batch, runs: dict[int, Scenario]) -> Iterator[RunOutcome]:
+    items = list(runs.items())
+    size = task_size(len(items), slots(client))
+    futures = [client.submit(simulate_task, batch, items[i : i + size], pure=False) for i in range(0, len(items), size)]
+    for future in as_completed(futures):
+        yield from future.result()
+
+
+@contextmanager
+def executor(
+    plant: Plant, runs: int, workers: int, scheduler: str | None
+) -> Iterator[Callable[[Batch, dict[int, Scenario]], Iterator[RunOutcome]]]:
+    """outcomes(batch, runs) -> the outcome of every run (index -> its scenario), a task at a time in
+    completion order: in this process if ``workers`` <= 1 and no ``scheduler``, else on dask
+    (`cluster.dask_client`, connected and checked before the context is entered)."""
+    if runs == 0 or (workers <= 1 and not scheduler):
+        yield _in_process
+        return
+    with dask_client(plant, min(workers, runs), scheduler) as client:
+        yield functools.partial(_on_dask, client)
 
 
 def run_batch(
@@ -185,19 +209,30 @@ def run_batch(
     runs: int,
     seed: int = 0,
     workers: int = 1,
+    scheduler: str | None = None,
     keep_runs: bool = False,
     overwrite: bool = False,
+    resume: bool = False,
     progress: bool = True,
     log=print,
 ) -> Path:
     """Simulate ``runs`` samples of ``scenario``; write ``out/montecarlo.h5`` as they complete (and its
-    CSV copy, and ``out/run-NNNN.h5`` with ``keep_runs``). Returns the table's path."""
+    CSV copy, and ``out/run-NNNN.h5`` with ``keep_runs``). Returns the table's path.
+
+    ``scheduler``: the address of an existing dask scheduler (default: the environment variable
+    CSI_DASK_SCHEDULER; without either, a local cluster of ``workers``
+    processes, or this process for ``workers`` <= 1). ``resume``: continue the batch in ``out``
+    (its definition must be this one): only its runs not completed are run, with their seeds, so
+    the table ends as an uninterrupted batch would."""
     if runs < 1:
         raise ScenarioError(f"--runs {runs}: need at least one run")
     if workers < 0:
         raise ScenarioError(f"--workers {workers}: need 0 or more")
     if seed < 0:
         raise ScenarioError(f"--seed {seed}: need 0 or more")
+    scheduler = scheduler or os.environ.get(SCHEDULER_ENV) or None
+    if resume and overwrite:
+        raise ScenarioError("--resume continues the batch in the folder, --overwrite replaces it: give one")
     names = [m.name for m in metrics]
     if len(set(names)) < len(names):
         raise ScenarioError(f"--metric: {sorted(n for n in names if names.count(n) > 1)[0]} given twice")
@@ -214,10 +249,10 @@ def run_batch(
     samples = [draw(dispersions, s) for s in seeds]
     scenarios = [scenario.with_overrides([f"{k}={v!r}" for k, v in sample.items()]) for sample in samples]
     out = Path(out).resolve()
-    _clear(out, overwrite)
-    attrs = {
+    definition = {
         "model_hash": plant.manifest["model_hash"],
         "scenario": scenario.name,
+        "runs": runs,
         "seed": seed,
         "dispersions": [{"label": d.label, "spec": d.text, "nominal": d.nominal} for d in dispersions],
         "metrics": [{"name": m.name, **dataclasses.asdict(m)} for m in metrics],
@@ -228,30 +263,47 @@ def run_batch(
             "parameters": scenario.parameters,
             "integrator": dataclasses.asdict(scenario.integrator),
         },
+        "keep_runs": keep_runs,
     }
+    previous = check_definition(out / TABLE, definition) if resume and (out / TABLE).exists() else None
+    todo = [i for i in range(runs) if previous is None or previous.columns["status"][i] != "completed"]
     batch = Batch(str(plant.directory), plant.manifest["model_hash"], tuple(metrics), str(out) if keep_runs else None)
-    log(
-        f"{scenario.name}: {runs} runs "
-        + (f"on {min(workers, runs)} dask workers" if workers > 1 else "in this process")
-    )
-    with (
-        TableWriter(out / TABLE, seeds, samples, units, attrs) as table,
-        tqdm(total=runs, unit="run", desc=scenario.name, disable=not progress) as bar,
-    ):
-        for outcome in outcomes(batch, scenarios, workers):
-            table.record(outcome.index, outcome.status, outcome.message, outcome.metrics)
-            bar.update()
+    if scheduler:
+        where = f"on dask at {scheduler}"
+    else:
+        where = f"on {min(workers, len(todo))} dask workers" if workers > 1 else "in this process"
+    log(f"{scenario.name}: {len(todo)} " + (f"of {runs} runs left " if len(todo) < runs else "runs ") + where)
+    with executor(plant, len(todo), workers, scheduler) as outcomes:  # connected: now the files
+        _clear(out, overwrite, [run_file(out, i) for i in todo] if previous else None)
+        table = (
+            TableWriter.reopen(out / TABLE, definition)
+            if previous
+            else TableWriter(out / TABLE, seeds, samples, units, definition)
+        )
+        with (
+            table,
+            tqdm(total=runs, initial=runs - len(todo), unit="run", desc=scenario.name, disable=not progress) as bar,
+        ):
+            for outcome in outcomes(batch, {i: scenarios[i] for i in todo}):
+                table.record(outcome.index, outcome.status, outcome.message, outcome.metrics)
+                bar.update()
     return table.path
 
 
-def _clear(out: Path, overwrite: bool) -> None:
-    """Refuse to mix batches in one folder; with ``overwrite``, remove the previous one."""
+def _clear(out: Path, overwrite: bool, rerun: list[Path] | None) -> None:
+    """Refuse to mix batches in one folder; with ``overwrite``, remove the previous one. When resuming
+    (``rerun``: the run files of the runs to do again), keep the table and the completed runs' files."""
+    if rerun is not None:
+        for p in [(out / TABLE).with_suffix(".csv"), *rerun]:
+            p.unlink(missing_ok=True)
+        return
     previous = [p for p in (out / TABLE, (out / TABLE).with_suffix(".csv")) if p.exists()] + sorted(
         out.glob("run-*.h5")
     )
     if previous and not overwrite:
         raise FileExistsError(
-            f"{out} already holds a Monte Carlo batch ({previous[0].name}); use --overwrite to replace it"
+            f"{out} already holds a Monte Carlo batch ({previous[0].name}); use --resume to continue it "
+            "or --overwrite to replace it"
         )
     for p in previous:
         p.unlink()

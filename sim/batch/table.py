@@ -8,8 +8,9 @@ File layout (one row per run, every dataset of length ``runs``)::
     /runs/<label>       float64  sampled value of each varied label; attribute units
     /runs/<signal:kind> float64  each metric, NaN until its run completes; attribute units
     /runs/message       S512     why a run failed ("" otherwise)
-    root attributes     format, model_hash, scenario, settings, dispersions, metrics (JSON),
-                        seed, runs, csisynth_version, start_time
+    root attributes     format, model_hash, scenario, settings, dispersions, metrics, sampling
+                        (JSON), seed, runs, keep_runs: the batch's definition, which a resumed
+                        batch must match; csisynth_version, start_time
 
 Crash consistency: every dataset is created whole (contiguous, its storage allocated with the
 initial values) and flushed before the first run, so recording a run only rewrites raw data in
@@ -31,6 +32,7 @@ import h5py
 import numpy as np
 
 from csisynth.runtime.results import ResultFileError, csisynth_version
+from csisynth.runtime.scenario import ScenarioError
 
 FORMAT = "csisynth-montecarlo/1"
 _STATUS = "S16"
@@ -83,6 +85,23 @@ class TableWriter:
             self._datasets[name].attrs["units"] = unit
         self._file.flush()
 
+    @classmethod
+    def reopen(cls, path: str | Path, definition: Mapping[str, Any]) -> TableWriter:
+        """The table of a killed or partial batch, open to record its remaining runs; refused in one
+        line (ScenarioError) unless it was written for the batch ``definition`` (its root attributes)."""
+        table = check_definition(path, definition)
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self._units = dict(table.units)
+        self._file = h5py.File(self.path, "r+")
+        self._datasets = dict(self._file["runs"].items())
+        self._columns = {name: ds[()] for name, ds in self._datasets.items()}  # as stored (bytes, their widths)
+        return self
+
+    def completed(self, index: int) -> bool:
+        """Whether run ``index`` is recorded as completed."""
+        return self._columns["status"][index] == b"completed"
+
     def record(self, index: int, status: str, message: str, metrics: Mapping[str, float]) -> None:
         """Write run ``index``'s metrics, then its status ("completed" or "failed")."""
         for name, value in metrics.items():
@@ -105,6 +124,21 @@ class TableWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_definition(path: str | Path, definition: Mapping[str, Any]) -> BatchTable:
+    """The table at ``path`` if it was written for the batch ``definition`` (its root attributes),
+    else a one-line ScenarioError naming the first attribute that differs."""
+    table = read_table(path)
+    for key, value in definition.items():
+        given = json.loads(json.dumps(value))  # as stored: JSON for lists and mappings
+        if key not in table.attrs or table.attrs[key] != given:
+            stored = _short(table.attrs.get(key, "nothing"))
+            raise ScenarioError(
+                f"--resume: {path} holds another batch ({key}: {stored}, not {_short(given)}); "
+                "resume it with its own settings or use --overwrite"
+            )
+    return table
 
 
 def write_csv(columns: Mapping[str, np.ndarray], units: Mapping[str, str], path: Path) -> None:
@@ -161,9 +195,14 @@ def read_table(path: str | Path) -> BatchTable:
     return BatchTable(columns, units, attrs)
 
 
+def _short(value: Any, width: int = 60) -> str:
+    text = value if isinstance(value, str) else json.dumps(value)
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def _attr(key: str, value: Any) -> Any:
     value = value.item() if isinstance(value, np.generic) else value
-    return json.loads(value) if key in ("dispersions", "metrics", "settings") else value
+    return json.loads(value) if key in ("dispersions", "metrics", "settings", "sampling") else value
 
 
 def format_summary(table: BatchTable) -> str:

@@ -15,7 +15,7 @@ from csisynth.runtime.scenario import ScenarioError
 
 DESCRIPTION = """\
 Run scenario NAME --runs times, each with its own sample of the --vary dispersions, on a local
-dask cluster, and reduce every run to the --metric numbers.
+dask cluster (or the existing one at --scheduler), and reduce every run to the --metric numbers.
 
 --vary LABEL=DIST (repeatable). LABEL: what --set takes for a scalar parameter (bus.mass),
 initial state (initial.bus.rate[0]) or input (inputs.bus.torque[2]). DIST, in SI units,
@@ -32,7 +32,11 @@ peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two n
 Run i's sample depends only on --seed and i (not on --runs or the scheduling). Output in
 --out: montecarlo.h5 (per run: seed, status, sampled values, metrics; written as runs
 complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
-of run NNNN, as 'csi simulate' writes them). Exit 1 if any run failed."""
+of run NNNN, as 'csi simulate' writes them). Exit 1 if any run failed.
+
+--scheduler ADDRESS sends the compiled model to the scheduler's workers (they need csisynth
+installed, not the model). --resume continues a killed or partial batch in --out: the same
+command line runs only the runs not completed, and the table ends as an uninterrupted batch's."""
 
 
 def cmd_montecarlo(args) -> int:
@@ -59,8 +63,10 @@ def cmd_montecarlo(args) -> int:
         runs=args.runs,
         seed=args.seed,
         workers=args.workers,
+        scheduler=args.scheduler,
         keep_runs=args.keep_runs,
         overwrite=args.overwrite,
+        resume=args.resume,
         progress=not args.quiet,
         log=say,
     )
@@ -113,4 +119,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/<scenario>-montecarlo)")
     p.add_argument("--keep-runs", action="store_true", help="also write every run's outputs (run-NNNN.h5)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on an existing dask scheduler, tcp://HOST:PORT (default: $CSI_DASK_SCHEDULER, else a local cluster)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a previous batch in DIR")
+    p.add_argument("--resume", action="store_true", help="continue the batch in DIR: run only its runs not completed")
