@@ -211,11 +211,14 @@ def test_command_on_dask_writes_the_table_its_csv_and_the_runs(tmp_path, uars_pl
         "--workers",
         2,
         "--keep-runs",
+        "--plots",
         "--out",
         tmp_path,
         "--quiet",
     )
     assert out.returncode == 0, out.stderr
+    for name in ("bus.attitude.roll_peak_to_peak.png", "mls.los_2_rms.png"):
+        assert (tmp_path / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert "%|" not in out.stderr and "mls-scan:" not in out.stderr, out.stderr  # --quiet: no bar, no log lines
     assert "mls-scan: 4 runs, 4 completed, 0 failed" in out.stdout and UARS_METRICS[0] in out.stdout
     t = read_table(tmp_path / "montecarlo.h5")
@@ -267,6 +270,8 @@ def test_failed_runs_make_the_command_exit_1_after_writing_everything(tmp_path, 
     assert (t.columns["status"][mass > 0] == "completed").all() and (t.columns["status"][mass < -500] == "failed").all()
     assert err.startswith("csi: failed:") and err.count("\n") == 1 and "runs failed" in err
     assert "completed" in out and (tmp_path / "montecarlo.csv").is_file()
+    for i in np.flatnonzero(t.columns["status"] == "failed"):  # listed with their samples
+        assert f"run {i} failed (bus.mass={float(mass[i])!r}): " in out
 
 
 BAD = [

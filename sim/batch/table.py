@@ -31,13 +31,13 @@ from typing import Any
 import h5py
 import numpy as np
 
+from csisynth.batch.statistics import CONFIDENCE, statistics
 from csisynth.runtime.results import ResultFileError, csisynth_version
 from csisynth.runtime.scenario import ScenarioError
 
 FORMAT = "csisynth-montecarlo/1"
 _STATUS = "S16"
 _MESSAGE_BYTES = 512
-_PERCENTILES = (5, 50, 95)
 
 
 class TableWriter:
@@ -205,25 +205,39 @@ def _attr(key: str, value: Any) -> Any:
     return json.loads(value) if key in ("dispersions", "metrics", "settings", "sampling") else value
 
 
-def format_summary(table: BatchTable) -> str:
-    """Runs completed and failed, then mean, std, min, percentiles and max of each metric over the completed runs."""
+def format_summary(table: BatchTable, confidence: float = CONFIDENCE, max_listed: int = 10) -> str:
+    """Runs completed and failed; per metric over the completed runs the mean, standard deviation,
+    min and max, then each percentile of `csisynth.batch.statistics.PERCENTILES` with its
+    order-statistic bounds at ``confidence`` (see csisynth.batch.statistics); the failed runs (at
+    most ``max_listed``) with their sampled values."""
     ok = table.completed
     status = table.columns["status"]
     lines = [
         f"{table.attrs['scenario']}: {status.size} runs, {ok.sum()} completed, {(status == 'failed').sum()} failed"
         + (f", {(status == 'pending').sum()} not run" if (status == "pending").any() else "")
     ]
-    if not table.metrics:
-        return lines[0]
-    heads = ["mean", "std", "min", *(f"p{p}" for p in _PERCENTILES), "max"]
-    width = max(len(name) for name in table.metrics) + 2
-    lines.append(f"{'metric':{width}}{'unit':>8}" + "".join(f"{h:>12}" for h in heads))
-    for name in table.metrics:
-        v = table.columns[name][ok]
-        stats = (
-            [v.mean(), v.std(ddof=1) if v.size > 1 else np.nan, v.min(), *np.percentile(v, _PERCENTILES), v.max()]
-            if v.size
-            else [np.nan] * len(heads)
+    if table.metrics:
+        width = max(len(name) for name in table.metrics) + 2
+        lines.append(f"{'metric':{width}}{'unit':>8}" + "".join(f"{h:>12}" for h in ("mean", "std", "min", "max")))
+        summaries = {name: statistics(table.columns[name][ok], confidence=confidence) for name in table.metrics}
+        for name, s in summaries.items():
+            lines.append(
+                f"{name:{width}}{table.units[name]:>8}" + "".join(f"{v:12.4g}" for v in (s.mean, s.std, s.min, s.max))
+            )
+        lines.append(
+            f"percentiles, their bounds at {confidence:.0%} confidence each (k: the upper bound is run k from the top)"
         )
-        lines.append(f"{name:{width}}{table.units[name]:>8}" + "".join(f"{s:12.4g}" for s in stats))
+        lines.append(f"{'metric':{width}}{'unit':>8}{'level %':>9}{'lower':>12}{'estimate':>12}{'upper':>12}{'k':>5}")
+        for name, s in summaries.items():
+            for q in s.percentiles:
+                lines.append(
+                    f"{name:{width}}{table.units[name]:>8}{q.level:>9g}{q.lower:12.4g}{q.estimate:12.4g}{q.upper:12.4g}"
+                    + (f"{q.upper_k:>5}" if q.upper_k else f"  (the upper bound needs {q.needed} runs)")
+                )
+    failed = np.flatnonzero(status == "failed")
+    for i in failed[:max_listed]:
+        sample = ", ".join(f"{label}={float(table.columns[label][i])!r}" for label in table.varied)
+        lines.append(f"run {i} failed ({sample}): {table.columns['message'][i]}")
+    if failed.size > max_listed:
+        lines.append(f"... and {failed.size - max_listed} more failed runs (status 'failed' in the table)")
     return "\n".join(lines)

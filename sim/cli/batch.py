@@ -32,7 +32,11 @@ peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two n
 Run i's sample depends only on --seed and i (not on --runs or the scheduling). Output in
 --out: montecarlo.h5 (per run: seed, status, sampled values, metrics; written as runs
 complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
-of run NNNN, as 'csi simulate' writes them). Exit 1 if any run failed.
+of run NNNN, as 'csi simulate' writes them), with --plots plots/<metric>.png (histogram and
+empirical CDF). The summary gives per metric the mean, standard deviation, min, max and the
+percentiles 50, 95 and 99.73 with distribution-free bounds at 95 % confidence (order
+statistics: the k-th largest of N runs bounds the p-quantile with confidence
+BinomialCDF(N - k; N, p); 1109 runs bound p99.73 by their largest). Exit 1 if any run failed.
 
 --scheduler ADDRESS sends the compiled model to the scheduler's workers (they need csisynth
 installed, not the model). --resume continues a killed or partial batch in --out: the same
@@ -42,6 +46,7 @@ command line runs only the runs not completed, and the table ends as an uninterr
 def cmd_montecarlo(args) -> int:
     from csisynth.batch import montecarlo
     from csisynth.batch.dispersion import parse_dispersion
+    from csisynth.batch.plots import metric_figures
     from csisynth.batch.table import format_summary, read_table
     from csisynth.cli.main import _plant_for, _say
     from csisynth.runtime.scenario import named_scenario
@@ -73,6 +78,9 @@ def cmd_montecarlo(args) -> int:
     table = read_table(path)
     print(format_summary(table))
     say(f"table -> {path} and {path.with_suffix('.csv').name}")
+    if args.plots:
+        figures = metric_figures(table, out / "plots")
+        say(f"plots -> {out / 'plots'} ({len(figures)} PNG)")
     failed = (table.columns["status"] == "failed").nonzero()[0]
     if failed.size:
         first = failed[0]
@@ -118,6 +126,7 @@ def register(subparsers) -> None:
         help="dask worker processes (default: one per CPU); 0 or 1: all runs in this process",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/<scenario>-montecarlo)")
+    p.add_argument("--plots", action="store_true", help="a histogram and an empirical CDF per metric: DIR/plots/*.png")
     p.add_argument("--keep-runs", action="store_true", help="also write every run's outputs (run-NNNN.h5)")
     p.add_argument(
         "--scheduler",
