@@ -17,7 +17,7 @@ from dask.distributed import Client
 from test_cli import ROOT, csi
 
 from csisynth.batch import montecarlo
-from csisynth.batch.dispersion import parse_dispersion
+from csisynth.batch.dispersion import Sampling, parse_dispersion
 from csisynth.batch.montecarlo import parse_metric, run_batch
 from csisynth.batch.table import read_table
 from csisynth.modelgen.description.spec import RigidBody, Spacecraft
@@ -215,8 +215,9 @@ def test_a_killed_batch_resumes_to_the_uninterrupted_table(rigid, tmp_path):
         ({"runs": 13}, "(runs: 12, not 13)"),
         ({"vary": VARY[:2]}, "(dispersions: "),
         ({"keep_runs": True}, "(keep_runs: "),
+        ({"sampling": Sampling("latin-hypercube")}, '(sampling: {"method": "random"'),
     ],
-    ids=["seed", "runs", "dispersions", "keep_runs"],
+    ids=["seed", "runs", "dispersions", "keep_runs", "sampling"],
 )
 def test_resuming_another_batch_is_refused_in_one_line(rigid, tmp_path, change, message):
     first = batch(rigid, tmp_path, runs=12, seed=7)

@@ -287,6 +287,8 @@ BAD = [
     (["--vary", "initial.bus.rate[0]=normal:5%"], "the nominal value is 0"),
     (["--vary", "duration=normal:1"], "only parameters, initial.<state> and inputs.<input>"),
     (["--runs", "0"], "--runs 0: need at least one run"),
+    (["--dispersions", "/nonexistent/d.toml"], "/nonexistent/d.toml: cannot read"),
+    (["--vary", "bus.mass=lognormal:0.1", "--set", "bus.mass=-1"], "a log-normal needs a positive nominal value"),
     (["--metric", "mls.lo:rms"], "unknown output 'mls.lo'"),
     (["--metric", "bus.rate"], "give a scalar output"),
     (["--metric", "bus.rate.roll:max"], "unknown kind 'max'"),
@@ -317,6 +319,36 @@ def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_p
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("csi: error:") and message in err, err
     assert not (tmp_path / "mc").exists()
+
+
+def test_command_with_a_dispersion_file(tmp_path, capsys):
+    (tmp_path / "d.toml").write_text(
+        'sampling = "latin-hypercube"\n[dispersions]\n"bus.mass" = "truncnormal:2%:1950:2100"\n'
+        '"initial.bus.rate[0]" = "normal:1e-5"\n[correlation]\nlabels = ["bus.mass", "initial.bus.rate[0]"]\n'
+        "matrix = [[1, 0.5], [0.5, 1]]\n"
+    )
+    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED), "--quiet"]
+    argv += [
+        "--out",
+        str(tmp_path / "mc"),
+        "--metric",
+        "bus.rate.roll",
+        "--runs",
+        "4",
+        "--dispersions",
+        str(tmp_path / "d.toml"),
+    ]
+    argv += ["--vary", "inputs.bus.torque[0]=uniform:-1e-3:1e-3"]
+    assert main(argv) == 0, capsys.readouterr().err
+    t = read_table(tmp_path / "mc" / "montecarlo.h5")
+    assert t.varied == ["bus.mass", "initial.bus.rate[0]", "inputs.bus.torque[0]"]
+    assert t.attrs["sampling"] == {
+        "method": "latin-hypercube",
+        "labels": ["bus.mass", "initial.bus.rate[0]"],
+        "matrix": [[1.0, 0.5], [0.5, 1.0]],
+    }
+    mass = t.columns["bus.mass"]
+    assert ((mass >= 1950) & (mass <= 2100)).all() and np.unique(mass).size == 4 and t.completed.all()
 
 
 def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):

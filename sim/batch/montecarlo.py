@@ -27,10 +27,11 @@ from csisynth.analysis import jitter
 from csisynth.batch.cluster import SCHEDULER_ENV, dask_client, model_directory, slots
 from csisynth.batch.dispersion import (
     Dispersion,
-    draw,
+    Sampling,
     entry,
     resolve_dispersion,
     run_seeds,
+    samples,
     scalar_index,
     scalar_target,
 )
@@ -208,6 +209,7 @@ def run_batch(
     *,
     runs: int,
     seed: int = 0,
+    sampling: Sampling | None = None,
     workers: int = 1,
     scheduler: str | None = None,
     keep_runs: bool = False,
@@ -223,7 +225,8 @@ def run_batch(
     CSI_DASK_SCHEDULER; without either, a local cluster of ``workers``
     processes, or this process for ``workers`` <= 1). ``resume``: continue the batch in ``out``
     (its definition must be this one): only its runs not completed are run, with their seeds, so
-    the table ends as an uninterrupted batch would."""
+    the table ends as an uninterrupted batch would. ``sampling``: the correlations and the method
+    (`csisynth.batch.dispersion.Sampling`; default independent random samples)."""
     if runs < 1:
         raise ScenarioError(f"--runs {runs}: need at least one run")
     if workers < 0:
@@ -242,12 +245,13 @@ def run_batch(
             raise ScenarioError(
                 f"--vary {dispersions[i].label}: sets the same value as --vary {dispersions[targets.index(t)].label}"
             )
+    sampling = sampling or Sampling()
     resolved = [resolve_dispersion(d, plant, scenario) for d in dispersions]
     dispersions = [d for d, _ in resolved]
     units = {d.label: unit for d, unit in resolved} | {m.name: check_metric(m, plant, scenario) for m in metrics}
     seeds = run_seeds(seed, runs)
-    samples = [draw(dispersions, s) for s in seeds]
-    scenarios = [scenario.with_overrides([f"{k}={v!r}" for k, v in sample.items()]) for sample in samples]
+    drawn = samples(dispersions, sampling, seed, runs)
+    scenarios = [scenario.with_overrides([f"{k}={v!r}" for k, v in sample.items()]) for sample in drawn]
     out = Path(out).resolve()
     definition = {
         "model_hash": plant.manifest["model_hash"],
@@ -255,6 +259,7 @@ def run_batch(
         "runs": runs,
         "seed": seed,
         "dispersions": [{"label": d.label, "spec": d.text, "nominal": d.nominal} for d in dispersions],
+        "sampling": sampling.as_dict(),
         "metrics": [{"name": m.name, **dataclasses.asdict(m)} for m in metrics],
         "settings": {
             "duration": scenario.duration,
@@ -278,7 +283,7 @@ def run_batch(
         table = (
             TableWriter.reopen(out / TABLE, definition)
             if previous
-            else TableWriter(out / TABLE, seeds, samples, units, definition)
+            else TableWriter(out / TABLE, seeds, drawn, units, definition)
         )
         with (
             table,

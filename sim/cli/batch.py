@@ -24,12 +24,24 @@ about the nominal (the scenario's value, else the model's):
   normal:SIGMA%    SIGMA per cent of |nominal|
   uniform:LO:HI    uniform between the absolute bounds LO and HI
   uniform:HALF%    uniform within nominal +- HALF per cent of |nominal|
+  truncnormal:SIGMA[%]:LO:HI   the normal cut to the absolute bounds [LO, HI]
+  lognormal:SIGMA  nominal * exp(SIGMA * N(0, 1)) (median: the nominal)
+
+--dispersions FILE (TOML): the same distributions, correlated, optionally Latin hypercube:
+  sampling = "latin-hypercube"        # or "random" (the default)
+  [dispersions]
+  "bus.mass" = "normal:2%"
+  "initial.bus.rate[0]" = "uniform:-1e-5:1e-5"
+  [correlation]                       # of the normal scores (Gaussian copula), via Cholesky
+  labels = ["bus.mass", "initial.bus.rate[0]"]
+  matrix = [[1.0, 0.5], [0.5, 1.0]]
 
 --metric SIGNAL[:KIND] (repeatable), SIGNAL a scalar output or component (mls.los_reference[2]).
 KIND: peak (max |y|, default), rms, final, or a jitter metric over --window (see 'csi jitter'):
 peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two need --ts).
 
-Run i's sample depends only on --seed and i (not on --runs or the scheduling). Output in
+Run i's sample depends only on --seed and i (not on --runs or the scheduling; with Latin
+hypercube sampling also on --runs). Output in
 --out: montecarlo.h5 (per run: seed, status, sampled values, metrics; written as runs
 complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
 of run NNNN, as 'csi simulate' writes them), with --plots plots/<metric>.png (histogram and
@@ -45,13 +57,13 @@ command line runs only the runs not completed, and the table ends as an uninterr
 
 def cmd_montecarlo(args) -> int:
     from csisynth.batch import montecarlo
-    from csisynth.batch.dispersion import parse_dispersion
+    from csisynth.batch.dispersion import batch_dispersions
     from csisynth.batch.plots import metric_figures
     from csisynth.batch.table import format_summary, read_table
     from csisynth.cli.main import _plant_for, _say
     from csisynth.runtime.scenario import named_scenario
 
-    dispersions = [parse_dispersion(text) for text in args.vary]
+    dispersions, sampling = batch_dispersions(args.dispersions, args.vary or [])
     metrics = [montecarlo.parse_metric(text, args.window, args.ts) for text in args.metric or []]
     if not metrics and not args.keep_runs:
         raise ScenarioError("nothing to record: give --metric SIGNAL[:KIND] or --keep-runs")
@@ -67,6 +79,7 @@ def cmd_montecarlo(args) -> int:
         out,
         runs=args.runs,
         seed=args.seed,
+        sampling=sampling,
         workers=args.workers,
         scheduler=args.scheduler,
         keep_runs=args.keep_runs,
@@ -110,9 +123,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--vary",
         action="append",
-        required=True,
         metavar="LABEL=DIST",
         help="disperse a parameter, initial state or input (see above); repeatable",
+    )
+    p.add_argument(
+        "--dispersions",
+        metavar="FILE",
+        help="a TOML dispersion file: distributions, correlations, Latin hypercube sampling (see above)",
     )
     p.add_argument("--metric", action="append", metavar="SIGNAL[:KIND]", help="a number per run; repeatable")
     p.add_argument("--window", type=float, default=2.0, help="jitter window, s (default 2)")
