@@ -15,6 +15,8 @@ from csisynth.batch.statistics import (
     upper_confidence,
     upper_rank,
 )
+from csisynth.batch.table import BatchTable, format_summary, parse_limits
+from csisynth.runtime.scenario import ScenarioError
 
 CASES = [(n, k, p) for n in (1, 10, 59, 300, 1109) for k in (1, 2, 5) for p in (0.5, 0.95, 0.9973) if k <= n]
 
@@ -75,3 +77,33 @@ def test_statistics_of_a_metric():
     # too few runs for the p99.73 bound at 95 %: NaN, and the number of runs it needs
     few = statistics(values[:50]).percentiles[-1]
     assert few.level == 99.73 and math.isnan(few.upper) and few.upper_k is None and few.needed == 1109
+
+
+def test_the_summary_lists_failed_runs_and_runs_over_a_limit_with_their_samples():
+    rng = np.random.default_rng(3)
+    n = 300
+    status = np.array(["completed"] * n)
+    status[[4, 9]] = "failed"
+    mass = rng.normal(100.0, 1.0, n)
+    rms = rng.normal(1.0, 0.1, n)
+    rms[[4, 9]] = np.nan
+    table = BatchTable(
+        {"run": np.arange(n), "status": status, "message": np.array(["boom"] * n), "bus.mass": mass, "a:rms": rms},
+        {"bus.mass": "kg", "a:rms": "rad"},
+        {"scenario": "s", "dispersions": [{"label": "bus.mass"}], "metrics": [{"name": "a:rms"}]},
+    )
+    text = format_summary(table, limits=parse_limits(["a:rms=1.2"], ["a:rms"]))
+    assert text.splitlines()[0] == "s: 300 runs, 298 completed, 2 failed"
+    assert f"run 4 failed (bus.mass={float(mass[4])!r}): boom" in text
+    over = np.flatnonzero(rms > 1.2)  # NaN compares False: failed runs are not over the limit
+    assert 0 < over.size < 10 and f"a:rms > 1.2 rad: {over.size} of 298 completed runs" in text
+    for i in over:
+        assert f"  run {i}: {rms[i]:.6g} (bus.mass={float(mass[i])!r})" in text
+    s = statistics(rms[status == "completed"])
+    p95 = s.percentiles[1]
+    assert f"{p95.lower:12.4g}{p95.estimate:12.4g}{p95.upper:12.4g}{p95.upper_k:>5}" in text
+    assert "(the upper bound needs 1109 runs)" in text  # p99.73 from 298 runs
+    with pytest.raises(ScenarioError, match=r"^--limit b:rms=1: give METRIC=VALUE, METRIC one of the --metric names"):
+        parse_limits(["b:rms=1"], ["a:rms"])
+    with pytest.raises(ScenarioError, match=r"^--limit a:rms=high: 'high' is not a number"):
+        parse_limits(["a:rms=high"], ["a:rms"])

@@ -205,11 +205,30 @@ def _attr(key: str, value: Any) -> Any:
     return json.loads(value) if key in ("dispersions", "metrics", "settings", "sampling") else value
 
 
-def format_summary(table: BatchTable, confidence: float = CONFIDENCE, max_listed: int = 10) -> str:
+def parse_limits(texts: list[str], metrics: list[str]) -> dict[str, float]:
+    """``METRIC=VALUE`` (``--limit``, repeatable): metric name -> the largest acceptable value."""
+    limits = {}
+    for text in texts:
+        name, sep, value = (part.strip() for part in text.rpartition("="))
+        if not sep or name not in metrics:
+            raise ScenarioError(
+                f"--limit {text}: give METRIC=VALUE, METRIC one of the --metric names ({', '.join(metrics)})"
+            )
+        try:
+            limits[name] = float(value)
+        except ValueError:
+            raise ScenarioError(f"--limit {text}: {value!r} is not a number") from None
+    return limits
+
+
+def format_summary(
+    table: BatchTable, confidence: float = CONFIDENCE, limits: Mapping[str, float] | None = None, max_listed: int = 10
+) -> str:
     """Runs completed and failed; per metric over the completed runs the mean, standard deviation,
     min and max, then each percentile of `csisynth.batch.statistics.PERCENTILES` with its
-    order-statistic bounds at ``confidence`` (see csisynth.batch.statistics); the failed runs (at
-    most ``max_listed``) with their sampled values."""
+    order-statistic bounds at ``confidence`` (see csisynth.batch.statistics); the failed runs and
+    those whose metric exceeds its ``limits`` entry (at most ``max_listed`` of each) with their
+    sampled values."""
     ok = table.completed
     status = table.columns["status"]
     lines = [
@@ -234,10 +253,18 @@ def format_summary(table: BatchTable, confidence: float = CONFIDENCE, max_listed
                     f"{name:{width}}{table.units[name]:>8}{q.level:>9g}{q.lower:12.4g}{q.estimate:12.4g}{q.upper:12.4g}"
                     + (f"{q.upper_k:>5}" if q.upper_k else f"  (the upper bound needs {q.needed} runs)")
                 )
+
+    def sample(i: int) -> str:
+        return ", ".join(f"{label}={float(table.columns[label][i])!r}" for label in table.varied)
+
     failed = np.flatnonzero(status == "failed")
-    for i in failed[:max_listed]:
-        sample = ", ".join(f"{label}={float(table.columns[label][i])!r}" for label in table.varied)
-        lines.append(f"run {i} failed ({sample}): {table.columns['message'][i]}")
+    lines += [f"run {i} failed ({sample(i)}): {table.columns['message'][i]}" for i in failed[:max_listed]]
     if failed.size > max_listed:
         lines.append(f"... and {failed.size - max_listed} more failed runs (status 'failed' in the table)")
+    for name, limit in (limits or {}).items():
+        over = np.flatnonzero(ok & (table.columns[name] > limit))
+        lines.append(f"{name} > {limit:g} {table.units[name]}: {over.size} of {ok.sum()} completed runs")
+        lines += [f"  run {i}: {table.columns[name][i]:.6g} ({sample(i)})" for i in over[:max_listed]]
+        if over.size > max_listed:
+            lines.append(f"  ... and {over.size - max_listed} more")
     return "\n".join(lines)

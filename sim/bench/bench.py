@@ -16,6 +16,8 @@
 
   L    linear analysis: linearisation and the frequency response of every source -> line of
        sight channel (against python-control's frequency_response), RMS-jitter gradient
+  MC   with --montecarlo RUNS: a Monte Carlo batch on the local 2-worker dask cluster against one
+       process (csisynth.batch.throughput), in this process (the cluster's workers are its children)
 
 Each variant runs in a fresh process, one after another, so that its memory figure is its
 own: the growth of the peak resident set (ru_maxrss) over the run, setup excluded. A
@@ -39,6 +41,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from csisynth.batch import throughput
+
 SCENARIO = "mls-scan"
 ORBITS = 17400.0  # s, three orbits
 PROBE_TICKS = 16  # ticks timed to predict a variant's cost
@@ -48,6 +52,8 @@ TARGET_ORBITS = 12.0  # s wall for three orbits (issue)
 TARGET_LINEAR = 1.0  # s: linearise + 1000-point Bode of every source -> line-of-sight channel (issue)
 TARGET_GRADIENT = 1.0  # s: gradient of an RMS jitter with respect to 50 parameters (issue)
 BODE_POINTS = 1000
+MC_RUNS, MC_DURATION, MC_WORKERS, MC_SERIAL_RUNS = 1000, 60.0, 2, 100  # the Monte Carlo target (issue 20)
+TARGET_MC_EFFICIENCY = 0.85
 LABELS = {
     "A": "A   generated C, Stepper, CVODES Adams",
     "A2": "A2  generated C, Stepper, RK4 (rk_steps)",
@@ -324,6 +330,21 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--generated", default="generated", help="folder of generated code (default: generated)")
     ap.add_argument("--no-orbits", action="store_true", help="skip the three-orbit runs")
+    ap.add_argument(
+        "--montecarlo",
+        type=int,
+        default=0,
+        metavar="RUNS",
+        help=f"also time RUNS Monte Carlo runs of {MC_DURATION:.0f} s of {SCENARIO} on {MC_WORKERS} local dask "
+        f"workers against one process (the issue: {MC_RUNS}); default: skipped",
+    )
+    ap.add_argument(
+        "--montecarlo-serial",
+        type=int,
+        default=MC_SERIAL_RUNS,
+        metavar="N",
+        help=f"runs timed in one process, scaled to RUNS (default {MC_SERIAL_RUNS})",
+    )
     args = ap.parse_args(argv)
 
     t_start = time.perf_counter()
@@ -418,6 +439,24 @@ def main(argv=None) -> int:
         f"  gradient for 50 parameters in <= {TARGET_GRADIENT} s: {lin['gradient_cold']:.2f} s cold, "
         f"{verdict(lin['gradient_cold'] <= TARGET_GRADIENT)}"
     )
+    if args.montecarlo:
+        mc = throughput.measure(
+            plant,
+            scenario.with_overrides([f"duration={MC_DURATION}"]),
+            args.montecarlo,
+            workers=MC_WORKERS,
+            serial_runs=args.montecarlo_serial,
+        )
+        print(
+            f"\nMonte Carlo ({mc.runs} runs of {MC_DURATION:.0f} s of {SCENARIO}, dispersions "
+            f"{', '.join(throughput.DISPERSIONS)}): {MC_WORKERS} local dask workers {mc.parallel:.1f} s wall "
+            f"(cluster start included), one process {mc.serial:.1f} s"
+            + (f" (scaled from {mc.serial_runs} runs)" if mc.serial_runs < mc.runs else "")
+        )
+        print(
+            f"  efficiency serial / ({MC_WORKERS} x parallel) >= {TARGET_MC_EFFICIENCY:.0%}: {mc.efficiency:.0%}, "
+            f"{verdict(mc.efficiency >= TARGET_MC_EFFICIENCY)}"
+        )
     print(
         f"\npeak RSS: growth of ru_maxrss over the run, setup excluded; bench wall time "
         f"{time.perf_counter() - t_start:.0f} s"

@@ -59,7 +59,7 @@ def cmd_montecarlo(args) -> int:
     from csisynth.batch import montecarlo
     from csisynth.batch.dispersion import batch_dispersions
     from csisynth.batch.plots import metric_figures
-    from csisynth.batch.table import format_summary, read_table
+    from csisynth.batch.table import format_summary, parse_limits, read_table
     from csisynth.cli.main import _plant_for, _say
     from csisynth.runtime.scenario import named_scenario
 
@@ -67,6 +67,7 @@ def cmd_montecarlo(args) -> int:
     metrics = [montecarlo.parse_metric(text, args.window, args.ts) for text in args.metric or []]
     if not metrics and not args.keep_runs:
         raise ScenarioError("nothing to record: give --metric SIGNAL[:KIND] or --keep-runs")
+    limits = parse_limits(args.limit or [], [m.name for m in metrics])
     say = _say(args)
     plant, model = _plant_for(args)
     scenario = named_scenario(model, args.name, args.set, args.duration)
@@ -89,7 +90,7 @@ def cmd_montecarlo(args) -> int:
         log=say,
     )
     table = read_table(path)
-    print(format_summary(table))
+    print(format_summary(table, limits=limits))
     say(f"table -> {path} and {path.with_suffix('.csv').name}")
     if args.plots:
         figures = metric_figures(table, out / "plots")
@@ -132,6 +133,12 @@ def register(subparsers) -> None:
         help="a TOML dispersion file: distributions, correlations, Latin hypercube sampling (see above)",
     )
     p.add_argument("--metric", action="append", metavar="SIGNAL[:KIND]", help="a number per run; repeatable")
+    p.add_argument(
+        "--limit",
+        action="append",
+        metavar="METRIC=VALUE",
+        help="list the runs whose METRIC (a --metric name) exceeds VALUE, with their samples; repeatable",
+    )
     p.add_argument("--window", type=float, default=2.0, help="jitter window, s (default 2)")
     p.add_argument("--ts", type=float, help="stability time Ts, s (stability_rms, pde_rms)")
     p.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
