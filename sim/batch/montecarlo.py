@@ -278,8 +278,10 @@ def run_batch(
     else:
         where = f"on {min(workers, len(todo))} dask workers" if workers > 1 else "in this process"
     log(f"{scenario.name}: {len(todo)} " + (f"of {runs} runs left " if len(todo) < runs else "runs ") + where)
+    stale = _previous_files(out, previous is not None, todo, overwrite)
     with executor(plant, len(todo), workers, scheduler) as outcomes:  # connected: now the files
-        _clear(out, overwrite, [run_file(out, i) for i in todo] if previous else None)
+        for path in stale:
+            path.unlink(missing_ok=True)
         table = (
             TableWriter.reopen(out / TABLE, definition)
             if previous
@@ -295,20 +297,17 @@ def run_batch(
     return table.path
 
 
-def _clear(out: Path, overwrite: bool, rerun: list[Path] | None) -> None:
-    """Refuse to mix batches in one folder; with ``overwrite``, remove the previous one. When resuming
-    (``rerun``: the run files of the runs to do again), keep the table and the completed runs' files."""
-    if rerun is not None:
-        for p in [(out / TABLE).with_suffix(".csv"), *rerun]:
-            p.unlink(missing_ok=True)
-        return
-    previous = [p for p in (out / TABLE, (out / TABLE).with_suffix(".csv")) if p.exists()] + sorted(
-        out.glob("run-*.h5")
-    )
+def _previous_files(out: Path, resuming: bool, rerun: list[int], overwrite: bool) -> list[Path]:
+    """The files to remove before the runs: when ``resuming``, the CSV copy and the run files of the
+    runs ``rerun`` (the table and the completed runs' files stay); else the previous batch in ``out``,
+    which only ``overwrite`` allows to replace."""
+    table = out / TABLE
+    if resuming:
+        return [table.with_suffix(".csv"), *(run_file(out, i) for i in rerun)]
+    previous = [p for p in (table, table.with_suffix(".csv")) if p.exists()] + sorted(out.glob("run-*.h5"))
     if previous and not overwrite:
         raise FileExistsError(
             f"{out} already holds a Monte Carlo batch ({previous[0].name}); use --resume to continue it "
             "or --overwrite to replace it"
         )
-    for p in previous:
-        p.unlink()
+    return previous
