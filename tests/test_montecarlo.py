@@ -351,6 +351,24 @@ def test_command_with_a_dispersion_file(tmp_path, capsys):
     assert ((mass >= 1950) & (mass <= 2100)).all() and np.unique(mass).size == 4 and t.completed.all()
 
 
+def test_command_resumes_and_refuses_another_definition(tmp_path, capsys):
+    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED)]
+    argv += ["--out", str(tmp_path), "--metric", "bus.rate.roll", "--vary", "bus.mass=normal:1%", "--runs", "3"]
+    assert main(argv) == 0
+    first = (tmp_path / "montecarlo.csv").read_bytes()
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    assert "mls-scan: 0 of 3 runs left in this process" in capsys.readouterr().err
+    assert (tmp_path / "montecarlo.csv").read_bytes() == first
+    assert main([*argv, "--resume", "--seed", "1"]) == 2
+    err = capsys.readouterr().err
+    last = err.splitlines()[-1]  # after the log line of the model's generation
+    assert last.startswith("csi: error: --resume: ") and "holds another batch (seed: 0, not 1)" in last, err
+    assert "Traceback" not in err
+    assert main(argv) == 2
+    assert "use --resume to continue it or --overwrite to replace it" in capsys.readouterr().err
+
+
 def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):
     argv = [
         "montecarlo",
