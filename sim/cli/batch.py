@@ -41,9 +41,8 @@ KIND: peak (max |y|, default), rms, final, or a jitter metric over --window (see
 peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two need --ts).
 
 Run i's sample depends only on --seed and i (not on --runs or the scheduling; with Latin
-hypercube sampling also on --runs). Output in
---out: montecarlo.h5 (per run: seed, status, sampled values, metrics; written as runs
-complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
+hypercube sampling also on --runs). Output in --out: montecarlo.h5 (per run: seed, status,
+sampled values, metrics; written as runs complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
 of run NNNN, as 'csi simulate' writes them), with --plots plots/<metric>.png (histogram and
 empirical CDF). The summary gives per metric the mean, standard deviation, min, max and the
 percentiles 50, 95 and 99.73 with distribution-free bounds at 95 % confidence (order
