@@ -45,9 +45,10 @@ hypercube sampling also on --runs). Output in --out: montecarlo.h5 (per run: see
 sampled values, metrics; written as runs complete), montecarlo.csv (the same table), with
 --keep-runs run-NNNN.h5 (every output of run NNNN, as 'csi simulate' writes them), with
 --plots plots/<metric>.png (histogram and empirical CDF). The summary gives per metric the
-mean, standard deviation, min, max and the percentiles 50, 95 and 99.73 with distribution-free bounds at 95 % confidence (order
-statistics: the k-th largest of N runs bounds the p-quantile with confidence
-BinomialCDF(N - k; N, p); 1109 runs bound p99.73 by their largest). Exit 1 if any run failed.
+mean, standard deviation, min, max and the percentiles 50, 95 and 99.73 with distribution-free
+bounds at 95 % confidence (order statistics: the k-th largest of N runs bounds the p-quantile
+with confidence BinomialCDF(N - k; N, p); 1109 runs bound p99.73 by their largest), and lists
+the failed runs and those over a --limit with their samples. Exit 1 if any run failed.
 
 --scheduler ADDRESS sends the compiled model to the scheduler's workers (they need csisynth
 installed, not the model). --resume continues a killed or partial batch in --out: the same
