@@ -1,11 +1,13 @@
 """Monte Carlo of a scenario: sampled runs (see csisynth.batch.dispersion), independent, reduced to metrics.
 
-Runs go in this process (``workers`` <= 1, for debugging) or on a local dask cluster of
-one-thread worker processes; each process loads the compiled plant once, and the parameters
-being varied are inputs of the generated code, so nothing is regenerated. A run that fails
-(SimulationError, or a sample whose mass matrix is not positive definite) is recorded as
-failed with its message; the others go on. The table (csisynth.batch.table) is written as runs
-complete.
+Runs go in this process (``workers`` <= 1, for debugging), on a local dask cluster of one-thread
+worker processes, or on an existing dask scheduler (csisynth.batch.cluster ships the compiled
+model to its workers). They are grouped into tasks of several runs; each process loads the
+compiled plant once, and the parameters being varied are inputs of the generated code, so
+nothing is regenerated. A run that fails (SimulationError, or a sample whose mass matrix is not
+positive definite) is recorded as failed with its message; the others go on. The table
+(csisynth.batch.table) is written as tasks complete; a resumed batch reruns only the runs its
+table does not hold as completed, from the same samples, so it ends as an uninterrupted one.
 """
 
 from __future__ import annotations
