@@ -211,11 +211,14 @@ def test_command_on_dask_writes_the_table_its_csv_and_the_runs(tmp_path, uars_pl
         "--workers",
         2,
         "--keep-runs",
+        "--plots",
         "--out",
         tmp_path,
         "--quiet",
     )
     assert out.returncode == 0, out.stderr
+    for name in ("bus.attitude.roll_peak_to_peak.png", "mls.los_2_rms.png"):
+        assert (tmp_path / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert "%|" not in out.stderr and "mls-scan:" not in out.stderr, out.stderr  # --quiet: no bar, no log lines
     assert "mls-scan: 4 runs, 4 completed, 0 failed" in out.stdout and UARS_METRICS[0] in out.stdout
     t = read_table(tmp_path / "montecarlo.h5")
@@ -267,6 +270,8 @@ def test_failed_runs_make_the_command_exit_1_after_writing_everything(tmp_path, 
     assert (t.columns["status"][mass > 0] == "completed").all() and (t.columns["status"][mass < -500] == "failed").all()
     assert err.startswith("csi: failed:") and err.count("\n") == 1 and "runs failed" in err
     assert "completed" in out and (tmp_path / "montecarlo.csv").is_file()
+    for i in np.flatnonzero(t.columns["status"] == "failed"):  # listed with their samples
+        assert f"run {i} failed (bus.mass={float(mass[i])!r}): " in out
 
 
 BAD = [
@@ -282,6 +287,8 @@ BAD = [
     (["--vary", "initial.bus.rate[0]=normal:5%"], "the nominal value is 0"),
     (["--vary", "duration=normal:1"], "only parameters, initial.<state> and inputs.<input>"),
     (["--runs", "0"], "--runs 0: need at least one run"),
+    (["--dispersions", "/nonexistent/d.toml"], "/nonexistent/d.toml: cannot read"),
+    (["--vary", "bus.mass=lognormal:0.1", "--set", "bus.mass=-1"], "a log-normal needs a positive nominal value"),
     (["--metric", "mls.lo:rms"], "unknown output 'mls.lo'"),
     (["--metric", "bus.rate"], "give a scalar output"),
     (["--metric", "bus.rate.roll:max"], "unknown kind 'max'"),
@@ -312,6 +319,54 @@ def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_p
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("csi: error:") and message in err, err
     assert not (tmp_path / "mc").exists()
+
+
+def test_command_with_a_dispersion_file(tmp_path, capsys):
+    (tmp_path / "d.toml").write_text(
+        'sampling = "latin-hypercube"\n[dispersions]\n"bus.mass" = "truncnormal:2%:1950:2100"\n'
+        '"initial.bus.rate[0]" = "normal:1e-5"\n[correlation]\nlabels = ["bus.mass", "initial.bus.rate[0]"]\n'
+        "matrix = [[1, 0.5], [0.5, 1]]\n"
+    )
+    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED), "--quiet"]
+    argv += [
+        "--out",
+        str(tmp_path / "mc"),
+        "--metric",
+        "bus.rate.roll",
+        "--runs",
+        "4",
+        "--dispersions",
+        str(tmp_path / "d.toml"),
+    ]
+    argv += ["--vary", "inputs.bus.torque[0]=uniform:-1e-3:1e-3"]
+    assert main(argv) == 0, capsys.readouterr().err
+    t = read_table(tmp_path / "mc" / "montecarlo.h5")
+    assert t.varied == ["bus.mass", "initial.bus.rate[0]", "inputs.bus.torque[0]"]
+    assert t.attrs["sampling"] == {
+        "method": "latin-hypercube",
+        "labels": ["bus.mass", "initial.bus.rate[0]"],
+        "matrix": [[1.0, 0.5], [0.5, 1.0]],
+    }
+    mass = t.columns["bus.mass"]
+    assert ((mass >= 1950) & (mass <= 2100)).all() and np.unique(mass).size == 4 and t.completed.all()
+
+
+def test_command_resumes_and_refuses_another_definition(tmp_path, capsys):
+    argv = ["montecarlo", "mls-scan", "--duration", "1", "--workers", "1", "--generated", str(GENERATED)]
+    argv += ["--out", str(tmp_path), "--metric", "bus.rate.roll", "--vary", "bus.mass=normal:1%", "--runs", "3"]
+    assert main(argv) == 0
+    first = (tmp_path / "montecarlo.csv").read_bytes()
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    assert "mls-scan: 0 of 3 runs left in this process" in capsys.readouterr().err
+    assert (tmp_path / "montecarlo.csv").read_bytes() == first
+    assert main([*argv, "--resume", "--seed", "1"]) == 2
+    err = capsys.readouterr().err
+    last = err.splitlines()[-1]  # after the log line of the model's generation
+    assert last.startswith("csi: error: --resume: ") and "holds another batch (seed: 0, not 1)" in last, err
+    assert "Traceback" not in err
+    assert main(argv) == 2
+    assert "use --resume to continue it or --overwrite to replace it" in capsys.readouterr().err
 
 
 def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):

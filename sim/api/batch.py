@@ -8,7 +8,7 @@ from pathlib import Path
 from csisynth.api import models
 from csisynth.api.models import Overrides
 from csisynth.batch import montecarlo as batch
-from csisynth.batch.dispersion import Dispersion, parse_dispersion
+from csisynth.batch.dispersion import Dispersion, batch_dispersions
 from csisynth.batch.table import BatchTable, read_table
 from csisynth.modelgen.contract.errors import UsageError
 from csisynth.runtime.plant import Plant
@@ -22,7 +22,7 @@ __all__ = [
 def montecarlo(
     plant: Plant,
     scenario: str | Scenario,
-    vary: Iterable[str | Dispersion],
+    vary: Iterable[str | Dispersion] = (),
     metrics: Iterable[str] = (),
     out: str | Path = "out/montecarlo",
     *,
@@ -34,8 +34,11 @@ def montecarlo(
     duration: float | None = None,
     overrides: Overrides = None,
     model: str | Path | None = None,
+    dispersions: str | Path | None = None,
+    scheduler: str | None = None,
     keep_runs: bool = False,
     overwrite: bool = False,
+    resume: bool = False,
     progress: bool = False,
     log=None,
 ) -> BatchTable:
@@ -60,11 +63,20 @@ def montecarlo(
     runs, seed : int
         Number of runs and root seed (run i's sample depends only on seed and i).
     workers : int
-        Dask worker processes; 0 or 1: every run in this process.
+        Dask worker processes of a local cluster; 0 or 1: every run in this process.
     window, ts : float
         Jitter window and stability time, s.
-    keep_runs, overwrite, progress : bool
-        Write every run's result file; replace a previous batch in ``out``; a progress bar.
+    dispersions : str or Path, optional
+        A TOML dispersion file (`csisynth.batch.dispersion`): distributions, correlations of their
+        normal scores, Latin hypercube sampling; its dispersions come before those of ``vary``.
+    scheduler : str, optional
+        Address of an existing dask scheduler (``tcp://HOST:PORT``; default the environment variable
+        ``CSI_DASK_SCHEDULER``, else a local cluster of ``workers``): the compiled model is shipped
+        to its workers.
+    keep_runs, overwrite, resume, progress : bool
+        Write every run's result file; replace a previous batch in ``out``; continue the batch in
+        ``out`` (same definition: only its runs not completed run, and the table ends as an
+        uninterrupted batch's); a progress bar.
     log : callable, optional
         ``log(message)`` for progress messages (default: silent).
 
@@ -73,7 +85,7 @@ def montecarlo(
     BatchTable
         One row per run: seed, status ("completed", "failed"), sampled values, metrics.
     """
-    dispersions = [parse_dispersion(d) if isinstance(d, str) else d for d in vary]
+    dispersed, sampling = batch_dispersions(dispersions, vary)
     parsed = [batch.parse_metric(m, window, ts) for m in metrics]
     if not parsed and not keep_runs:
         raise UsageError("nothing to record: give --metric SIGNAL[:KIND] or --keep-runs")
@@ -81,14 +93,17 @@ def montecarlo(
     path = batch.run_batch(
         plant,
         sc,
-        dispersions,
+        dispersed,
         parsed,
         Path(out),
         runs=runs,
         seed=seed,
+        sampling=sampling,
         workers=workers,
+        scheduler=scheduler,
         keep_runs=keep_runs,
         overwrite=overwrite,
+        resume=resume,
         progress=progress,
         log=log or models.silent,
     )

@@ -8,8 +8,9 @@ File layout (one row per run, every dataset of length ``runs``)::
     /runs/<label>       float64  sampled value of each varied label; attribute units
     /runs/<signal:kind> float64  each metric, NaN until its run completes; attribute units
     /runs/message       S512     why a run failed ("" otherwise)
-    root attributes     format, model_hash, scenario, settings, dispersions, metrics (JSON),
-                        seed, runs, csisynth_version, start_time
+    root attributes     format, model_hash, scenario, settings, dispersions, metrics, sampling
+                        (JSON), seed, runs, keep_runs: the batch's definition, which a resumed
+                        batch must match; csisynth_version, start_time
 
 Crash consistency: every dataset is created whole (contiguous, its storage allocated with the
 initial values) and flushed before the first run, so recording a run only rewrites raw data in
@@ -30,13 +31,14 @@ from typing import Any
 import h5py
 import numpy as np
 
+from csisynth.batch.statistics import CONFIDENCE, statistics
 from csisynth.modelgen.contract.errors import OutputExists
 from csisynth.runtime.results import ResultFileError, csisynth_version
+from csisynth.runtime.scenario import ScenarioError
 
 FORMAT = "csisynth-montecarlo/1"
 _STATUS = "S16"
 _MESSAGE_BYTES = 512
-_PERCENTILES = (5, 50, 95)
 
 
 class TableWriter:
@@ -84,6 +86,23 @@ class TableWriter:
             self._datasets[name].attrs["units"] = unit
         self._file.flush()
 
+    @classmethod
+    def reopen(cls, path: str | Path, definition: Mapping[str, Any]) -> TableWriter:
+        """The table of a killed or partial batch, open to record its remaining runs; refused in one
+        line (ScenarioError) unless it was written for the batch ``definition`` (its root attributes)."""
+        table = check_definition(path, definition)
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self._units = dict(table.units)
+        self._file = h5py.File(self.path, "r+")
+        self._datasets = dict(self._file["runs"].items())
+        self._columns = {name: ds[()] for name, ds in self._datasets.items()}  # as stored (bytes, their widths)
+        return self
+
+    def completed(self, index: int) -> bool:
+        """Whether run ``index`` is recorded as completed."""
+        return self._columns["status"][index] == b"completed"
+
     def record(self, index: int, status: str, message: str, metrics: Mapping[str, float]) -> None:
         """Write run ``index``'s metrics, then its status ("completed" or "failed")."""
         for name, value in metrics.items():
@@ -106,6 +125,21 @@ class TableWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_definition(path: str | Path, definition: Mapping[str, Any]) -> BatchTable:
+    """The table at ``path`` if it was written for the batch ``definition`` (its root attributes),
+    else a one-line ScenarioError naming the first attribute that differs."""
+    table = read_table(path)
+    for key, value in definition.items():
+        given = json.loads(json.dumps(value))  # as stored: JSON for lists and mappings
+        if key not in table.attrs or table.attrs[key] != given:
+            stored = _short(table.attrs.get(key, "nothing"))
+            raise ScenarioError(
+                f"--resume: {path} holds another batch ({key}: {stored}, not {_short(given)}); "
+                "resume it with its own settings or use --overwrite"
+            )
+    return table
 
 
 def write_csv(columns: Mapping[str, np.ndarray], units: Mapping[str, str], path: Path) -> None:
@@ -162,30 +196,76 @@ def read_table(path: str | Path) -> BatchTable:
     return BatchTable(columns, units, attrs)
 
 
+def _short(value: Any, width: int = 60) -> str:
+    text = value if isinstance(value, str) else json.dumps(value)
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def _attr(key: str, value: Any) -> Any:
     value = value.item() if isinstance(value, np.generic) else value
-    return json.loads(value) if key in ("dispersions", "metrics", "settings") else value
+    return json.loads(value) if key in ("dispersions", "metrics", "settings", "sampling") else value
 
 
-def format_summary(table: BatchTable) -> str:
-    """Runs completed and failed, then mean, std, min, percentiles and max of each metric over the completed runs."""
+def parse_limits(texts: list[str], metrics: list[str]) -> dict[str, float]:
+    """``METRIC=VALUE`` (``--limit``, repeatable): metric name -> the largest acceptable value."""
+    limits = {}
+    for text in texts:
+        name, sep, value = (part.strip() for part in text.rpartition("="))
+        if not sep or name not in metrics:
+            raise ScenarioError(
+                f"--limit {text}: give METRIC=VALUE, METRIC one of the --metric names ({', '.join(metrics)})"
+            )
+        try:
+            limits[name] = float(value)
+        except ValueError:
+            raise ScenarioError(f"--limit {text}: {value!r} is not a number") from None
+    return limits
+
+
+def format_summary(
+    table: BatchTable, confidence: float = CONFIDENCE, limits: Mapping[str, float] | None = None, max_listed: int = 10
+) -> str:
+    """Runs completed and failed; per metric over the completed runs the mean, standard deviation,
+    min and max, then each percentile of `csisynth.batch.statistics.PERCENTILES` with its
+    order-statistic bounds at ``confidence`` (see csisynth.batch.statistics); the failed runs and
+    those whose metric exceeds its ``limits`` entry (at most ``max_listed`` of each) with their
+    sampled values."""
     ok = table.completed
     status = table.columns["status"]
     lines = [
         f"{table.attrs['scenario']}: {status.size} runs, {ok.sum()} completed, {(status == 'failed').sum()} failed"
         + (f", {(status == 'pending').sum()} not run" if (status == "pending").any() else "")
     ]
-    if not table.metrics:
-        return lines[0]
-    heads = ["mean", "std", "min", *(f"p{p}" for p in _PERCENTILES), "max"]
-    width = max(len(name) for name in table.metrics) + 2
-    lines.append(f"{'metric':{width}}{'unit':>8}" + "".join(f"{h:>12}" for h in heads))
-    for name in table.metrics:
-        v = table.columns[name][ok]
-        stats = (
-            [v.mean(), v.std(ddof=1) if v.size > 1 else np.nan, v.min(), *np.percentile(v, _PERCENTILES), v.max()]
-            if v.size
-            else [np.nan] * len(heads)
+    if table.metrics:
+        width = max(len(name) for name in table.metrics) + 2
+        lines.append(f"{'metric':{width}}{'unit':>8}" + "".join(f"{h:>12}" for h in ("mean", "std", "min", "max")))
+        summaries = {name: statistics(table.columns[name][ok], confidence=confidence) for name in table.metrics}
+        for name, s in summaries.items():
+            lines.append(
+                f"{name:{width}}{table.units[name]:>8}" + "".join(f"{v:12.4g}" for v in (s.mean, s.std, s.min, s.max))
+            )
+        lines.append(
+            f"percentiles, their bounds at {confidence:.0%} confidence each (k: the upper bound is run k from the top)"
         )
-        lines.append(f"{name:{width}}{table.units[name]:>8}" + "".join(f"{s:12.4g}" for s in stats))
+        lines.append(f"{'metric':{width}}{'unit':>8}{'level %':>9}{'lower':>12}{'estimate':>12}{'upper':>12}{'k':>5}")
+        for name, s in summaries.items():
+            for q in s.percentiles:
+                lines.append(
+                    f"{name:{width}}{table.units[name]:>8}{q.level:>9g}{q.lower:12.4g}{q.estimate:12.4g}{q.upper:12.4g}"
+                    + (f"{q.upper_k:>5}" if q.upper_k else f"  (the upper bound needs {q.needed} runs)")
+                )
+
+    def sample(i: int) -> str:
+        return ", ".join(f"{label}={float(table.columns[label][i])!r}" for label in table.varied)
+
+    failed = np.flatnonzero(status == "failed")
+    lines += [f"run {i} failed ({sample(i)}): {table.columns['message'][i]}" for i in failed[:max_listed]]
+    if failed.size > max_listed:
+        lines.append(f"... and {failed.size - max_listed} more failed runs (status 'failed' in the table)")
+    for name, limit in (limits or {}).items():
+        over = np.flatnonzero(ok & (table.columns[name] > limit))
+        lines.append(f"{name} > {limit:g} {table.units[name]}: {over.size} of {ok.sum()} completed runs")
+        lines += [f"  run {i}: {table.columns[name][i]:.6g} ({sample(i)})" for i in over[:max_listed]]
+        if over.size > max_listed:
+            lines.append(f"  ... and {over.size - max_listed} more")
     return "\n".join(lines)

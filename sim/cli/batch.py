@@ -9,8 +9,9 @@ from pathlib import Path
 
 from csisynth.api import batch as batch_api
 from csisynth.api import models
-from csisynth.batch.montecarlo import TABLE
-from csisynth.batch.table import format_summary
+from csisynth.batch.montecarlo import TABLE, parse_metric
+from csisynth.batch.plots import metric_figures
+from csisynth.batch.table import format_summary, parse_limits
 from csisynth.cli.commands import say
 from csisynth.runtime.run import SimulationError
 
@@ -20,11 +21,14 @@ __all__ = ["cmd_montecarlo"]
 def cmd_montecarlo(args) -> int:
     plant = models.generate(args.model, args.generated, log=say(args))
     out = Path(args.out or f"out/{args.name}-montecarlo")
+    metrics = args.metric or []
+    names = [parse_metric(text, args.window, args.ts).name for text in metrics]
+    limits = parse_limits(args.limit or [], names)  # refused before anything runs
     table = batch_api.montecarlo(
         plant,
         args.name,
-        args.vary,
-        args.metric or [],
+        args.vary or [],
+        metrics,
         out,
         runs=args.runs,
         seed=args.seed,
@@ -34,14 +38,20 @@ def cmd_montecarlo(args) -> int:
         duration=args.duration,
         overrides=args.set,
         model=args.model,
+        dispersions=args.dispersions,
+        scheduler=args.scheduler,
         keep_runs=args.keep_runs,
         overwrite=args.overwrite,
+        resume=args.resume,
         progress=not args.quiet,
         log=say(args),
     )
     path = out.resolve() / TABLE
-    print(format_summary(table))
+    print(format_summary(table, limits=limits))
     say(args)(f"table -> {path} and {path.with_suffix('.csv').name}")
+    if args.plots:
+        figures = metric_figures(table, out / "plots")
+        say(args)(f"plots -> {out / 'plots'} ({len(figures)} PNG)")
     failed = (table.columns["status"] == "failed").nonzero()[0]
     if failed.size:
         first = failed[0]

@@ -37,7 +37,7 @@ EPILOG = """examples:
 
 MONTECARLO = """\
 Run scenario NAME --runs times, each with its own sample of the --vary dispersions, on a local
-dask cluster, and reduce every run to the --metric numbers.
+dask cluster (or the existing one at --scheduler), and reduce every run to the --metric numbers.
 
 --vary LABEL=DIST (repeatable). LABEL: what --set takes for a scalar parameter (bus.mass),
 initial state (initial.bus.rate[0]) or input (inputs.bus.torque[2]). DIST, in SI units,
@@ -46,15 +46,35 @@ about the nominal (the scenario's value, else the model's):
   normal:SIGMA%    SIGMA per cent of |nominal|
   uniform:LO:HI    uniform between the absolute bounds LO and HI
   uniform:HALF%    uniform within nominal +- HALF per cent of |nominal|
+  truncnormal:SIGMA[%]:LO:HI   the normal cut to the absolute bounds [LO, HI]
+  lognormal:SIGMA  nominal * exp(SIGMA * N(0, 1)) (median: the nominal)
+
+--dispersions FILE (TOML): the same distributions, correlated, optionally Latin hypercube:
+  sampling = "latin-hypercube"        # or "random" (the default)
+  [dispersions]
+  "bus.mass" = "normal:2%"
+  "initial.bus.rate[0]" = "uniform:-1e-5:1e-5"
+  [correlation]                       # of the normal scores (Gaussian copula), via Cholesky
+  labels = ["bus.mass", "initial.bus.rate[0]"]
+  matrix = [[1.0, 0.5], [0.5, 1.0]]
 
 --metric SIGNAL[:KIND] (repeatable), SIGNAL a scalar output or component (mls.los_reference[2]).
 KIND: peak (max |y|, default), rms, final, or a jitter metric over --window (see 'csi jitter'):
 peak_to_peak, mpe_rms, rpe_rms, rpe_peak, stability_rms and pde_rms (these two need --ts).
 
-Run i's sample depends only on --seed and i (not on --runs or the scheduling). Output in
---out: montecarlo.h5 (per run: seed, status, sampled values, metrics; written as runs
-complete), montecarlo.csv (the same table), and with --keep-runs run-NNNN.h5 (every output
-of run NNNN, as 'csi simulate' writes them). Exit 1 if any run failed."""
+Run i's sample depends only on --seed and i (not on --runs or the scheduling; with Latin
+hypercube sampling also on --runs). Output in --out: montecarlo.h5 (per run: seed, status,
+sampled values, metrics; written as runs complete), montecarlo.csv (the same table), with
+--keep-runs run-NNNN.h5 (every output of run NNNN, as 'csi simulate' writes them), with
+--plots plots/<metric>.png (histogram and empirical CDF). The summary gives per metric the
+mean, standard deviation, min, max and the percentiles 50, 95 and 99.73 with distribution-free
+bounds at 95 % confidence (order statistics: the k-th largest of N runs bounds the p-quantile
+with confidence BinomialCDF(N - k; N, p); 1109 runs bound p99.73 by their largest), and lists
+the failed runs and those over a --limit with their samples. Exit 1 if any run failed.
+
+--scheduler ADDRESS sends the compiled model to the scheduler's workers (they need csisynth
+installed, not the model). --resume continues a killed or partial batch in --out: the same
+command line runs only the runs not completed, and the table ends as an uninterrupted batch's."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -315,11 +335,21 @@ def _time_domain_commands(sub) -> None:
     p.add_argument(
         "--vary",
         action="append",
-        required=True,
         metavar="LABEL=DIST",
         help="disperse a parameter, initial state or input (see above); repeatable",
     )
+    p.add_argument(
+        "--dispersions",
+        metavar="FILE",
+        help="a TOML dispersion file: distributions, correlations, Latin hypercube sampling (see above)",
+    )
     p.add_argument("--metric", action="append", metavar="SIGNAL[:KIND]", help="a number per run; repeatable")
+    p.add_argument(
+        "--limit",
+        action="append",
+        metavar="METRIC=VALUE",
+        help="list the runs whose METRIC (a --metric name) exceeds VALUE, with their samples; repeatable",
+    )
     window_options(p, "stability time Ts, s (stability_rms, pde_rms)")
     p.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
     p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
@@ -330,5 +360,12 @@ def _time_domain_commands(sub) -> None:
         help="dask worker processes (default: one per CPU); 0 or 1: all runs in this process",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/<scenario>-montecarlo)")
+    p.add_argument("--plots", action="store_true", help="a histogram and an empirical CDF per metric: DIR/plots/*.png")
     p.add_argument("--keep-runs", action="store_true", help="also write every run's outputs (run-NNNN.h5)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on an existing dask scheduler, tcp://HOST:PORT (default: $CSI_DASK_SCHEDULER, else a local cluster)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a previous batch in DIR")
+    p.add_argument("--resume", action="store_true", help="continue the batch in DIR: run only its runs not completed")
