@@ -26,7 +26,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/ruff check .
 
-test: generate
+test: generate lint
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
 
 bench: generate

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from csisynth.modelgen.description import spec
 from csisynth.modelgen.embedded import default_model
+from csisynth.modelgen.equations.orbit import sun_direction
 from csisynth.runtime.results import read_result
+from csisynth.runtime.run import Stepper
 from csisynth.runtime.scenario import load_scenarios
 from csisynth.runtime.session import run_scenario
 from csisynth.study.validation import mode_names
@@ -90,7 +94,6 @@ ARCMIN = np.pi / 180 / 60
 def test_haloe_acquires_scans_and_tracks_the_sun_at_sunrise(uars_plant, uars_result):
     """The sunrise sequence of haloe-sunrise (ACS on): pre-point, acquire at the geometric
     sunrise, scan the solar disk, track 12 arcmin above its centre, stow."""
-    from csisynth.modelgen.equations.orbit import sun_direction
 
     res = read_result(uars_result("haloe-sunrise"))
     t, mode = res.time, np.round(res.signals["haloe_control.mode"]).astype(int)
@@ -160,7 +163,6 @@ def _haloe_only():
     """UARS reduced to its bus, wheels, attitude control and HALOE (head, gimbal, sensors,
     logic, steppers) on the same orbit: the payload's loop without the structure, fast enough
     for an orbit under CVODES."""
-    from dataclasses import replace
 
     craft = spec.load(default_model())
     bus = replace(craft.bus, nodes={**craft.bus.nodes, "haloe_base": (6.16, -1.60, -1.20)})  # the IM node's position
@@ -184,7 +186,6 @@ def _haloe_only():
 def test_haloe_alternates_sunrise_and_sunset_sequences_over_an_orbit(compile_plant):
     """4300 s: the sunrise sequence, the day, the sunset sequence from the terminator plane
     until the sun sets (tracking within the published needs there too), stow, night."""
-    from csisynth.runtime.run import Stepper
 
     plant = compile_plant(_haloe_only())
     res = Stepper(plant, SCENARIOS["haloe-sunrise"].integrator).run(4300.0)

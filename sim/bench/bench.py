@@ -46,12 +46,29 @@ import math
 import multiprocessing
 import os
 import resource
+import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
+import control
 import numpy as np
+from scipy.integrate import solve_ivp
 
+from csisynth.analysis import jitter, linear, sensitivity
 from csisynth.batch import throughput
+from csisynth.bench.numpy_model import NumpyModel
+from csisynth.modelgen.compiler import codegen
+from csisynth.modelgen.compiler.synthesis import synthesise
+from csisynth.modelgen.description import spec
+from csisynth.modelgen.embedded import default_model
+from csisynth.runtime import exponential
+from csisynth.runtime.plant import Plant
+from csisynth.runtime.results import Result
+from csisynth.runtime.run import Stepper, stepper_pulses
+from csisynth.runtime.scenario import load_scenarios, named_scenario
+from csisynth.runtime.session import run_scenario
+from csisynth.study import validation
 
 SCENARIO = "mls-scan"
 ORBITS = 17400.0  # s, three orbits
@@ -85,11 +102,6 @@ LABELS = {
 def _load(directory: str | None = None, generated: str = "generated"):
     """(craft, plant, scenario, x0, u, p) of the embedded model: generated into ``generated``
     if stale, or loaded from ``directory`` if given (then it must still match the sources)."""
-    from csisynth.modelgen.compiler import codegen
-    from csisynth.modelgen.description import spec
-    from csisynth.modelgen.embedded import default_model
-    from csisynth.runtime.plant import Plant
-    from csisynth.runtime.scenario import load_scenarios
 
     model = default_model()
     craft = spec.load(model)
@@ -103,8 +115,6 @@ def _load(directory: str | None = None, generated: str = "generated"):
 
 def _expression_plant(plant, craft):
     """The generated Plant's labels with the synthesised SX Functions in place of the library."""
-    from csisynth.modelgen.compiler import codegen
-    from csisynth.modelgen.compiler.synthesis import synthesise
 
     functions = {f.name(): f for f in codegen.functions(synthesise(craft))}
 
@@ -152,7 +162,6 @@ def _tick_loop(integrator, plant, x, u, p, n_ticks):
 
 def _variant(directory: str, name: str, duration: float, budget: float, count: bool) -> dict:
     """Run one variant in this (fresh) process; ``count``: the counting pass of A."""
-    from csisynth.runtime.run import Stepper
 
     craft, plant, scenario, x0, u, p = _load(directory)
     settings = scenario.integrator
@@ -202,10 +211,6 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
             f"{time.perf_counter() - t0:.2f} s per run start, outside the wall time as A's integrator set-up"
         )
     if name == "B":
-        from scipy.integrate import solve_ivp
-
-        from csisynth.bench.numpy_model import NumpyModel
-
         model = NumpyModel(craft, plant.states, plant.inputs)
         max_step = settings.cvodes_options(plant)["max_step_size"]  # a quarter of a stepper pulse
 
@@ -261,7 +266,6 @@ def _variant(directory: str, name: str, duration: float, budget: float, count: b
 
 def _reference(directory: str, duration: float) -> np.ndarray:
     """A's final state after ``duration`` s (untimed; for variants cut short)."""
-    from csisynth.runtime.run import Stepper
 
     _, plant, scenario, x0, u, p = _load(directory)
     return Stepper(plant, replace(scenario.integrator, method="adams")).run(duration, x0=x0, u=u, p=p).x_final
@@ -270,10 +274,6 @@ def _reference(directory: str, duration: float) -> np.ndarray:
 def _streamed_orbits(directory: str) -> dict:
     """Three orbits of mls-scan with the default, as `csi simulate` runs them (run_scenario,
     keep=False, HDF5 in a temporary folder): wall and the growth of the peak RSS (set-up included)."""
-    import tempfile
-    from pathlib import Path
-
-    from csisynth.runtime.session import run_scenario
 
     _, plant, scenario, _, _, _ = _load(directory)
     sc = scenario.with_overrides([f"duration={ORBITS}"])
@@ -290,11 +290,6 @@ def _closed_loop(directory: str, name: str, method: str) -> dict:
     """One closed-loop scenario with ``method`` ("auto": the default): wall of the run (the
     Stepper's set-up apart), the HALOE mode signal at the ticks, and the scenario's validation
     quantities where it has them."""
-    from csisynth.modelgen.embedded import default_model
-    from csisynth.runtime.results import Result
-    from csisynth.runtime.run import Stepper
-    from csisynth.runtime.scenario import named_scenario
-    from csisynth.study import validation
 
     _, plant, _, _, _, _ = _load(directory)
     sc = named_scenario(default_model(), name, duration=CLOSED_LOOP[name])
@@ -322,8 +317,6 @@ def _setup_412(directory: str) -> dict:
     mls-scan and the modal block of a 200-mode appendage (frequencies 0.2 to 30 Hz, 0.5 %
     damping) coupled to the bus rates, as a new appendage adds it; with the stepper pulses of
     all-payloads' two drives. The Jacobian's own evaluation is not included."""
-    from csisynth.runtime import exponential
-    from csisynth.runtime.run import stepper_pulses
 
     _, plant, _, x0, u, p = _load(directory)
     zd = plant.discrete.nominal()
@@ -353,10 +346,6 @@ def _linear(directory: str) -> dict:
     frequency response of every default source to every line-of-sight component, against
     python-control's frequency_response of the same model; the gradient of an RMS jitter with respect
     to 50 parameters (modal damping and frequencies first), cold and warm."""
-    import control
-
-    from csisynth.analysis import jitter, linear, sensitivity
-    from csisynth.runtime.plant import Plant
 
     plant = Plant(directory)
     op = linear.OperatingPoint.nominal(plant)
