@@ -126,8 +126,8 @@ def test_a_batch_on_an_existing_scheduler_is_the_local_batch(rigid, scheduler, t
     # local directory, not from the generated folder of this process
     assert len(loaded) == 2
     for worker in loaded.values():
-        folder = Path(worker[rigid.manifest["model_hash"]])
-        assert folder.parent.name == "csisynth-models" and folder.name == rigid.manifest["model_hash"]
+        folder = Path(worker[rigid.manifest.model_hash])
+        assert folder.parent.name == "csisynth-models" and folder.name == rigid.manifest.model_hash
         assert folder != rigid.directory and not list(folder.glob("*.c")), folder  # compiled artefacts only
 
 

@@ -297,11 +297,9 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("args,message", BAD, ids=[" ".join(a) for a, _ in BAD])
-def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_path, capsys):
-    base = {"--vary": "bus.mass=normal:1", "--metric": "bus.rate.roll", "--runs": "2"}
-    given = dict(zip(args[::2], args[1::2]))
-    argv = [
+def _quick_batch(tmp_path, *options: str) -> list[str]:
+    """``csi montecarlo`` of 1-s mls-scan runs in this process into ``tmp_path/mc``, with ``options``."""
+    return [
         "montecarlo",
         "mls-scan",
         "--duration",
@@ -313,8 +311,15 @@ def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_p
         "--out",
         str(tmp_path / "mc"),
         "--quiet",
-        *(x for k, v in (base | given).items() for x in (k, v)),
+        *options,
     ]
+
+
+@pytest.mark.parametrize("args,message", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_inputs_give_one_line_and_exit_2_before_any_run(args, message, tmp_path, capsys):
+    base = {"--vary": "bus.mass=normal:1", "--metric": "bus.rate.roll", "--runs": "2"}
+    given = dict(zip(args[::2], args[1::2]))
+    argv = _quick_batch(tmp_path, *(x for k, v in (base | given).items() for x in (k, v)))
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("csi: error:") and message in err, err
@@ -370,18 +375,8 @@ def test_command_resumes_and_refuses_another_definition(tmp_path, capsys):
 
 
 def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):
-    argv = [
-        "montecarlo",
-        "mls-scan",
-        "--duration",
-        "1",
-        "--workers",
-        "1",
-        "--generated",
-        str(GENERATED),
-        "--out",
-        str(tmp_path / "mc"),
-        "--quiet",
+    argv = _quick_batch(
+        tmp_path,
         "--metric",
         "bus.rate.roll",
         "--runs",
@@ -390,7 +385,7 @@ def test_two_dispersions_of_one_value_are_refused(tmp_path, capsys):
         "bus.mass=normal:1",
         "--vary",
         "parameters.bus.mass=normal:2",
-    ]
+    )
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--vary parameters.bus.mass: sets the same value as --vary bus.mass" in err, err
