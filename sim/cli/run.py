@@ -6,7 +6,6 @@ from pathlib import Path
 
 from csisynth.api import models as api
 from csisynth.cli.commands import say
-from csisynth.report.plots import plot_result
 
 __all__ = ["cmd_simulate"]
 
@@ -17,6 +16,9 @@ def cmd_simulate(args) -> int:
     out = Path(args.out or f"out/{sc.name}.h5")
     api.simulate(plant, sc, out=out, overwrite=args.overwrite, progress=not args.quiet, log=say(args), keep=False)
     if args.plots:
+        # matplotlib and scipy.signal take seconds to import: only --plots loads them
+        from csisynth.report.plots import plot_result  # noqa: PLC0415
+
         files = plot_result(api.read_result(out), Path(args.plots))
         say(args)(f"{len(files)} plots -> {args.plots}")
     return 0
