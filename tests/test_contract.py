@@ -9,20 +9,11 @@ from dataclasses import replace
 
 import pytest
 
-from csisynth.modelgen.contract import (
-    MANIFEST_VERSION,
-    BlockDescriptor,
-    BuildTiming,
-    DriverDescriptor,
-    FlexibleBodyDescriptor,
-    Label,
-    LabelError,
-    Manifest,
-    ManifestError,
-    PlantError,
-    SignalEntry,
-    SignalTable,
-)
+from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, FlexibleBodyDescriptor
+from csisynth.modelgen.contract.errors import PlantError
+from csisynth.modelgen.contract.labels import Label, LabelError
+from csisynth.modelgen.contract.manifest import MANIFEST_VERSION, BuildTiming, Manifest, ManifestError
+from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
 from csisynth.modelgen.description import spec
 from csisynth.modelgen.embedded import default_model
 

@@ -16,15 +16,9 @@ from matplotlib.image import imread
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD
 from csisynth.cli.main import main
-from csisynth.modelgen.contract import (
-    BlockDescriptor,
-    BuildTiming,
-    DriverDescriptor,
-    FlexibleBodyDescriptor,
-    Manifest,
-    SignalEntry,
-    SignalTable,
-)
+from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, FlexibleBodyDescriptor
+from csisynth.modelgen.contract.manifest import BuildTiming, Manifest
+from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
 from csisynth.report.page import jitter_curve, los_angles, welch_psd
 from csisynth.runtime.results import ResultFileError, ResultWriter, RunMetadata
 

@@ -13,8 +13,6 @@ from csisynth.modelgen.blocks.base import Block, BlockKind, Clock, Scope, Settin
 from csisynth.modelgen.contract.descriptors import STEPPER_IDLE_SLOT
 from csisynth.modelgen.contract.errors import ModelError
 
-NEVER = STEPPER_IDLE_SLOT  # start time of an unused pulse slot, s
-
 
 class Schedule(NamedTuple):
     """Pulse times (s after t0), their directions (+1 / -1), the repeat period (s; 0: once)
@@ -142,7 +140,7 @@ class StepperMotor(BlockKind):
             most = math.ceil(T / d - 1e-9)
         self.n_out = 1
         self.slots = K = 1 + most
-        self.declare_discrete(scope, [("state", 2), ("slots", 2 * K)], {"slots": [NEVER] * K + [0.0] * K})
+        self.declare_discrete(scope, [("state", 2), ("slots", 2 * K)], {"slots": [STEPPER_IDLE_SLOT] * K + [0.0] * K})
 
     def update(self, u: ca.SX, clock: Clock) -> ca.SX:
         K, d, T = self.slots, self.step_time, self.block.period
@@ -150,7 +148,7 @@ class StepperMotor(BlockKind):
         starts, dirs = self.pulses()
         t = clock.t
         # carry the latest pulse started by now (it may still run); count the others as done
-        carry_s, carry_d, done = ca.SX(NEVER), ca.SX(0), ca.SX(0)
+        carry_s, carry_d, done = ca.SX(STEPPER_IDLE_SLOT), ca.SX(0), ca.SX(0)
         for j in range(K):
             started = starts[j] <= t + 1e-9
             carry_s = ca.if_else(started, starts[j], carry_s)
@@ -166,14 +164,14 @@ class StepperMotor(BlockKind):
             a = ca.fabs(rate)
             crossings = ca.floor(phase + a * T)
             a_safe = ca.fmax(a, 1e-300)
-            new_s = [ca.if_else(j <= crossings, t + (j - phase) / a_safe, NEVER) for j in range(1, K)]
+            new_s = [ca.if_else(j <= crossings, t + (j - phase) / a_safe, STEPPER_IDLE_SLOT) for j in range(1, K)]
             new_d = [ca.if_else(j <= crossings, ca.sign(rate), 0) for j in range(1, K)]
             phase_next = phase + a * T - crossings
         return ca.vertcat(phase_next, count_next, carry_s, *new_s, carry_d, *new_d)
 
     def _scheduled_pulses(self, clock: Clock, n: int) -> tuple[list[ca.SX], list[ca.SX]]:
         """Start times and directions of the (at most n) scheduled pulses starting in
-        [t_k, t_k + T), T the block period; NEVER and 0 for unused slots."""
+        [t_k, t_k + T), T the block period; STEPPER_IDLE_SLOT and 0 for unused slots."""
         times, dirs, period, t0 = self.schedule
         ticks = self.ticks(clock.base_tick)
         w0, w1 = clock.tick * clock.base_tick, (clock.tick + ticks) * clock.base_tick
@@ -189,7 +187,7 @@ class StepperMotor(BlockKind):
             s = sum(((before + j == i) * c for i, c in enumerate(cand)), ca.SX(0))
             dj = sum(((before + j == i) * cd for i, cd in enumerate(cdir)), ca.SX(0))
             valid = ca.logic_and(ca.logic_and(before + j < len(cand), s < w1), s >= t0)
-            out_s.append(ca.if_else(valid, s, NEVER))
+            out_s.append(ca.if_else(valid, s, STEPPER_IDLE_SLOT))
             out_d.append(ca.if_else(valid, dj, 0))
         return out_s, out_d
 

@@ -267,27 +267,19 @@ def sampled_closed_loop(plant: Plant, op: OperatingPoint, inputs=None, outputs=N
     """The plant under its sampled blocks, state [x; zd] before the updates of a tick (module doc:
     multirate lifting). ``inputs``: external inputs held over each base tick (default all)."""
     ext = [e.label for e in plant.inputs.entries] if inputs is None else list(inputs)
-    in_names, cols = input_columns(plant, ext)
-    if any(kind == "zd" for kind, _ in cols):
-        raise PlantError("discrete states are states of the sampled closed loop, not inputs")
-    out_names, S = output_rows(plant, op, [e.label for e in plant.outputs.entries] if outputs is None else outputs)
-    A, Bz, Bu, Cx, Dz, Du = _plant_matrices(plant, op, S)
-    nx, nz = A.shape[0], Bz.shape[1]
-    sel = np.eye(plant.inputs.size)[:, [i for _, i in cols]]
-    Ad, Bd = zoh(A, np.hstack([Bz, Bu @ sel]), plant.base_tick)
-    Bdz, Bdu = Bd[:, :nz], Bd[:, nz:]
-    _, disc = _jacobian_fns(plant)
-    L = hyper_period(plant)
+    outs = [e.label for e in plant.outputs.entries] if outputs is None else list(outputs)
+    maps = tick_maps(plant, op, ext, outs)
+    nx, nz = maps.Ad.shape[0], maps.Bz.shape[1]
+    L = maps.ticks
     phis, gammas, cs, ds = [], [], [], []
     for j in range(L):
-        Fx, Fz, Fu = (np.array(m) for m in disc(op.t + j * plant.base_tick, op.tick + j, op.x, op.zd, op.u, op.p))
-        Fu = Fu @ sel
-        phis.append(np.block([[Ad + Bdz @ Fx, Bdz @ Fz], [Fx, Fz]]))
-        gammas.append(np.vstack([Bdu + Bdz @ Fu, Fu]))
-        cs.append(np.hstack([Cx + Dz @ Fx, Dz @ Fz]))
-        ds.append(Du @ sel + Dz @ Fu)
+        Fx, Fz, Fu = maps.Fx[j], maps.Fz[j], maps.Fu[j]
+        phis.append(maps.transition(j))
+        gammas.append(np.vstack([maps.Bdu + maps.Bdz @ Fu, Fu]))
+        cs.append(np.hstack([maps.Cx + maps.Dz @ Fx, maps.Dz @ Fz]))
+        ds.append(maps.Du + maps.Dz @ Fu)
     states = _names(plant.states.scalar_labels() + plant.discrete.scalar_labels())
-    in_names, out_names = _names(in_names), _names(out_names)
+    in_names, out_names = _names(maps.input_labels), _names(maps.output_labels)
     if L == 1:
         return control.ss(
             phis[0],

@@ -31,7 +31,7 @@ class Plant:
     Attributes
     ----------
     manifest : Manifest
-        What the compiler recorded (:class:`csisynth.modelgen.contract.Manifest`).
+        What the compiler recorded (:class:`csisynth.modelgen.contract.manifest.Manifest`).
     name : str
         The system's name.
     base_tick : float
