@@ -138,6 +138,17 @@ def test_los_angles_recover_a_tilt_about_the_mean_boresight():
     assert np.ptp(angles, axis=0).min() < 1e-9 * LOS_TILT
 
 
+def test_los_angles_components_do_not_swap_with_round_off_in_the_boresight():
+    # a boresight along x whose other two components are round-off (1e-17, their order set by the
+    # compiler): the components must be those of the linear analysis' los_angle[0] / [1] either way
+    # (whole periods of a tilt about z: the mean's y component is round-off too)
+    tilt = LOS_TILT * np.sin(2 * np.pi * 4 * np.arange(512) / 512)
+    motion = np.column_stack([np.cos(tilt), np.sin(tilt), np.zeros_like(tilt)])
+    angles = [los_angles(motion + np.array([0.0, a, b])) for a, b in ((2e-17, -1e-17), (-1e-17, 2e-17))]
+    np.testing.assert_allclose(angles[0], angles[1], atol=1e-9 * LOS_TILT)
+    np.testing.assert_allclose(angles[0][:, 0], tilt, atol=1e-9 * LOS_TILT)  # e1 = y: los_angle[0] is the tilt
+
+
 def test_report_has_every_section_and_the_model_summary(page):
     for heading in (
         "Model summary",

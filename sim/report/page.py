@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from scipy import signal as sps  # noqa: E402
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD, peak_to_peak  # noqa: E402
+from csisynth.analysis.linear import los_basis  # noqa: E402
 from csisynth.modelgen.contract.errors import OutputExists  # noqa: E402
 from csisynth.modelgen.contract.labels import Label  # noqa: E402
 from csisynth.modelgen.contract.manifest import Manifest, ManifestError  # noqa: E402
@@ -71,14 +72,14 @@ def jitter_curve(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def los_angles(los: np.ndarray) -> np.ndarray:
-    """Cross-axis angles (n, 2) rad of unit vectors ``los`` (n, 3) about their mean direction."""
+    """Cross-axis angles (n, 2) rad of unit vectors ``los`` (n, 3) about their mean direction, in the
+    basis of the linear analysis' ``los_angle[0]`` / ``[1]`` (:func:`csisynth.analysis.linear.los_basis`
+    of the mean)."""
     m = los.mean(axis=0)
     m /= np.linalg.norm(m)
-    e1 = np.cross(m, np.eye(3)[np.argmin(np.abs(m))])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(m, e1)
+    e = los_basis(m)
     along = los @ m
-    return np.column_stack([np.arctan2(los @ e1, along), np.arctan2(los @ e2, along)])
+    return np.column_stack([np.arctan2(los @ e[0], along), np.arctan2(los @ e[1], along)])
 
 
 def display_scale(unit: str, values: np.ndarray) -> tuple[float, str]:
@@ -149,7 +150,7 @@ def _figures(result: Result) -> list[tuple[str, str]]:
         out.append(
             (
                 "Lines of sight (cross-axis angles about the mean boresight)",
-                _history(t, [(lab, los_angles(sig[lab]), "rad", ["axis 1", "axis 2"]) for lab in los]),
+                _history(t, [(lab, los_angles(sig[lab]), "rad", ["los_angle[0]", "los_angle[1]"]) for lab in los]),
             )
         )
     if gimbals:
