@@ -13,6 +13,7 @@ import scipy.sparse
 from pyNastran.bdf.bdf import BDF, CaseControlDeck
 from pyNastran.op4.op4 import write_op4
 from test_nastran_op2_matrices import output2_matrices
+from test_uars_structure import stored_model
 
 from csisynth.modelgen.structure import nastran, uars
 from csisynth.modelgen.structure.deck import quiet_log
@@ -57,7 +58,9 @@ def assert_same(a, b, rtol, residual_rtol=None):
 def appendage(request, tmp_path_factory):
     name = request.param
     d = tmp_path_factory.mktemp(name)
-    model, modes = uars.build(name)
+    # the stored model, not a fresh rebuild: the calibrated stiffnesses of a rebuild differ by up to
+    # 1e-7 between machines (tests/test_uars_structure.py), which would show as a difference here
+    model, modes = stored_model(name)
     attachment = next(iter(uars.GRIDS[name].values()))
     write_deck(d / "model.bdf", model, attachment)
     nastran.write_dmig(d / "matrices.pch", model)
