@@ -15,6 +15,7 @@ from test_blocks import _craft
 from test_integrators import _etd_library
 
 from csisynth.modelgen.description.spec import Block
+from csisynth.modelgen.embedded import default_model
 from csisynth.runtime import exponential, run
 from csisynth.runtime.run import (
     ODE_STRUCTURE_DIR,
@@ -24,6 +25,7 @@ from csisynth.runtime.run import (
     ode_structure,
     state_switches,
 )
+from csisynth.runtime.scenario import named_scenario
 
 W = 2 * np.pi * 0.5  # rad/s: the pendulum's small-swing frequency
 
@@ -157,6 +159,37 @@ def test_etd_splits_its_steps_where_the_state_crosses_a_saturation(compile_plant
     monkeypatch.setattr(Stepper, "_locate_switches", lambda *args: None)
     chord = np.max(np.abs(Stepper(plant).run(2.0, x0=x0).signal("bus.rate")[:, 0] - rate))
     assert chord > 20 * split, (split, chord)
+
+
+def test_switch_crossings_read_the_switches_rows_alone(uars_plant):
+    """SwitchCrossings evaluates the ode's switches on the entries of x and zd they read (haloe-sunrise:
+    the three wheels' speed limits, on the speeds and the held torque commands): on a chunk whose
+    samples carry noise in every other entry, the crossing it finds is the one found from the whole
+    state, sample by sample, at the zero of the switch's linear interpolation."""
+    sc = named_scenario(default_model(), "haloe-sunrise", duration=1.0)
+    plant = uars_plant
+    x0, u, p = sc.vectors(plant)
+    _, switches = ode_structure(plant, u, p)
+    assert switches is not None
+    rng = np.random.default_rng(7)
+    m, k0, n = 4, 10, 6
+    speed = plant.states.index("rw_pitch.speed").start
+    x_log = x0 + 1e-3 * rng.normal(size=(n * m, plant.states.size))
+    x_log[:, speed] = np.linspace(240.0, 260.0, n * m)  # past the 250-rad/s limit once
+    x_end = x_log[-1] + 1e-3
+    zd_log = plant.discrete.nominal() + 1e-3 * rng.normal(size=(n, plant.discrete.size))
+    zd_log[:, plant.discrete.index("acs.output")] = 0.1  # the held torque commands drive the wheels on: the limit is on
+    t = np.append(run.sample_times(k0, n, m, plant.base_tick), (k0 + n) * plant.base_tick)
+    X = np.vstack([x_log, x_end])
+    Z = np.vstack([np.repeat(zd_log, m, axis=0), zd_log[-1:]])
+    s = np.array([np.array(switches(t[i], X[i], Z[i])).ravel() for i in range(t.size)])
+    r = int(np.flatnonzero(np.any(s[1:] * s[:-1] < 0, axis=1))[0])
+    a, b = s[r], s[r + 1]
+    cross = a * b < 0
+    want = float(np.min(t[r] + (t[r + 1] - t[r]) * a[cross] / (a[cross] - b[cross])))
+    found = run.SwitchCrossings(switches).first(plant, m, k0, n, x_end, zd_log, x_log, [])
+    assert found == want, (found, want)
+    assert run.SwitchCrossings(switches).first(plant, m, k0, n, x_end, zd_log, x_log, [want]) is None
 
 
 def test_the_odes_structure_read_back_is_the_one_made(compile_plant, monkeypatch):

@@ -247,6 +247,19 @@ class SwitchCrossings:
 
     def __init__(self, switches: ca.Function | None):
         self.switches, self._maps = switches, {}
+        if switches is None:
+            return
+        # the switches read a few entries of x and zd (UARS: three wheel speeds, three held commands): they
+        # are evaluated on those alone, so that a chunk's samples pass to CasADi as a few rows, not all of x
+        # and zd (measured on haloe-sunrise: the whole search 0.30 s of a 0.68-s run before, on all rows)
+        self._x_read, self._zd_read = (
+            np.unique(np.array(switches.jac_sparsity(0, i).get_col(), dtype=int)) for i in (1, 2)
+        )
+        t = ca.SX.sym("t")
+        x_read, zd_read = ca.SX.sym("x", self._x_read.size), ca.SX.sym("zd", self._zd_read.size)
+        x, zd = ca.SX.zeros(switches.size1_in(1)), ca.SX.zeros(switches.size1_in(2))
+        x[self._x_read.tolist()], zd[self._zd_read.tolist()] = x_read, zd_read
+        self._read = ca.Function("switches_read", [t, x_read, zd_read], [switches(t, x, zd)])
 
     def first(self, plant: Plant, substeps: int, k0: int, n: int, x_end, zd_log, x_log, located) -> float | None:
         """The time (s) where the state first crosses a switch in ticks k0 .. k0 + n - 1 of a chunk
@@ -258,10 +271,11 @@ class SwitchCrossings:
             return None
         m = substeps
         t = np.append(sample_times(k0, n, m, plant.base_tick), (k0 + n) * plant.base_tick)
-        X = np.ascontiguousarray(np.vstack([x_log, x_end[None, :]]).T)
-        Z = np.ascontiguousarray(np.vstack([np.repeat(zd_log, m, axis=0), zd_log[-1:]]).T)
+        xr, zr = self._x_read, self._zd_read
+        X = np.ascontiguousarray(np.vstack([x_log[:, xr], x_end[None, xr]]).T)
+        Z = np.ascontiguousarray(np.vstack([np.repeat(zd_log[:, zr], m, axis=0), zd_log[-1:, zr]]).T)
         if len(t) not in self._maps:
-            self._maps[len(t)] = self.switches.map(len(t))
+            self._maps[len(t)] = self._read.map(len(t))
         s = np.array(self._maps[len(t)](t[None, :], X, Z))
         changed = s[:, 1:] * s[:, :-1] < 0
         for r in np.flatnonzero(np.any(changed, axis=0)):
