@@ -331,3 +331,21 @@ def test_a_streamed_run_keeps_one_chunk_and_gives_the_sink_every_sample(compile_
     assert max(len(t) for t, _ in seen) == 20 * 2  # the sink's chunks: one chunk of samples at a time
     with pytest.raises(ValueError, match="needs a sink"):
         Stepper(plant, settings).run(1.0, keep=False)
+
+
+def test_a_sinks_failure_ends_the_run_with_its_exception(compile_plant):
+    """The sink takes the chunks on a worker thread (Stepper.run's ChunkDelivery): the exception it
+    raises at the third chunk ends the run with that exception, after the chunks before reached it in
+    order, and no chunk after it does."""
+    plant = compile_plant(observatory(kinematic=True, damping=0.01))
+    settings = IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=20)
+    seen = []
+
+    def sink(t, y, x, zd):
+        seen.append(t.copy())
+        if len(seen) == 3:
+            raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        Stepper(plant, settings).run(64.0, sink=sink, keep=False)
+    assert len(seen) == 3 and seen[1][0] > seen[0][-1] and seen[2][0] > seen[1][-1]

@@ -19,6 +19,7 @@ import logging
 import math
 import os
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -285,6 +286,47 @@ class SwitchCrossings:
             a, b = s[changed[:, r], r], s[changed[:, r], r + 1]
             return float(np.min(t[r] + (t[r + 1] - t[r]) * a / (a - b)))  # the first of them
         return None
+
+
+class ChunkDelivery:
+    """Hands a run's chunks to its ``sink`` (None: nothing to hand) on one worker thread, in order, while
+    the next chunk integrates: the compiled loops release the GIL (etd's through ctypes), so writing the
+    results (HDF5 in `csi simulate`) takes the other core instead of the run's wall. At most one chunk
+    is with the sink: :meth:`submit` waits for the one before, so a run needs two chunks' buffers. An
+    exception of the sink is raised by the next :meth:`submit` or :meth:`wait`; leaving the context waits
+    for the sink and ends the thread."""
+
+    def __init__(self, sink):
+        self._sink, self._pool, self._pending = sink, None, None
+
+    def submit(self, *chunk) -> None:
+        """The sink's call with ``chunk``, once it has the chunk before."""
+        if self._sink is None:
+            return
+        self.wait()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="csisynth-sink")
+        self._pending = self._pool.submit(self._sink, *chunk)
+
+    def wait(self) -> None:
+        """Until the sink has every chunk submitted."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
+
+    def __enter__(self) -> ChunkDelivery:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if exc[0] is None:
+                self.wait()
+            elif self._pending is not None:  # the run failed: the chunk the sink has is finished, not raised
+                self._pending.exception()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown()
+                self._pool = None
 
 
 class SimulationError(RunFailure):
@@ -585,9 +627,12 @@ class Stepper:
         """Simulate whole ticks from t = 0 to the first tick boundary at or after ``duration`` s.
         ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
         discrete state, i.e. after the update of the tick); the last row is the final state (with
-        the update due at its tick, as a longer run's row there).
+        the update due at its tick, as a longer run's row there). The chunks reach it in order, one
+        at a time, on a worker thread while the next chunk integrates (:class:`ChunkDelivery`); its
+        exception ends the run. With ``keep`` False, ``y`` is a buffer filled again two chunks later:
+        the sink copies what it keeps.
         ``keep``: the returned Trajectory holds every sample; False (with a sink): only the
-        final one, so that memory stays that of one chunk (the sink has the rest)."""
+        final one, so that memory stays that of two chunks (the sink has the rest)."""
         self._say_note()
         plant, s = self.plant, self.settings
         self._switch_said = False
@@ -603,30 +648,37 @@ class Stepper:
             raise ValueError("Stepper.run(keep=False) needs a sink for the samples it does not keep")
         rows_kept = times.size if keep else min(s.chunk_ticks, n_ticks) * m + 1
         ys = np.empty((rows_kept, plant.outputs.size))  # filled chunk by chunk (keep=False: one chunk, reused)
+        # keep=False: the chunks alternate between two buffers, one integrated while the sink has the other
+        buffers = (ys,) if keep else (ys, np.empty_like(ys))
         history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
+        delivery = ChunkDelivery(sink)
         k0 = 0
-        while k0 < n_ticks:
-            n = min(s.chunk_ticks, n_ticks - k0)
-            rows = slice(k0 * m, (k0 + n) * m)
-            start = None if history is None else history.copy()
-            try:
-                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, ys[rows] if keep else ys[: n * m])
-            except RuntimeError as exc:
-                self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
-            if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
-                self._locate_failure(x, zd, k0, n, u, p, start, sink, "non-finite state")
-            x, zd = x_end, Z[-1]
+        with delivery:
+            while k0 < n_ticks:
+                n = min(s.chunk_ticks, n_ticks - k0)
+                rows = slice(k0 * m, (k0 + n) * m)
+                y_out = ys[rows] if keep else buffers[(k0 // s.chunk_ticks) % 2][: n * m]
+                start = None if history is None else history.copy()
+                try:
+                    x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, y_out)
+                except RuntimeError as exc:
+                    delivery.wait()  # the sink has every chunk before the failed one, then its good ticks
+                    self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
+                if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
+                    delivery.wait()
+                    self._locate_failure(x, zd, k0, n, u, p, start, sink, "non-finite state")
+                x, zd = x_end, Z[-1]
+                delivery.submit(times[rows], y, XL, np.repeat(Z, m, axis=0))
+                if progress is not None:
+                    progress(n)
+                k0 += n
+            delivery.wait()
+            # the last row as every other: the discrete state after the update due at its tick (the
+            # row at t_n does not depend on whether the run goes on); zd_final stays the held state
+            zd_row = plant.update(times[-1], n_ticks, x, zd, u, p)
+            ys[-1] = plant.y(times[-1], x, zd_row, u, p)
             if sink is not None:
-                sink(times[rows], y, XL, np.repeat(Z, m, axis=0))
-            if progress is not None:
-                progress(n)
-            k0 += n
-        # the last row as every other: the discrete state after the update due at its tick (the
-        # row at t_n does not depend on whether the run goes on); zd_final stays the held state
-        zd_row = plant.update(times[-1], n_ticks, x, zd, u, p)
-        ys[-1] = plant.y(times[-1], x, zd_row, u, p)
-        if sink is not None:
-            sink(times[-1:], ys[-1:], x[None, :], zd_row[None, :])
+                sink(times[-1:], ys[-1:], x[None, :], zd_row[None, :])
         if not keep:
             return Trajectory(times[-1:], ys[-1:].copy(), x, zd, plant)
         return Trajectory(times, ys, x, zd, plant)
