@@ -19,6 +19,7 @@ import logging
 import math
 import os
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -247,6 +248,19 @@ class SwitchCrossings:
 
     def __init__(self, switches: ca.Function | None):
         self.switches, self._maps = switches, {}
+        if switches is None:
+            return
+        # the switches read a few entries of x and zd (UARS: three wheel speeds, three held commands): they
+        # are evaluated on those alone, so that a chunk's samples pass to CasADi as a few rows, not all of x
+        # and zd (measured on haloe-sunrise: the whole search 0.30 s of a 0.68-s run before, on all rows)
+        self._x_read, self._zd_read = (
+            np.unique(np.array(switches.jac_sparsity(0, i).get_col(), dtype=int)) for i in (1, 2)
+        )
+        t = ca.SX.sym("t")
+        x_read, zd_read = ca.SX.sym("x", self._x_read.size), ca.SX.sym("zd", self._zd_read.size)
+        x, zd = ca.SX.zeros(switches.size1_in(1)), ca.SX.zeros(switches.size1_in(2))
+        x[self._x_read.tolist()], zd[self._zd_read.tolist()] = x_read, zd_read
+        self._read = ca.Function("switches_read", [t, x_read, zd_read], [switches(t, x, zd)])
 
     def first(self, plant: Plant, substeps: int, k0: int, n: int, x_end, zd_log, x_log, located) -> float | None:
         """The time (s) where the state first crosses a switch in ticks k0 .. k0 + n - 1 of a chunk
@@ -258,10 +272,11 @@ class SwitchCrossings:
             return None
         m = substeps
         t = np.append(sample_times(k0, n, m, plant.base_tick), (k0 + n) * plant.base_tick)
-        X = np.ascontiguousarray(np.vstack([x_log, x_end[None, :]]).T)
-        Z = np.ascontiguousarray(np.vstack([np.repeat(zd_log, m, axis=0), zd_log[-1:]]).T)
+        xr, zr = self._x_read, self._zd_read
+        X = np.ascontiguousarray(np.vstack([x_log[:, xr], x_end[None, xr]]).T)
+        Z = np.ascontiguousarray(np.vstack([np.repeat(zd_log[:, zr], m, axis=0), zd_log[-1:, zr]]).T)
         if len(t) not in self._maps:
-            self._maps[len(t)] = self.switches.map(len(t))
+            self._maps[len(t)] = self._read.map(len(t))
         s = np.array(self._maps[len(t)](t[None, :], X, Z))
         changed = s[:, 1:] * s[:, :-1] < 0
         for r in np.flatnonzero(np.any(changed, axis=0)):
@@ -271,6 +286,47 @@ class SwitchCrossings:
             a, b = s[changed[:, r], r], s[changed[:, r], r + 1]
             return float(np.min(t[r] + (t[r + 1] - t[r]) * a / (a - b)))  # the first of them
         return None
+
+
+class ChunkDelivery:
+    """Hands a run's chunks to its ``sink`` (None: nothing to hand) on one worker thread, in order, while
+    the next chunk integrates: the compiled loops release the GIL (etd's through ctypes), so writing the
+    results (HDF5 in `csi simulate`) takes the other core instead of the run's wall. At most one chunk
+    is with the sink: :meth:`submit` waits for the one before, so a run needs two chunks' buffers. An
+    exception of the sink is raised by the next :meth:`submit` or :meth:`wait`; leaving the context waits
+    for the sink and ends the thread."""
+
+    def __init__(self, sink):
+        self._sink, self._pool, self._pending = sink, None, None
+
+    def submit(self, *chunk) -> None:
+        """The sink's call with ``chunk``, once it has the chunk before."""
+        if self._sink is None:
+            return
+        self.wait()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="csisynth-sink")
+        self._pending = self._pool.submit(self._sink, *chunk)
+
+    def wait(self) -> None:
+        """Until the sink has every chunk submitted."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
+
+    def __enter__(self) -> ChunkDelivery:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if exc[0] is None:
+                self.wait()
+            elif self._pending is not None:  # the run failed: the chunk the sink has is finished, not raised
+                self._pending.exception()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown()
+                self._pool = None
 
 
 class SimulationError(RunFailure):
@@ -571,9 +627,12 @@ class Stepper:
         """Simulate whole ticks from t = 0 to the first tick boundary at or after ``duration`` s.
         ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
         discrete state, i.e. after the update of the tick); the last row is the final state (with
-        the update due at its tick, as a longer run's row there).
+        the update due at its tick, as a longer run's row there). The chunks reach it in order, one
+        at a time, on a worker thread while the next chunk integrates (:class:`ChunkDelivery`); its
+        exception ends the run. With ``keep`` False, ``y`` is a buffer filled again two chunks later:
+        the sink copies what it keeps.
         ``keep``: the returned Trajectory holds every sample; False (with a sink): only the
-        final one, so that memory stays that of one chunk (the sink has the rest)."""
+        final one, so that memory stays that of two chunks (the sink has the rest)."""
         self._say_note()
         plant, s = self.plant, self.settings
         self._switch_said = False
@@ -589,30 +648,37 @@ class Stepper:
             raise ValueError("Stepper.run(keep=False) needs a sink for the samples it does not keep")
         rows_kept = times.size if keep else min(s.chunk_ticks, n_ticks) * m + 1
         ys = np.empty((rows_kept, plant.outputs.size))  # filled chunk by chunk (keep=False: one chunk, reused)
+        # keep=False: the chunks alternate between two buffers, one integrated while the sink has the other
+        buffers = (ys,) if keep else (ys, np.empty_like(ys))
         history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
+        delivery = ChunkDelivery(sink)
         k0 = 0
-        while k0 < n_ticks:
-            n = min(s.chunk_ticks, n_ticks - k0)
-            rows = slice(k0 * m, (k0 + n) * m)
-            start = None if history is None else history.copy()
-            try:
-                x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, ys[rows] if keep else ys[: n * m])
-            except RuntimeError as exc:
-                self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
-            if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
-                self._locate_failure(x, zd, k0, n, u, p, start, sink, "non-finite state")
-            x, zd = x_end, Z[-1]
+        with delivery:
+            while k0 < n_ticks:
+                n = min(s.chunk_ticks, n_ticks - k0)
+                rows = slice(k0 * m, (k0 + n) * m)
+                y_out = ys[rows] if keep else buffers[(k0 // s.chunk_ticks) % 2][: n * m]
+                start = None if history is None else history.copy()
+                try:
+                    x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, y_out)
+                except RuntimeError as exc:
+                    delivery.wait()  # the sink has every chunk before the failed one, then its good ticks
+                    self._locate_failure(x, zd, k0, n, u, p, start, sink, str(exc))
+                if not (np.isfinite(x_end).all() and np.isfinite(XL).all() and np.isfinite(y).all()):
+                    delivery.wait()
+                    self._locate_failure(x, zd, k0, n, u, p, start, sink, "non-finite state")
+                x, zd = x_end, Z[-1]
+                delivery.submit(times[rows], y, XL, np.repeat(Z, m, axis=0))
+                if progress is not None:
+                    progress(n)
+                k0 += n
+            delivery.wait()
+            # the last row as every other: the discrete state after the update due at its tick (the
+            # row at t_n does not depend on whether the run goes on); zd_final stays the held state
+            zd_row = plant.update(times[-1], n_ticks, x, zd, u, p)
+            ys[-1] = plant.y(times[-1], x, zd_row, u, p)
             if sink is not None:
-                sink(times[rows], y, XL, np.repeat(Z, m, axis=0))
-            if progress is not None:
-                progress(n)
-            k0 += n
-        # the last row as every other: the discrete state after the update due at its tick (the
-        # row at t_n does not depend on whether the run goes on); zd_final stays the held state
-        zd_row = plant.update(times[-1], n_ticks, x, zd, u, p)
-        ys[-1] = plant.y(times[-1], x, zd_row, u, p)
-        if sink is not None:
-            sink(times[-1:], ys[-1:], x[None, :], zd_row[None, :])
+                sink(times[-1:], ys[-1:], x[None, :], zd_row[None, :])
         if not keep:
             return Trajectory(times[-1:], ys[-1:].copy(), x, zd, plant)
         return Trajectory(times, ys, x, zd, plant)
