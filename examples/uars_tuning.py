@@ -1,7 +1,8 @@
-"""The README's UARS tuning study (issue 18): the attitude gains tuned together, robust over four array
-drive angles, for HALOE's 2-s RPE under the MLS scan's lines, with a 6 dB / 35 deg disk margin at each
-wheel over the attitude band (1 mHz to 3.9 Hz; the orbit-rate momentum mode named as excluded). Run it
-from the repository root::
+"""The README's UARS tuning study (issue 18): the attitude gains and HALOE's fine-track gain tuned
+together, robust over four array drive angles, for HALOE's 2-s RPE under the MLS scan's lines while HALOE
+tracks the sun, with a 6 dB / 35 deg disk margin at each wheel and at the fine-track loop over the
+attitude band (1 mHz to 3.9 Hz; the orbit-rate momentum mode named as excluded). Run it from the
+repository root::
 
     .venv/bin/python examples/uars_tuning.py [OUT_DIR]
 
@@ -23,9 +24,9 @@ ARCSEC_PER_RAD = 206264.806
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "out")
 out.mkdir(parents=True, exist_ok=True)
 plant = cs.generate()
-start = time.perf_counter()
+start, cpu = time.perf_counter(), time.process_time()
 study = tuning.run(plant)
-print(f"study wall = {time.perf_counter() - start:.1f} s")
+print(f"study wall = {time.perf_counter() - start:.1f} s, CPU {time.process_time() - cpu:.1f} s")
 print(study.tuning.format(plant))
 print("whole band, before:")
 print(study.whole_band_initial.format())
@@ -34,7 +35,7 @@ print(study.whole_band_tuned.format())
 for name, (scan0, scan1, whole0, whole1) in tuning.verify(plant, study).items():
     print(
         f"time domain, {name}: the MLS scan's rpe {scan0 * ARCSEC_PER_RAD:.4g} -> {scan1 * ARCSEC_PER_RAD:.4g} arcsec, "
-        f"the whole run's {whole0 * ARCSEC_PER_RAD:.4g} -> {whole1 * ARCSEC_PER_RAD:.4g} arcsec"
+        f"the whole window's {whole0 * ARCSEC_PER_RAD:.4g} -> {whole1 * ARCSEC_PER_RAD:.4g} arcsec"
     )
 figures = tuning.jitter_figures(plant, study)
 for name, (before, after) in figures.items():

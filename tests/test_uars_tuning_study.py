@@ -1,6 +1,7 @@
 """The README's UARS tuning study (`csisynth.study.tuning`): its environment against the closed-form
-Fourier series of the MLS scan's reaction torque, its disk requirement against 6 dB / 35 deg, and the
-reason HALOE's fine-track gain is not among its gains (the fine-track loop is open in the linear model)."""
+Fourier series of the MLS scan's reaction torque, its disk requirement against 6 dB / 35 deg, and
+HALOE's fine-track loop at its operating point, closed through the linear surrogates: its margins against
+the closed form of the loop, the jitter's gradient in its gain against central differences."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from csisynth.analysis import linear, margins
+from csisynth.analysis import frequency_tuning as ft
+from csisynth.analysis import jitter, linear, margins
 from csisynth.api import linear as linear_api
 from csisynth.study import tuning
 
@@ -48,12 +50,59 @@ def test_the_disk_requirement_is_6_db_and_35_degrees():
     assert len(tuning.GAINS) >= 8 and len(tuning.operating_points()) == 4
 
 
-def test_haloes_fine_track_loop_is_open_in_the_linear_model(uars_plant):
-    """The module doc's reason: the fine sun sensor is a quantiser (its update's Jacobian on the plant is
-    zero) and the elevation stepper's held pulse slots do not enter the plant's ZOH input matrix."""
-    op = linear.OperatingPoint.nominal(uars_plant)
-    maps = linear.tick_maps(uars_plant, op)
-    fine = uars_plant.discrete.index("haloe_fine_sensor.output")
-    assert np.all(maps.Fx[0][fine] == 0) and np.all(maps.Fz[0][fine] == 0)
-    for stepper in ("haloe_elevation", "haloe_azimuth"):
-        assert np.all(maps.Bdz[:, uars_plant.discrete.index(f"{stepper}.slots")] == 0)
+def _track_point(plant):
+    """The study's operating point: HALOE tracking the sun at sunrise (`tuning.track_state`)."""
+    op = linear_api.operating_point(plant, tuning.VERIFY_OVERRIDES, tuning.track_state(plant), tuning.TRACK_TIME)
+    control = next(b for b in plant.blocks if b.name == "haloe_control")
+    assert control.modes[round(op.zd[plant.discrete.scalar_index("haloe_control.state[0]")])] == "rise_track"
+    return op
+
+
+def test_haloes_fine_track_loop_is_closed_through_the_surrogates(uars_plant):
+    """At HALOE's sunrise tracking the elevation loop (fine sun sensor, 16-arcsec quantiser, mode logic,
+    stepper, drive) is in the linear model: broken at the command or at the sensor it has one set of
+    margins, those of an integrator loop K h/(z - 1), K = 25464.8 pulses/s per rad x 0.01571 rad per
+    pulse / 200 = 2.0 /s; and the RPE under the MLS lines has a non-zero gradient in that gain, which
+    central differences confirm."""
+    plant = uars_plant
+    assert plant.parameters.nominal()[plant.parameters.scalar_index(tuning.FINE_TRACK_GAIN)] == -25464.8
+    op = _track_point(plant)
+    band = (2 * math.pi * 1e-3, math.inf)
+    got = margins.margins(plant, op, [tuning.FINE_TRACK_LOOP, "haloe.sun[2]"], band=band, together=False)
+    command, sensor = got.loops
+    k = 25464.8 * 0.0157079633 / 200.0
+    # the drive (37 rad/s) and the attitude loops move the crossover by well under 1 %
+    assert command.phase_margin_frequency == pytest.approx(k, rel=0.01)
+    hold = math.degrees(command.phase_margin_frequency * 0.128 / 2)  # the ZOH's half tick at the crossover
+    assert command.phase_margin == pytest.approx(90 - hold, abs=0.5)
+    for name in ("phase_margin", "phase_margin_frequency", "disk_margin"):
+        assert getattr(sensor, name) == pytest.approx(getattr(command, name), rel=1e-6)  # SISO: one loop
+    environment = linear_api.description_environment()
+    weight = jitter.Weight("rpe", window=2.0)
+    value = ft.sampled_jitter(plant, op, tuning.SIGNAL, environment, weight, [tuning.FINE_TRACK_GAIN])
+    frozen = np.linalg.eigvals(linear.tick_maps(plant, op).transition(0))
+    i = plant.parameters.scalar_index(tuning.FINE_TRACK_GAIN)
+    step = 1e-4 * abs(op.p[i])
+
+    def at(delta: float) -> float:
+        p = op.p.copy()
+        p[i] += delta
+        o = linear.OperatingPoint(op.t, op.x, op.zd, op.u, p, op.tick)
+        return ft.sampled_jitter(plant, o, tuning.SIGNAL, environment, weight, grid_modes=frozen).value
+
+    fd = (at(step) - at(-step)) / (2 * step)
+    assert value.derivative[0] != 0
+    # central differences: truncation ~ step² σ''' / 6 ~ 1e-8 relative, round-off ~ 1e-16 σ / step
+    assert value.derivative[0] == pytest.approx(fd, rel=1e-6)
+    # and the disk margin of the fine-track loop, the study's requirement there, in the same gain
+    disk = ft.margin_sensitivities(plant, op, tuning.FINE_TRACK_LOOP, "disk_margin", [tuning.FINE_TRACK_GAIN], band)
+
+    def disk_at(delta: float) -> float:
+        p = op.p.copy()
+        p[i] += delta
+        o = linear.OperatingPoint(op.t, op.x, op.zd, op.u, p, op.tick)
+        return margins.margins(plant, o, [tuning.FINE_TRACK_LOOP], band=band, together=False).loops[0].disk_margin
+
+    assert disk.value == pytest.approx(command.disk_margin, rel=1e-9)
+    # the envelope theorem at the refined maximiser; central differences with the maximum re-sought
+    assert disk.derivative[0] == pytest.approx((disk_at(step) - disk_at(-step)) / (2 * step), rel=1e-6)

@@ -143,7 +143,11 @@ class BlockKind(ABC):
 
     A subclass declares the class attributes below and implements `declare`, `update` and
     `output` (and `derivative` if it has continuous states, `extra_outputs` if it has more
-    outputs than ``<block>.output``); `register` adds it to `KINDS`.
+    outputs than ``<block>.output``); `register` adds it to `KINDS`. A kind whose law has a
+    zero or no derivative where a control engineer linearises something else (a quantiser, a
+    rate-commanded stepper) also gives `linear_update` / `linear_output` and `surrogate`: the
+    linear analyses (linearisation, Bode, frequency-domain jitter, margins, the frequency-domain
+    tuner) use them, the simulation never does.
 
     Attributes
     ----------
@@ -239,6 +243,22 @@ class BlockKind(ABC):
     def derivative(self, u: ca.SX) -> ca.SX:
         """Time derivative of the continuous states (none by default)."""
         return ca.SX(0, 1)
+
+    # ---- the linear surrogate (frequency-domain analysis only; the time domain runs the laws above)
+    @property
+    def surrogate(self) -> str:
+        """What the block's linear surrogate is, in words; ``""`` for none (its laws are their own
+        linearisation)."""
+        return ""
+
+    def linear_update(self, u: ca.SX, clock: Clock) -> ca.SX:
+        """The next discrete state under the block's linear surrogate (`surrogate`): what a control
+        engineer linearises instead of a law whose derivative is zero or absent; default `update`."""
+        return self.update(u, clock)
+
+    def linear_output(self, u: ca.SX, t: ca.SX) -> ca.SX:
+        """The output ``<block>.output`` under the block's linear surrogate; default `output`."""
+        return self.output(u, t)
 
     def extra_outputs(self, t: ca.SX) -> list[Output]:
         """Outputs besides ``<block>.output``; none by default."""

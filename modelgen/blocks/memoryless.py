@@ -93,6 +93,8 @@ class Saturation(Memoryless):
 class Quantiser(Memoryless):
     """``quantiser``: y = q floor(u / q + 1/2), the nearest multiple of q (halves up).
 
+    Linear surrogate (`BlockKind.linear_update`): y = u.
+
     Settings
     --------
     step : float
@@ -105,6 +107,16 @@ class Quantiser(Memoryless):
     def law(self, u: ca.SX) -> ca.SX:
         q = self.params["step"]
         return q * ca.floor(u / q + 0.5)
+
+    @property
+    def surrogate(self) -> str:
+        return "unit gain (the quantisation, of variance q²/12, left out)"
+
+    def linear_update(self, u: ca.SX, clock: Clock) -> ca.SX:
+        """Unit gain: the rounding's derivative is zero almost everywhere, which would open every loop
+        through the block; its mean effect on a signal that spans many steps is none, and what it adds is
+        white noise of variance q²/12 (an environment's PSD, if wanted)."""
+        return u
 
 
 @register

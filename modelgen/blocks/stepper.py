@@ -41,6 +41,12 @@ class StepperMotor(BlockKind):
     ``<block>.output`` (the rate, rad/s) and ``<block>.angle``, the commanded motor-shaft
     angle (rad, from 0 at t = 0) in closed form.
 
+    Linear surrogate of a block commanded through its input (`BlockKind.linear_output`): the
+    rate is step_angle x the commanded pulse rate (the mean of its pulses), held over the
+    period; its pulse bookkeeping has none (a zero update); ``<block>.angle`` keeps its closed form (the drive's
+    ``motor_angle`` state integrates the surrogate's rate). A schedule or a constant
+    ``pulse_rate`` has none.
+
     Settings
     --------
     step_angle : float
@@ -202,6 +208,30 @@ class StepperMotor(BlockKind):
         starts, dirs = self.pulses()
         running = ca.logic_and(t >= starts, t < starts + d)
         return self.step_angle / d * ca.dot(dirs, running)
+
+    @property
+    def surrogate(self) -> str:
+        if self.schedule is not None or self.pulse_rate is not None:
+            return ""  # an open-loop pulse train: no small-signal input to linearise
+        return "the mean rate of its pulses, step_angle x the commanded pulse rate held over its period"
+
+    def linear_output(self, u: ca.SX, t: ca.SX) -> ca.SX:
+        """The mean rate its pulses give, step_angle x the commanded pulse rate (within ±1/step_time):
+        the pulses' start times, through which the rate reaches the plant, have no derivative there. Read
+        from a held block output (as the block reads it at its instant: synthesis checks that), it is
+        held over the period as the pulses are placed; each pulse's lag of step_time/2 and the motor
+        angle's quantisation to whole steps are left out."""
+        if self.surrogate == "":
+            return self.output(u, t)
+        d = self.step_time
+        return self.step_angle * ca.fmin(ca.fmax(u[0], -1 / d), 1 / d)
+
+    def linear_update(self, u: ca.SX, clock: Clock) -> ca.SX:
+        """Zero: under the surrogate the pulse bookkeeping (phase, count, slots) does not reach the plant,
+        so it has no small-signal dynamics; its exact update (the carry of running pulses from slot to
+        slot) would add chains of nilpotent, not diagonalisable, modes, and held states on the unit circle
+        that the loop's modal sums would have to solve for. Only the derivatives of this update are used."""
+        return self.update(u, clock) if self.surrogate == "" else ca.SX.zeros(self.z.shape)
 
     def angle(self, t: ca.SX) -> ca.SX:
         """The commanded motor-shaft angle (rad) in closed form."""

@@ -44,9 +44,11 @@ Generated functions (fixed names):
 
 The same Functions are also saved as serialised CasADi graphs (``<name>.casadi``) so that
 ``sim`` can differentiate them to any order (linearisation, sensitivities) without the
-model sources; one more graph is saved only, never compiled: ``sensed_update(t, tick, x, zd, u, p, d)
+model sources; more graphs are saved only, never compiled: ``sensed_update(t, tick, x, zd, u, p, d)
 -> (zd+, readings)``, the update with a perturbation on the sampled blocks' inputs (margins at the
-sensor outputs, `sensed_update`).
+sensor outputs, `sensed_update`), and for a System with quantisers or rate-commanded steppers
+``linear_ode``, ``linear_outputs`` and ``linear_update``: the System under the blocks' linear
+surrogates, which the linear analyses differentiate (`linear_graphs`; the sensed update has them too).
 """
 
 from __future__ import annotations
@@ -196,6 +198,33 @@ def sensed_update(system: System) -> ca.Function:
     )
 
 
+def linear_graphs(system: System) -> list[ca.Function]:
+    """The System under its blocks' linear surrogates (`LinearSurrogate`), with the signatures of
+    ``ode``, ``outputs`` and ``update``: ``linear_ode``, ``linear_outputs``, ``linear_update``. Saved as
+    graphs only, never compiled, and only for a System with a surrogate (else the linear analyses read
+    the System's own graphs)."""
+    lin = system.linear
+    if lin is None or not lin.blocks:
+        return []
+    t, x, z, u, p = system.args()
+    names = ["t", "x", "zd", "u", "p"]
+    cse = {"cse": True}
+    xdot = ca.densify(lin.xdot)
+    none = ca.SX(0, 1)
+    return [
+        ca.Function("linear_ode", [t, x, none, ca.vertcat(p, z, u), none], [xdot, none, none, none], cse),
+        ca.Function("linear_outputs", [t, x, z, u, p], [ca.densify(lin.y), xdot], names, ["y", "xdot"], cse),
+        ca.Function(
+            "linear_update",
+            [t, system.tick, x, z, u, p],
+            [ca.densify(lin.z_next)],
+            ["t", "tick", "x", "zd", "u", "p"],
+            ["zd_next"],
+            cse,
+        ),
+    ]
+
+
 def find_compiler() -> str:
     cc = os.environ.get("CC", "cc")
     path = shutil.which(cc) or shutil.which("gcc")
@@ -290,7 +319,7 @@ def _build(
     try:
         plants = cache / f"{plant_key(craft)}.plant"
         sources, fns, generated = write_library(system, target, craft.name, builder.submit, plants)
-        for f in [*fns, sensed_update(system)]:
+        for f in [*fns, sensed_update(system), *linear_graphs(system)]:
             if not f.name().startswith("fwd"):
                 f.save(str(target / f"{f.name()}.casadi"))
         t_gen = time.perf_counter() - t0 - t_synth

@@ -6,6 +6,12 @@ outputs), external inputs u, parameters p and outputs y, each labelled
 output (held, or an expression of t, x and inputs for the analog delay, the stepper and
 continuous blocks); the remaining plant inputs stay external inputs. Continuous blocks add
 their states to x after the mechanical states.
+
+The linear analyses linearise the System with its quantisers and rate-commanded steppers under
+their linear surrogates (`LinearSurrogate`; the blocks' `linear_update` and `linear_output`):
+a quantiser's rounding and a stepper's pulse start times have zero or no derivative, which
+would open every loop through them. The sensed update (a perturbation on every reading, for
+margins at sensors) is built with the surrogates too; the simulation never sees them.
 """
 
 from __future__ import annotations
@@ -62,6 +68,28 @@ class PlantPart:
 
 
 @dataclass
+class LinearSurrogate:
+    """What the linear analyses linearise (every expression in the System's (t, x, z, u, p)): the System
+    with each block of ``blocks`` under its linear surrogate (`BlockKind.linear_update`,
+    `BlockKind.linear_output`); the System itself when ``blocks`` is empty.
+
+    Attributes
+    ----------
+    blocks : dict of str to str
+        The blocks under a surrogate, and what it is in words.
+    xdot, y : ca.SX
+        The state derivative and the outputs.
+    z_next : ca.SX
+        The discrete update.
+    """
+
+    blocks: dict[str, str]
+    xdot: ca.SX
+    y: ca.SX
+    z_next: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
+
+
+@dataclass
 class System:
     """One synthesised system; every expression is in terms of (t, x, z, u, p)."""
 
@@ -85,6 +113,8 @@ class System:
     reading_perturbation: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
     z_next_sensed: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
     readings: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
+    # the System under the blocks' linear surrogates, for the linear analyses
+    linear: LinearSurrogate | None = None
 
     @property
     def y(self) -> ca.SX:
@@ -140,6 +170,8 @@ def synthesise(craft: Spacecraft) -> System:
     inputs: dict[str, ca.SX] = {}
     read_labels: dict[str, tuple[str, ...]] = {}  # the scalar labels of each block's inputs
     block_outputs: list[Output] = []
+    linear_outputs: dict[str, ca.SX] = {}  # each block's output under its linear surrogate
+    surrogates: dict[str, str] = {}  # the blocks whose linear surrogate the linear analyses use, in words
     for name in _dependency_order(craft, src):
         i, blk = index[name], craft.blocks[index[name]]
         parts = [_resolve(src, f"block[{i}].inputs", r, signals) for r in blk.inputs]
@@ -155,15 +187,23 @@ def synthesise(craft: Spacecraft) -> System:
         ]
         block_outputs += outs
         signals.update({o.label: o.expr for o in outs})
+        linear_outputs[name] = outs[0].expr
+        if bm.surrogate:
+            # a surrogate output is held over the block's period only if what it reads is (held block
+            # outputs, parameters); a block reading the plant's state or inputs keeps its exact laws
+            surrogate_output = bm.linear_output(inp, t)
+            if not ca.depends_on(surrogate_output, ca.vertcat(x.vector, u.vector)):
+                surrogates[name] = bm.surrogate
+                linear_outputs[name] = surrogate_output
 
     # plant inputs driven by blocks are replaced by the blocks' outputs
-    driven_sym, driven_val = [], []
+    driven_sym, driven_val, driven_linear = [], [], []
     driven: set[str] = set()
     plant_in = {label: sym for label, (sym, _) in mech.plant_inputs.items()}
     for i, blk in enumerate(craft.blocks):
         targets = [(r, _resolve(src, f"block[{i}].drives", r, plant_in)) for r in blk.drives]
         width = sum(int(s.shape[0]) for _, s in targets)
-        out = signals[f"{blk.name}.output"]
+        out, out_linear = signals[f"{blk.name}.output"], linear_outputs[blk.name]
         if targets and width != out.shape[0]:
             raise ModelError(src, f"block[{i}].drives", f"{width} plant inputs driven by {out.shape[0]} block outputs")
         # <block>.enabled (1 or 0) switches the block's commands to the plant
@@ -177,6 +217,7 @@ def synthesise(craft: Spacecraft) -> System:
             for j in range(sym.shape[0]):
                 driven_sym.append(sym[j])
                 driven_val.append(enabled * out[k])
+                driven_linear.append(enabled * out_linear[k])
                 k += 1
     u_ext = SymbolTable("input")
     ext_sym, ext_val = [], []
@@ -193,13 +234,27 @@ def synthesise(craft: Spacecraft) -> System:
     old = ca.vertcat(*driven_sym, *ext_sym)
     if old.shape[0]:
         new_val = _resolve_feedthrough(src, craft, driven_sym, driven_val, ext_sym, ext_val)
+        new_linear = _resolve_feedthrough(src, craft, driven_sym, driven_linear, ext_sym, ext_val)
 
     def wire(expr):
         return ca.substitute([expr], [old], [new_val])[0] if old.shape[0] else expr
 
+    def wire_linear(expr):
+        """``expr`` with the plant inputs driven by the blocks' linear surrogates."""
+        return ca.substitute([expr], [old], [new_linear])[0] if old.shape[0] and surrogates else wire(expr)
+
     continuous = [bm.derivative(inputs[name]) for name, bm in models.items() if bm.xc.shape[0]]
     xdot = wire(ca.vertcat(mech.xdot, *continuous))
     outputs = [o._replace(expr=wire(o.expr)) for o in mech.outputs + block_outputs]
+    linear_block_outputs = [
+        o._replace(expr=linear_outputs[o.label.removesuffix(".output")]) if o.label.endswith(".output") else o
+        for o in block_outputs
+    ]
+    linear = LinearSurrogate(
+        surrogates,
+        wire_linear(ca.vertcat(mech.xdot, *continuous)) if surrogates else xdot,
+        ca.vertcat(*[wire_linear(o.expr) for o in mech.outputs + linear_block_outputs]),
+    )
     aliases = _aliases(craft, outputs)
     alias_rows = _alias_rows(craft, outputs)
     outputs += aliases
@@ -231,8 +286,11 @@ def synthesise(craft: Spacecraft) -> System:
         inp = read(t, x.vector, z_cur, u_ext.vector, p.vector)
         z_next = bm.update(inp, clock)
         perturbation[name] = ca.SX.sym(f"{name}.d", inp.shape[0])
-        readings[name] = read(t, x.vector, z_sensed, u_ext.vector, p.vector)
-        z_sensed_next = bm.update(readings[name] + perturbation[name], clock)
+        # the sensed update is the linear analyses': the blocks' linear surrogates, read as they drive
+        read_linear = ca.Function("inp_linear", args, [wire_linear(inputs[name])])
+        readings[name] = read_linear(t, x.vector, z_sensed, u_ext.vector, p.vector)
+        update = bm.linear_update if name in surrogates else bm.update
+        z_sensed_next = update(readings[name] + perturbation[name], clock)
         if bm.ticks(h) > 1:
             z_next = ca.if_else(ca.fmod(tick, bm.ticks(h)) == 0, z_next, bm.z)
             z_sensed_next = ca.if_else(ca.fmod(tick, bm.ticks(h)) == 0, z_sensed_next, bm.z)
@@ -248,9 +306,15 @@ def synthesise(craft: Spacecraft) -> System:
             tuple(b.settings["modes"]) if b.kind == "mode_logic" else (),
             float(b.settings["step_time"]) if b.kind == "stepper" else 0.0,
             read_labels[b.name] if b.name in perturbation else (),
+            surrogates.get(b.name, ""),
         )
         for b in craft.blocks
     ]
+    if perturbation:
+        d = ca.vertcat(*perturbation.values())
+        linear.z_next = ca.substitute([z_sensed], [d], [ca.SX.zeros(d.shape)])[0]
+    else:
+        linear.z_next = z_cur
     drivers = [
         DriverDescriptor(lab, d.kind, tuple(d.times), d.step_time, d.period, d.t0) for lab, d in mech.breakpoints
     ]
@@ -273,6 +337,7 @@ def synthesise(craft: Spacecraft) -> System:
         ca.vertcat(*(perturbation[b] for b in sensed)),
         z_sensed,
         ca.vertcat(*(readings[b] for b in sensed)),
+        linear,
     )
 
 

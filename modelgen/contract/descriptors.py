@@ -43,6 +43,9 @@ class BlockDescriptor:
         A block with discrete states: the scalar labels of the signals it reads at its instants (every
         base tick if ``ticks`` is 0), in the order of its input vector: its slice of the perturbation and
         the readings of the graph ``sensed_update`` (loops broken at sensor outputs); empty otherwise.
+    surrogate : str
+        The block's linear surrogate in words, which the linear analyses use in its place (the graphs
+        ``linear_ode``, ``linear_outputs``, ``linear_update`` and ``sensed_update``); empty for none.
     """
 
     name: str
@@ -52,6 +55,7 @@ class BlockDescriptor:
     modes: tuple[str, ...] = ()
     step_time: float = 0.0
     readings: tuple[str, ...] = ()
+    surrogate: str = ""
 
     @property
     def switch(self) -> str:

@@ -82,8 +82,8 @@ def _jacobian_derivatives(plant: Plant) -> ca.Function:
     (update)."""
     t, tick, x, zd, u, p = linear.sx_args(plant, "t", "tick")
     dp = ca.SX.sym("dp", p.numel())
-    f = plant.graph("ode")(t, x, ca.SX(0, 1), ca.vertcat(p, zd, u), ca.SX(0, 1))[0]
-    g = plant.graph("update")(t, tick, x, zd, u, p)
+    f = plant.linear_graph("ode")(t, x, ca.SX(0, 1), ca.vertcat(p, zd, u), ca.SX(0, 1))[0]
+    g = plant.linear_graph("update")(t, tick, x, zd, u, p)
     mats = [ca.jacobian(f, x), ca.jacobian(f, zd), ca.jacobian(f, u), ca.jacobian(g, x), ca.jacobian(g, zd)]
     mats.append(ca.jacobian(g, u))
     return ca.Function("d_jacobians", [t, tick, x, zd, u, p, dp], [ca.jtimes(m, p, dp) for m in mats])
@@ -95,7 +95,7 @@ def _output_derivatives(plant: Plant, rows: tuple[int, ...]) -> ca.Function:
     the output components ``rows``."""
     t, x, zd, u, p = linear.sx_args(plant, "t")
     dp = ca.SX.sym("dp", p.numel())
-    y = plant.output_graph(t, x, zd, u, p)[list(rows)]
+    y = plant.linear_output_graph(t, x, zd, u, p)[list(rows)]
     mats = [ca.jacobian(y, v) for v in (x, zd, u)]
     return ca.Function("d_outputs", [t, x, zd, u, p, dp], [ca.jtimes(m, p, dp) for m in mats])
 

@@ -15,6 +15,15 @@ an orbit (output ``<instrument>.los_reference``), else inertial. A force or torq
 node enters as the inputs ``<name>.force`` and ``<name>.torque`` (N, N m, body axes) of a
 ``[[disturbance]]`` of the description.
 
+Linear surrogates. Every Jacobian is of the system with its quantisers and rate-commanded steppers under
+their linear surrogates (the generated graphs ``linear_ode``, ``linear_outputs``, ``linear_update``;
+`csisynth.modelgen.blocks`): a quantiser is unit gain (its rounding has derivative zero, which would open
+every loop through it; the quantisation itself, white noise of variance q²/12, is not in the model), a
+stepper commanded through its input drives its motor at the mean rate of its pulses, step_angle x the
+commanded pulse rate held over its period (its pulses reach the plant through their start times only, which
+have no derivative there), its pulse bookkeeping without dynamics. The time domain (simulation, trajectory
+sensitivities) runs the exact laws. `surrogate_note` names them in one line.
+
 Multirate. The sampled closed loop at base tick h has state [x; zd] taken just before the updates of
 a tick; block i fires when tick mod n_i == 0, so the loop is periodic with L = lcm(n_i) ticks. For
 L = 1 it is returned as is (dt = h); otherwise it is lifted over one hyper-period (dt = L h): inputs
@@ -172,6 +181,18 @@ def output_rows(plant: Plant, op: OperatingPoint, labels) -> tuple[list[str], np
     return names, np.vstack(rows) if rows else np.zeros((0, ny))
 
 
+def surrogate_note(plant: Plant) -> str:
+    """One line naming the blocks the linear model takes under their linear surrogates (module doc),
+    grouped by surrogate; ``""`` for a plant without any."""
+    groups: dict[str, list[str]] = {}
+    for block, what in plant.surrogates.items():
+        groups.setdefault(what, []).append(block)
+    if not groups:
+        return ""
+    parts = "; ".join(f"{', '.join(blocks)}: {what}" for what, blocks in groups.items())
+    return f"linear surrogates (the simulation runs the exact laws): {parts}"
+
+
 def default_inputs(plant: Plant) -> list[str]:
     return [e.label for e in plant.inputs.entries] + [e.label for e in plant.discrete.entries]
 
@@ -182,14 +203,20 @@ def default_inputs(plant: Plant) -> list[str]:
 @cache
 def _jacobian_fns(plant: Plant) -> tuple[ca.Function, ca.Function]:
     """(t, x, zd, u, p) -> the ode's (A, Bz, Bu), from its generated forward derivative (fwd1_ode, C);
-    (t, tick, x, zd, u, p) -> the update's (Fx, Fz, Fu), from its graph expanded as SX."""
+    (t, tick, x, zd, u, p) -> the update's (Fx, Fz, Fu), from its graph expanded as SX. Both of the system
+    under its blocks' linear surrogates (module doc): with surrogates, Bz is the linear ode's graph's."""
     t = ca.MX.sym("t")
     x, zd = ca.MX.sym("x", plant.states.size), ca.MX.sym("zd", plant.discrete.size)
     u, p = ca.MX.sym("u", plant.inputs.size), ca.MX.sym("p", plant.parameters.size)
     f = plant.ode(t, x, ca.MX(0, 1), ca.vertcat(p, zd, u), ca.MX(0, 1))[0]
-    cont = ca.Function("linear_ode", [t, x, zd, u, p], [ca.jacobian(f, v) for v in (x, zd, u)])
     ts, ticks, xs, zs, us, ps = sx_args(plant, "t", "tick")
-    g = plant.graph("update")(ts, ticks, xs, zs, us, ps)
+    if plant.surrogates:  # the surrogates act through the held discrete states only: A and Bu are the ode's
+        f_linear = plant.linear_graph("ode")(ts, xs, ca.SX(0, 1), ca.vertcat(ps, zs, us), ca.SX(0, 1))[0]
+        bz = ca.Function("linear_bz", [ts, xs, zs, us, ps], [ca.jacobian(f_linear, zs)])(t, x, zd, u, p)
+    else:
+        bz = ca.jacobian(f, zd)
+    cont = ca.Function("linear_ode", [t, x, zd, u, p], [ca.jacobian(f, x), bz, ca.jacobian(f, u)])
+    g = plant.linear_graph("update")(ts, ticks, xs, zs, us, ps)
     disc = ca.Function("linear_update", [ts, ticks, xs, zs, us, ps], [ca.jacobian(g, v) for v in (xs, zs, us)])
     return cont, disc
 
@@ -210,7 +237,7 @@ def _output_jacobian(plant: Plant, rows: tuple[int, ...]) -> ca.Function:
     """(t, x, zd, u, p) -> (Cx, Dz, Du) of the output components ``rows``, from the outputs graph as SX
     (for the rows asked only: for UARS's 21 line-of-sight rows 7 ms to build, for all 170 0.7 s)."""
     ts, xs, zs, us, ps = sx_args(plant, "t")
-    y = plant.output_graph(ts, xs, zs, us, ps)[list(rows)]
+    y = plant.linear_output_graph(ts, xs, zs, us, ps)[list(rows)]
     return ca.Function("linear_outputs", [ts, xs, zs, us, ps], [ca.jacobian(y, v) for v in (xs, zs, us)])
 
 

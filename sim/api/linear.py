@@ -345,6 +345,8 @@ class FrequencyTuning:
     def format(self, plant: Plant) -> str:
         t = self.tuning
         lines = [t.format().replace("objective", f"{self.metric} rms of {self.signal} (sampled loop, environment)", 1)]
+        if note := linear.surrogate_note(plant):
+            lines.append(note)
         if self.scenario is not None:
             lines.append(
                 f"time domain, scenario {self.scenario}: {self.metric} of {self.signal} {self.time_initial:.6g} -> "
@@ -414,6 +416,8 @@ def tune_frequency(
     operating_points: Iterable[Overrides] = (),
     robust: str = "worst",
     band: tuple[float, float] | None = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
 ) -> FrequencyTuning:
     """Tune parameters (block gains, ...) to minimise a jitter metric of the sampled closed loop under a
     disturbance environment, subject to margin requirements: IPOPT on exact gradients
@@ -453,6 +457,9 @@ def tune_frequency(
         at every point.
     band : (float, float), optional
         (lower, upper) Hz: the requirements' and the reported margins' band (`margins`).
+    result, time : optional
+        Linearise at the state of a simulation result at ``time`` s (`operating_point`), every operating
+        point's overrides on top of it; default the nominal state.
 
     Returns
     -------
@@ -469,9 +476,11 @@ def tune_frequency(
     except ValueError as exc:
         raise UsageError(f"--metric {metric}: {exc}") from None
     reqs = [_requirement(r) for r in requirements]
-    op = operating_point(plant, overrides, command="tune --domain frequency")
+    if result is not None:
+        result = _result(result)  # read once for every point
+    op = operating_point(plant, overrides, result, time, "tune --domain frequency")
     extra = [list(_override_list(overrides)) + list(_override_list(o)) for o in operating_points]
-    points = [operating_point(plant, o, command="tune --domain frequency") for o in extra] or [op]
+    points = [operating_point(plant, o, result, time, "tune --domain frequency") for o in extra] or [op]
     radii = []
     for k, point in enumerate(points):
         start = stability.margins(plant, point, sorted({r.loop for r in reqs}) or None, _band(band))

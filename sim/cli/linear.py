@@ -30,6 +30,8 @@ def cmd_linearize(args) -> int:
     sys = linear_api.linearize(plant, args.input, args.output, sampled=args.sampled, **_point(args))
     kind = f"sampled, dt = {sys.dt:g} s" if args.sampled else "continuous"
     print(f"{plant.name}: {kind}; {sys.nstates} states, {sys.ninputs} inputs, {sys.noutputs} outputs")
+    if note := linear.surrogate_note(plant):
+        print(note)
     print(linear.format_modes(linear.modes(sys, top=args.top)))
     return 0
 
@@ -41,6 +43,8 @@ def cmd_bode(args) -> int:
     fr = linear_api.frequency_response(
         plant, args.input, args.output, fmin=args.fmin, fmax=args.fmax, n=args.n, delay=args.delay, **_point(args)
     )
+    if note := linear.surrogate_note(plant):
+        say(args)(note)  # beside the table (stdout holds the numbers only)
     if args.csv:
         np.savetxt(
             args.csv,
@@ -66,6 +70,8 @@ def cmd_jitter(args) -> int:
         plant = _plant(args)
         table = linear_api.interaction_table(plant, args.source, args.instrument, args.window, **_point(args))
         print(table.format())
+        if note := linear.surrogate_note(plant):
+            print(note)
         if args.plot:
             plot_interaction(table, args.plot)
         return 0

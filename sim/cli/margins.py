@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from csisynth.analysis import linear
 from csisynth.api import linear as linear_api
 from csisynth.api import models
 from csisynth.cli.commands import parse_band, say
@@ -21,6 +22,8 @@ def cmd_margins(args) -> int:
         sensors=args.sensors,
     )
     print(f"{plant.name}: sampled closed loop, hyper-period {result.dt:g} s, broken at each loop below")
+    if note := linear.surrogate_note(plant):
+        print(note)
     print(result.format())
     if args.plot:
         from csisynth.report.margin_plots import plot_margins  # noqa: PLC0415  (matplotlib: --plot only)

@@ -84,6 +84,23 @@ class Plant:
         return ca.Function.load(str(path))
 
     @cached_property
+    def surrogates(self) -> dict[str, str]:
+        """The blocks the linear analyses take under their linear surrogates, and what each is in words
+        (`BlockDescriptor.surrogate`); empty when none."""
+        return {b.name: b.surrogate for b in self.blocks if b.surrogate}
+
+    def linear_graph(self, name: str) -> ca.Function:
+        """The graph ``name`` (``ode``, ``outputs``, ``update``) of the system under its blocks' linear
+        surrogates (``linear_<name>``): what linearisation, Bode, frequency-domain jitter, margins and the
+        frequency-domain tuner differentiate; the graph itself for a system without surrogates."""
+        return self.graph(f"linear_{name}" if self.surrogates else name)
+
+    @cached_property
+    def linear_output_graph(self) -> ca.Function:
+        """:attr:`output_graph` under the blocks' linear surrogates (`linear_graph`)."""
+        return self.linear_graph("outputs").slice("y", list(range(5)), [0])
+
+    @cached_property
     def ode(self) -> ca.Function:
         return self.function("ode")
 

@@ -1,6 +1,7 @@
-"""The README's UARS tuning study (issue 18): the attitude control gains tuned together, robust over the
-array drive angle, to minimise HALOE's 2-s RPE under the all-payloads disturbance environment with a disk
-margin of at least 6 dB / 35 deg at each wheel.
+"""The README's UARS tuning study (issue 18): the attitude control gains and HALOE's fine-track gain tuned
+together, robust over the array drive angle, to minimise HALOE's 2-s RPE under the all-payloads
+disturbance environment with a disk margin of at least 6 dB / 35 deg at each wheel and at the fine-track
+loop.
 
 The choices, as a spacecraft control engineer makes them (README, "The UARS tuning study"):
 
@@ -17,12 +18,13 @@ The choices, as a spacecraft control engineer makes them (README, "The UARS tuni
   loop (a first run put pitch's kp on a quarter of nominal), but the steady
   pointing offset under the constant pitch torque at rest (92 µrad at the nominal kp) goes as 1/kp, and
   the lines carry no static pointing requirement.
-- HALOE's fine-track gain (``haloe_control.mode_gain``, rise_track and set_track) is not tuned: its loop
-  runs through the fine sun sensor, a 16-arcsec quantiser (y = q floor(u/q + 1/2), derivative 0), and
-  the elevation stepper, whose pulses reach the plant through their start times only (no Jacobian of the
-  held slots on the plant): the fine-track loop is open in every linearisation of this model, so every
-  frequency-domain quantity has exactly zero derivative in that gain. Tuning it needs a linear surrogate
-  of the two blocks (unit gain and quantisation noise q²/12, a rate source); see the README.
+- HALOE's fine-track gain (``haloe_control.mode_gain``, rise_track's elevation rate from the fine sensor,
+  `FINE_TRACK_GAIN`) is tuned with them, through the linear surrogates of the fine sun sensor (a 16-arcsec
+  quantiser: unit gain) and the elevation stepper (its mean rate) that every linear analysis uses
+  (`csisynth.analysis.linear`). The loop is closed only while HALOE tracks the sun, so the study
+  linearises there: at `TRACK_TIME` of the all-payloads run (sunrise tracking), the other payloads but
+  the MLS scan off, each array angle set on that state; the same disk margin holds at the loop's command
+  (`FINE_TRACK_LOOP`).
 - The environment: the payloads' periodic drivers below the loops' Nyquist frequency (3.9 Hz), where the
   block gains act: the MLS scan's forward steps (one 8.23e-4 rad cycloid displacement in 1 s every
   2.048 s, reacting on the Instrument Module through the antenna's scan-axis inertia 21.7 kg m²) as its
@@ -35,27 +37,30 @@ The choices, as a spacecraft control engineer makes them (README, "The UARS tuni
 from __future__ import annotations
 
 import math
+import tempfile
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from scipy import integrate
 
 from csisynth.analysis import environment as env
 from csisynth.analysis import frequency_tuning as ft
-from csisynth.analysis import jitter, trajectory_sensitivity
+from csisynth.analysis import jitter, linear, trajectory_sensitivity
 from csisynth.analysis.margins import Margins
 from csisynth.api import linear as linear_api
 from csisynth.api import models
 from csisynth.runtime.plant import Plant
+from csisynth.runtime.results import Result, read_result
 
 VERIFY_SCENARIO = "all-payloads"
-# the payloads other than the MLS scan off (the array drive's, HALOE's and HRDI's stepper pulses lie above
+# the payloads other than the MLS scan and HALOE off (the array drive's and HRDI's stepper pulses lie above
 # the loops' Nyquist frequency; the HGA and SSPP programs are slews): the environment the tuning sees
-VERIFY_OVERRIDES = [
-    f"{b}.enabled=false"
-    for b in ("sad_drive", "haloe_azimuth", "haloe_elevation", "sspp_drive", "hga_track", "hrdi_elevation")
-]
-VERIFY_DURATION = 56.0  # s: the MLS scan's forward steps, before its rewind pulses at 58 and 61 s (not lines here)
+VERIFY_OVERRIDES = [f"{b}.enabled=false" for b in ("sad_drive", "sspp_drive", "hga_track", "hrdi_elevation")]
+TRACK_TIME = 115.0  # s: HALOE tracks the sun at sunrise (rise_track from 98 s to 141 s): the operating point
+# the time-domain check: HALOE tracking through the MLS scan's second cycle of forward steps (from 65.5 s),
+# before its rewind pulses at 123.5 and 126.5 s (not lines here)
+VERIFY_WINDOW = (100.0, 120.8)  # s
 SIGNAL = "haloe.los_angle[1]"  # rad: HALOE's pitch-axis line of sight (its elevation, the limb-scan axis)
 BAND_HZ = (1e-3, math.inf)
 DISK_6DB = 0.6646  # balanced disk α: 20 log10((1 + α/2)/(1 - α/2)) = 6.0 dB, 2 atan(α/2) = 36.8 deg
@@ -74,6 +79,12 @@ GAINS = {
     "acs.gain[15]": (-2000.0, 2000.0),  # roll wheel from the yaw rate (0)
     "acs.gain[11]": (-2000.0, 2000.0),  # yaw wheel from the roll rate (0)
 }
+# rise_track's elevation pulse rate from the fine sensor (pulses/s per rad; the mode_gain matrices stacked
+# mode by mode, 32 x 6 by columns: row 2 x 6 + 1, column 3): -25464.8, a 2 /s loop (x 0.01571 rad per
+# pulse / 200); from 0.5 to 8 /s
+FINE_TRACK_GAIN = "haloe_control.mode_gain[109]"
+GAINS[FINE_TRACK_GAIN] = (-101859.2, -6366.2)
+FINE_TRACK_LOOP = "haloe_control.output[1]"  # its command, pulses/s: the loop's break (an actuator)
 
 MLS_INERTIA = 21.7  # kg m², the antenna about its scan axis (x)
 MLS_STEP = 8.2279807594e-04  # rad per forward displacement
@@ -112,18 +123,33 @@ def operating_points() -> list[list[str]]:
     ]
 
 
+def track_state(plant: Plant) -> Result:
+    """The all-payloads run to `TRACK_TIME` (`VERIFY_OVERRIDES`), whose state there is the operating point."""
+    with tempfile.TemporaryDirectory(prefix="csisynth-study-") as folder:
+        path = Path(folder) / "track.h5"
+        models.simulate(plant, VERIFY_SCENARIO, TRACK_TIME, path, overrides=VERIFY_OVERRIDES)
+        return read_result(path)
+
+
 @dataclass(frozen=True)
 class Study:
-    """The tuning (`csisynth.api.linear.FrequencyTuning`) and the margins over the whole band (no
-    exclusion) before and after, at the nominal point."""
+    """The tuning (`csisynth.api.linear.FrequencyTuning`), the margins over the whole band (no exclusion)
+    before and after at the first array angle, and the run whose state at `TRACK_TIME` is linearised."""
 
     tuning: linear_api.FrequencyTuning
     whole_band_initial: Margins
     whole_band_tuned: Margins
+    track: Result
+
+    def point(self, plant: Plant, sets: list[str], tuned: bool) -> linear.OperatingPoint:
+        """The operating point at `TRACK_TIME` with ``sets``, the gains nominal or tuned."""
+        op = linear_api.operating_point(plant, [*VERIFY_OVERRIDES, *sets], self.track, TRACK_TIME)
+        return replace(op, p=self.tuning.tuned_vector(plant)) if tuned else op
 
 
 def run(plant: Plant, max_iter: int = 40) -> Study:
     """The study (module doc): the tuning and its margins (`verify` checks it in the time domain)."""
+    track = track_state(plant)
     tuning = linear_api.tune_frequency(
         plant,
         SIGNAL,
@@ -131,18 +157,22 @@ def run(plant: Plant, max_iter: int = 40) -> Study:
         environment(),
         metric="rpe",
         window=2.0,
-        requirements=[f"disk_margin@{w}>={DISK_6DB}" for w in WHEELS],
+        requirements=[f"disk_margin@{w}>={DISK_6DB}" for w in (*WHEELS, FINE_TRACK_LOOP)],
         max_iter=max_iter,
         overrides=VERIFY_OVERRIDES,
         operating_points=operating_points(),
         robust="worst",
         band=BAND_HZ,
+        result=track,
+        time=TRACK_TIME,
     )
     tuned = [f"{lab}={v!r}" for lab, v in zip(tuning.tuning.labels, tuning.tuning.tuned)]
+    first = operating_points()[0]
     return Study(
         tuning,
-        linear_api.margins(plant, overrides=VERIFY_OVERRIDES),
-        linear_api.margins(plant, overrides=[*VERIFY_OVERRIDES, *tuned]),
+        linear_api.margins(plant, overrides=[*VERIFY_OVERRIDES, *first], result=track, time=TRACK_TIME),
+        linear_api.margins(plant, overrides=[*VERIFY_OVERRIDES, *first, *tuned], result=track, time=TRACK_TIME),
+        track,
     )
 
 
@@ -153,38 +183,37 @@ def jitter_figures(plant: Plant, study: Study) -> dict[str, tuple[float, float]]
     whole = environment()
     out = {}
     for angle, sets in zip(ARRAY_ANGLES_DEG, operating_points()):
-        op = linear_api.operating_point(plant, [*VERIFY_OVERRIDES, *sets])
-        tuned = replace(op, p=study.tuning.tuned_vector(plant))
         out[f"array {angle:g} deg"] = tuple(
-            ft.sampled_jitter(plant, o, SIGNAL, whole, weight).value for o in (op, tuned)
+            ft.sampled_jitter(plant, study.point(plant, sets, tuned), SIGNAL, whole, weight).value
+            for tuned in (False, True)
         )
-    op = linear_api.operating_point(plant, [*VERIFY_OVERRIDES, *operating_points()[0]])
-    tuned = replace(op, p=study.tuning.tuned_vector(plant))
+    points = [study.point(plant, operating_points()[0], tuned) for tuned in (False, True)]
     for line in whole.lines:
         alone = env.Environment(lines=(line,))
         out[f"MLS {line.frequency:.3g} Hz"] = tuple(
-            ft.sampled_jitter(plant, o, SIGNAL, alone, weight).value for o in (op, tuned)
+            ft.sampled_jitter(plant, o, SIGNAL, alone, weight).value for o in points
         )
     return out
 
 
 def _los(plant: Plant, sets: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(t, HALOE's line of sight `SIGNAL`, rad) of `VERIFY_SCENARIO` with ``sets``, `VERIFY_DURATION` s."""
-    sc = models.scenario(VERIFY_SCENARIO, None, [*VERIFY_OVERRIDES, *sets], VERIFY_DURATION)
+    """(t, HALOE's line of sight `SIGNAL`, rad) over `VERIFY_WINDOW` of `VERIFY_SCENARIO` with ``sets``."""
+    sc = models.scenario(VERIFY_SCENARIO, None, [*VERIFY_OVERRIDES, *sets], VERIFY_WINDOW[1])
     x0, u, p = trajectory_sensitivity.scenario_start(plant, sc, "rpe_rms", 2.0, None)
     row = trajectory_sensitivity.signal_row(plant, SIGNAL, x0, plant.discrete.nominal(), u, p)
     run = models.simulate(plant, sc)
-    return run.time, run.y @ row
+    keep = run.time >= VERIFY_WINDOW[0]
+    return run.time[keep], run.y[keep] @ row
 
 
 def verify(plant: Plant, study: Study) -> dict[str, tuple[float, float, float, float]]:
     """The tuning checked in the time domain, at the array angles 0 and 90 deg: `VERIFY_SCENARIO` (the MLS
-    scan and the attitude loops, the other payloads off) simulated with and without the scan (its
-    ``mls_scan.axis0.scale`` 0), before and after. The scan's jitter is the RPE (2 s) of the difference of
-    the two lines of sight (the loops are linear at this scale: the difference is the scan's response, with
-    the real kinematic steps; the rewinds at 58 s are outside the run); the whole run's RPE includes the
-    settling from rest to the constant gravity-gradient pitch torque, which no line models.
-    Returns {label: (scan RPE before, after, whole-run RPE before, after)}, rad."""
+    scan, HALOE and the attitude loops, the other payloads off) simulated with and without the scan (its
+    ``mls_scan.axis0.scale`` 0), before and after, over `VERIFY_WINDOW` (HALOE tracking the sun). The scan's
+    jitter is the RPE (2 s) of the difference of the two lines of sight (the real kinematic steps, the
+    sensor's quantisation and the stepper's pulses: the difference is the scan's response as far as the
+    pulse trains of the two runs agree); the whole window's RPE includes HALOE's tracking and its pulses.
+    Returns {label: (scan RPE before, after, whole-window RPE before, after)}, rad."""
     weight_window = 2.0
     tuned = [f"{lab}={v!r}" for lab, v in zip(study.tuning.tuning.labels, study.tuning.tuning.tuned)]
     out = {}
