@@ -203,7 +203,7 @@ def test_bad_sensor_labels_are_user_errors(two_sensor, compile_plant, capsys):
         margins.margins(two_sensor, op, ["bus.nothing[0]"])
     with pytest.raises(PlantError, match="no sampled block reads"):
         margins.margins(two_sensor, op, ["bus.position"])
-    # unknown; read by no block; read through a quantiser and a mode logic only (no loop)
+    # unknown; read by no block; read through a quantiser into a mode logic whose gain on it is zero at night (no loop)
     for label in ("bus.nothing", "haloe.los", "haloe.sun[2]"):
         assert main(["margins", "--generated", str(GENERATED), "--loop", label, "--quiet"]) == 2
         err = capsys.readouterr().err.strip()

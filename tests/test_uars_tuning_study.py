@@ -106,3 +106,18 @@ def test_haloes_fine_track_loop_is_closed_through_the_surrogates(uars_plant):
     assert disk.value == pytest.approx(command.disk_margin, rel=1e-9)
     # the envelope theorem at the refined maximiser; central differences with the maximum re-sought
     assert disk.derivative[0] == pytest.approx((disk_at(step) - disk_at(-step)) / (2 * step), rel=1e-6)
+
+
+def test_a_tuned_mode_gain_is_printed_as_its_modes_matrix(uars_plant):
+    """The TOML of a tuned ``mode_gain`` entry: the matrix of its mode (outputs x inputs), as the
+    description's ``[block.mode_gain]`` table holds it, not the stacked parameter."""
+    labels = ("acs.gain[4]", tuning.FINE_TRACK_GAIN)
+    tuned = ft.FrequencyTuneResult(
+        labels, np.array([186.6, -25464.8]), np.array([200.0, -27272.5]), 1.0, 0.5, (), (), (), "ok", 3, True
+    )
+    text = linear_api.FrequencyTuning(tuning.SIGNAL, "rpe", tuned, None, None).toml(uars_plant).splitlines()
+    assert text[0].startswith("gain = [[98.4, 0, 0, 2756, 0, 0], [0, 200, 0, 0, 5224, 0], [0, 0, 232.9,")
+    assert text[1] == (
+        "rise_track = [[0, 12732.4, 0, 0, 0, 0], [0, 0, 0, -27272.5, 0, 0]]   # in [block.mode_gain] of the "
+        "table named 'haloe_control'"
+    )

@@ -832,23 +832,33 @@ def sensed_maps(plant: Plant, op: linear.OperatingPoint) -> SensedMaps:
     return SensedMaps(*(tuple(m[i] for m in jac) for i in range(4)))
 
 
-def sensors(plant: Plant, sensed: SensedMaps) -> list[Break]:
+def sensors(plant: Plant, sensed: SensedMaps, maps: linear.TickMaps) -> list[Break]:
     """Every sensor in a closed loop: a plant output that a sampled block reads, whose reading changes
-    the update (a non-zero column of Fd at a firing tick: not only through a quantiser or a mode logic)
-    and depends on the plant's state."""
+    the update at a firing tick in a way that reaches the plant (`_acts`) and depends on the plant's
+    state."""
     out = []
     for brk in sensor_breaks(plant, list(_readers(plant))):
-        if _acts(sensed, brk):
+        if _acts(sensed, brk, maps):
             out.append(brk)
     return out
 
 
-def _acts(sensed: SensedMaps, brk: Break) -> bool:
+def _acts(sensed: SensedMaps, brk: Break, maps: linear.TickMaps) -> bool:
     """Whether the sensor break ``brk`` is in a loop: its reading depends on the plant's state and changes
-    the update at a firing tick."""
+    discrete states at a firing tick from which, through the updates (Fz) of the ticks after, a state
+    that drives the plant (a non-zero column of Bdz) is reached (not through a mode logic whose gain on
+    it is zero in its mode: a quantiser's held output read by nothing else is not a loop)."""
     fires = range(0, len(sensed.Fd), brk.ticks)
-    changes = any(np.any(sensed.Fd[j][:, list(brk.readings)] != 0) for j in fires)
-    return changes and any(np.any(sensed.Rx[j][brk.index] != 0) for j in fires)
+    drives = np.any(maps.Bdz != 0, axis=0)
+    reached = np.zeros(drives.size, bool)
+    for j in fires:
+        reached |= np.any(sensed.Fd[j][:, list(brk.readings)] != 0, axis=1)
+    for _ in range(drives.size):  # the states the changed ones feed, tick after tick, to a fixed point
+        grown = reached | np.any(np.logical_or.reduce([f[:, reached] != 0 for f in maps.Fz]), axis=1)
+        if np.array_equal(grown, reached):
+            break
+        reached = grown
+    return bool(np.any(reached & drives)) and any(np.any(sensed.Rx[j][brk.index] != 0) for j in fires)
 
 
 @dataclass(frozen=True)
@@ -951,17 +961,17 @@ def margins(
     cuts = [] if loops is None else loop_breaks(plant, loops)
     sensed = sensed_maps(plant, op) if at_sensors or any(b.sensor for b in cuts) else None
     if at_sensors:
-        cuts += [b for b in sensors(plant, sensed) if b.label not in {c.label for c in cuts}]
+        cuts += [b for b in sensors(plant, sensed, maps) if b.label not in {c.label for c in cuts}]
     elif loops is None:
         cuts = actuators(plant, maps)
     if not cuts:
         what = "sensor output" if at_sensors else "block output acts on the plant"
         raise PlantError(f"{plant.name}: no {what} in a closed loop: no loop to break")
     for b in cuts:
-        if b.sensor and not _acts(sensed, b):
+        if b.sensor and not _acts(sensed, b, maps):
             raise PlantError(
-                f"{b.label}: its readings do not change the update or do not depend on the plant's state "
-                "(read through a quantiser or a mode logic only): no loop to break there"
+                f"{b.label}: its readings do not change a command to the plant or do not depend on the plant's "
+                "state (read through a mode logic whose gain on it is zero in its mode): no loop to break there"
             )
         if not b.sensor and not np.any(maps.Bdz[:, b.index] != 0):
             raise PlantError(f"{b.label} does not act on the plant (it drives no plant input): no loop to break")

@@ -317,14 +317,25 @@ class FrequencyTuning:
 
     def toml(self, plant: Plant) -> str:
         """The tuned parameters as TOML keys to put in the description (the whole parameter: a block's
-        matrix by rows of its output, stored by columns)."""
+        matrix by rows of its output, stored by columns; a mode logic's ``mode_gain`` as the matrices of
+        the modes tuned, in its ``[block.mode_gain]`` table)."""
         lines = []
+        modes = {b.name: b.modes for b in plant.blocks}
         for name in dict.fromkeys(lab.partition("[")[0] for lab in self.tuning.labels):
             owner, _, key = name.rpartition(".")
             sl = plant.parameters.index(name)
             values = self.tuned_vector(plant)[sl] if isinstance(sl, slice) else [self.tuned_vector(plant)[sl]]
             out = plant.discrete.index(f"{owner}.output") if f"{owner}.output" in plant.discrete else 0
             rows = out.stop - out.start if isinstance(out, slice) else 1
+            if key == "mode_gain" and modes.get(owner) and isinstance(sl, slice):
+                stacked = np.reshape(values, (len(modes[owner]) * rows, -1), order="F")
+                tuned = [plant.parameters.scalar_index(lab) - sl.start for lab in self.tuning.labels]
+                for m in sorted({(i % stacked.shape[0]) // rows for i in tuned if 0 <= i < len(values)}):
+                    text = ", ".join(
+                        "[" + ", ".join(f"{v:.10g}" for v in row) + "]" for row in stacked[m * rows : (m + 1) * rows]
+                    )
+                    lines.append(f"{modes[owner][m]} = [{text}]   # in [block.mode_gain] of the table named {owner!r}")
+                continue
             if len(values) == 1:
                 text = f"{values[0]:.10g}"
             elif rows > 1 and len(values) % rows == 0:
