@@ -29,9 +29,10 @@ The choices, as a spacecraft control engineer makes them (README, "The UARS tuni
   block gains act: the MLS scan's forward steps (one 8.23e-4 rad cycloid displacement in 1 s every
   2.048 s, reacting on the Instrument Module through the antenna's scan-axis inertia 21.7 kg m²) as its
   harmonic lines (`mls_scan_lines`), declared in the UARS description's ``[[environment]]``. The array
-  drive's step rate (6.9 Hz) and HALOE's and HRDI's stepper pulses lie above it, where the sampled loop
-  does not act (their flexible response is `JitterTerm`'s, not tuned here); the HGA and SSPP programs are
-  slow slews, not jitter.
+  drive's step rate (6.9 Hz) and HRDI's stepper pulses lie above it, where the sampled loop does not act
+  (their flexible response is `JitterTerm`'s, not tuned here); the HGA and SSPP programs are slow slews,
+  not jitter. The fine sensor's quantisation (q²/12) is not in it (the environment's inputs are plant
+  inputs): `verify` shows what that leaves out (README).
 """
 
 from __future__ import annotations
