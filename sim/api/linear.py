@@ -317,14 +317,25 @@ class FrequencyTuning:
 
     def toml(self, plant: Plant) -> str:
         """The tuned parameters as TOML keys to put in the description (the whole parameter: a block's
-        matrix by rows of its output, stored by columns)."""
+        matrix by rows of its output, stored by columns; a mode logic's ``mode_gain`` as the matrices of
+        the modes tuned, in its ``[block.mode_gain]`` table)."""
         lines = []
+        modes = {b.name: b.modes for b in plant.blocks}
         for name in dict.fromkeys(lab.partition("[")[0] for lab in self.tuning.labels):
             owner, _, key = name.rpartition(".")
             sl = plant.parameters.index(name)
             values = self.tuned_vector(plant)[sl] if isinstance(sl, slice) else [self.tuned_vector(plant)[sl]]
             out = plant.discrete.index(f"{owner}.output") if f"{owner}.output" in plant.discrete else 0
             rows = out.stop - out.start if isinstance(out, slice) else 1
+            if key == "mode_gain" and modes.get(owner) and isinstance(sl, slice):
+                stacked = np.reshape(values, (len(modes[owner]) * rows, -1), order="F")
+                tuned = [plant.parameters.scalar_index(lab) - sl.start for lab in self.tuning.labels]
+                for m in sorted({(i % stacked.shape[0]) // rows for i in tuned if 0 <= i < len(values)}):
+                    text = ", ".join(
+                        "[" + ", ".join(f"{v:.10g}" for v in row) + "]" for row in stacked[m * rows : (m + 1) * rows]
+                    )
+                    lines.append(f"{modes[owner][m]} = [{text}]   # in [block.mode_gain] of the table named {owner!r}")
+                continue
             if len(values) == 1:
                 text = f"{values[0]:.10g}"
             elif rows > 1 and len(values) % rows == 0:
@@ -345,6 +356,8 @@ class FrequencyTuning:
     def format(self, plant: Plant) -> str:
         t = self.tuning
         lines = [t.format().replace("objective", f"{self.metric} rms of {self.signal} (sampled loop, environment)", 1)]
+        if note := linear.surrogate_note(plant):
+            lines.append(note)
         if self.scenario is not None:
             lines.append(
                 f"time domain, scenario {self.scenario}: {self.metric} of {self.signal} {self.time_initial:.6g} -> "
@@ -414,6 +427,8 @@ def tune_frequency(
     operating_points: Iterable[Overrides] = (),
     robust: str = "worst",
     band: tuple[float, float] | None = None,
+    result: str | Path | Result | None = None,
+    time: float | None = None,
 ) -> FrequencyTuning:
     """Tune parameters (block gains, ...) to minimise a jitter metric of the sampled closed loop under a
     disturbance environment, subject to margin requirements: IPOPT on exact gradients
@@ -453,6 +468,9 @@ def tune_frequency(
         at every point.
     band : (float, float), optional
         (lower, upper) Hz: the requirements' and the reported margins' band (`margins`).
+    result, time : optional
+        Linearise at the state of a simulation result at ``time`` s (`operating_point`), every operating
+        point's overrides on top of it; default the nominal state.
 
     Returns
     -------
@@ -469,9 +487,11 @@ def tune_frequency(
     except ValueError as exc:
         raise UsageError(f"--metric {metric}: {exc}") from None
     reqs = [_requirement(r) for r in requirements]
-    op = operating_point(plant, overrides, command="tune --domain frequency")
+    if result is not None:
+        result = _result(result)  # read once for every point
+    op = operating_point(plant, overrides, result, time, "tune --domain frequency")
     extra = [list(_override_list(overrides)) + list(_override_list(o)) for o in operating_points]
-    points = [operating_point(plant, o, command="tune --domain frequency") for o in extra] or [op]
+    points = [operating_point(plant, o, result, time, "tune --domain frequency") for o in extra] or [op]
     radii = []
     for k, point in enumerate(points):
         start = stability.margins(plant, point, sorted({r.loop for r in reqs}) or None, _band(band))
