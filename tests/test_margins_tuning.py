@@ -148,7 +148,11 @@ def test_tuning_maximises_a_disk_margin_under_a_peak_requirement(pd_plant):
         [ft.MarginTerm("acs.output[0]", "disk_margin", -1.0)],
         [ft.Requirement("acs.output[0]", "peak_complementary", 1.3)],
     )
-    assert result.status == "Solve_Succeeded" and result.met and result.feasible_start
+    # IPOPT stops at its acceptable level when the last steps reach the margin's evaluation noise (~1e-12):
+    # whether it reports "succeeded" depends on round-off (main 20e90cb, this venv: acceptable, 49
+    # iterations); optimality is checked below instead (kp on its bound, the margin stationary in kd)
+    assert result.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert result.met and result.feasible_start
     assert result.objective_tuned < result.objective_initial - 0.2
     assert result.tuned[0] == pytest.approx(-0.5, abs=1e-6)
     tuned = dataclasses.replace(op, p=op.p.copy())

@@ -218,7 +218,10 @@ def _plant_matrices(plant: Plant, op: OperatingPoint, S: np.ndarray) -> list[np.
     """A, Bz, Bu, and S Cx, S Dz, S Du for the selection S of output components."""
     cont, _ = _jacobian_fns(plant)
     rows = np.flatnonzero(np.any(S != 0, axis=0))
-    C = _output_jacobian(plant, tuple(int(i) for i in rows))(op.t, op.x, op.zd, op.u, op.p)
+    if rows.size == 0:  # no output asked (the closed loop's tick maps): no outputs graph to expand
+        C = [np.zeros((0, t.size)) for t in (plant.states, plant.discrete, plant.inputs)]
+    else:
+        C = _output_jacobian(plant, tuple(int(i) for i in rows))(op.t, op.x, op.zd, op.u, op.p)
     return [np.array(m) for m in cont(op.t, op.x, op.zd, op.u, op.p)] + [S[:, rows] @ np.array(m) for m in C]
 
 

@@ -73,7 +73,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 
 import casadi as ca
 import numpy as np
@@ -302,23 +302,29 @@ class _Part:
     lam: np.ndarray
     cv: np.ndarray | None  # C V
     vb: np.ndarray | None  # V⁻¹ B
+    residues: np.ndarray | None  # (n, m, m): the residue (C v_k)(w_k B) of each mode
 
     @classmethod
-    def of(cls, T, B, C) -> _Part:
-        lam, V = np.linalg.eig(T)
+    def of(cls, T, B, C, eig=None) -> _Part:
+        """``eig``: (λ, V) of ``T`` if known."""
+        lam, V = np.linalg.eig(T) if eig is None else eig
         if T.shape[0] and np.linalg.cond(V) < _MAX_CONDITION:
-            return cls(T, B, C, lam, C @ V, np.linalg.solve(V, B))
-        return cls(T, B, C, lam, None, None)
+            cv, vb = C @ V, np.linalg.solve(V, B)
+            return cls(T, B, C, lam, cv, vb, cv.T[:, :, None] * vb[:, None, :])
+        return cls(T, B, C, lam, None, None, None)
 
     def channels(self, sl: slice) -> _Part:
-        cv, vb = (None, None) if self.cv is None else (self.cv[sl], self.vb[:, sl])
-        return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, cv, vb)
+        if self.cv is None:
+            return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, None, None, None)
+        return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, self.cv[sl], self.vb[:, sl], self.residues[:, sl, sl])
 
     def __call__(self, z: np.ndarray, dt: float) -> np.ndarray:
+        p, m = self.C.shape[0], self.B.shape[1]
         if self.T.shape[0] == 0:
-            return np.zeros((z.size, self.C.shape[0], self.B.shape[1]), complex)
-        if self.cv is not None:
-            return (self.cv[None] * (1.0 / (z[:, None] - self.lam))[:, None, :]) @ self.vb
+            return np.zeros((z.size, p, m), complex)
+        if self.residues is not None:  # Σ_k residue_k / (z - λ_k): one matrix product over the grid
+            n = self.lam.size
+            return ((1.0 / (z[:, None] - self.lam)) @ self.residues.reshape(n, p * m)).reshape(z.size, p, m)
         return linear._solved(self.T, self.B, self.C, z)  # batched LU solves: exact for a defective block
 
     def visible(self, scale: float) -> bool:
@@ -351,12 +357,14 @@ class _Response:
 
     @classmethod
     def of(cls, A, B, C, D, dt: float, loop: bool) -> _Response:
-        _, (d, _) = linalg.matrix_balance(A, permute=False, separate=True)
-        stable, rest = _split(A * (1 / d)[:, None] * d, B / d[:, None], C * d, lambda z: abs(z) < _EDGE)
-        visible = rest.visible(np.linalg.norm(C * d) * np.linalg.norm(B / d[:, None]))
+        modes = _stable_modes(_ByValue(A))
+        B, C = B / modes.d[:, None], C * modes.d
+        stable, rest = _parts(modes.T, modes.U, modes.X, B, C, modes.eig)
+        visible = rest.visible(np.linalg.norm(C) * np.linalg.norm(B))
+        lam = np.concatenate([stable.lam, rest.lam])  # every eigenvalue of A
         if not visible:
             rest = _Part.of(np.zeros((0, 0)), np.zeros((0, B.shape[1])), np.zeros((C.shape[0], 0)))
-        return cls(D, dt, loop, stable, rest, np.linalg.eigvals(A), visible)
+        return cls(D, dt, loop, stable, rest, lam, visible)
 
     def channels(self, sl: slice) -> _Response:
         """The same system restricted to the inputs and outputs ``sl`` (no new decomposition)."""
@@ -374,7 +382,9 @@ class _Response:
         """(n_theta, m, m) sensitivity at z = exp(jθ)."""
         z = np.exp(1j * np.atleast_1d(np.asarray(theta, float)))
         with np.errstate(divide="ignore", invalid="ignore"):
-            H = self.stable(z, self.dt) + self.rest(z, self.dt) + self.D
+            H = self.stable(z, self.dt) + self.D
+            if self.rest.T.shape[0]:
+                H += self.rest(z, self.dt)
         eye = np.eye(self.D.shape[0])
         if self.loop:
             S = np.linalg.inv(eye + np.where(np.isfinite(H), H, 0.0))
@@ -407,16 +417,67 @@ class _Response:
 def _split(A: np.ndarray, B: np.ndarray, C: np.ndarray, first) -> tuple[_Part, _Part]:
     """C (zI - A)⁻¹ B as the sum of two decoupled parts: the eigenvalues z with ``first(z)`` and the
     others, by an ordered real Schur form and a Sylvester equation (`linear.SchurSplit`)."""
+    T, U, X = _ordered_schur(A, first)
+    return _parts(T, U, X, B, C)
+
+
+def _ordered_schur(A: np.ndarray, first) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, U, X): A = U T Uᵀ, real Schur form with the eigenvalues z with ``first(z)`` first (ns of them),
+    X (ns, n - ns) solving T11 X - X T22 = T12, which decouples the two diagonal blocks."""
     T, U, ns = linalg.schur(A, output="real", sort=lambda re, im: bool(first(complex(re, im))))
     X = (
         linalg.solve_sylvester(T[:ns, :ns], -T[ns:, ns:], T[:ns, ns:])
         if 0 < ns < T.shape[0]
         else np.zeros((ns, T.shape[0] - ns))
     )
+    return T, U, X
+
+
+def _parts(T, U, X, B, C, eig=(None, None)) -> tuple[_Part, _Part]:
+    """The two decoupled parts of C (zI - U T Uᵀ)⁻¹ B (`_ordered_schur`); ``eig``: (λ, V) of each diagonal
+    block if known."""
+    ns = X.shape[0]
     bt, ct = U.T @ B, C @ U  # Q = U [[I, -X], [0, I]]: Q⁻¹ B, C Q
-    return _Part.of(T[:ns, :ns], bt[:ns] + X @ bt[ns:], ct[:, :ns]), _Part.of(
-        T[ns:, ns:], bt[ns:], ct[:, ns:] - ct[:, :ns] @ X
+    return _Part.of(T[:ns, :ns], bt[:ns] + X @ bt[ns:], ct[:, :ns], eig[0]), _Part.of(
+        T[ns:, ns:], bt[ns:], ct[:, ns:] - ct[:, :ns] @ X, eig[1]
     )
+
+
+class _ByValue:
+    """An array as a cache key, hashed and compared by its values."""
+
+    def __init__(self, a: np.ndarray) -> None:
+        self.a = a
+        self._hash = hash((a.shape, a.tobytes()))
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _ByValue) and self.a.shape == other.a.shape and np.array_equal(self.a, other.a)
+
+
+@dataclass(frozen=True)
+class _StableModes:
+    """A balanced (D⁻¹ A D, D = diag(d)) and split by `_ordered_schur` into its strictly stable modes and
+    the rest, with (λ, V) of both diagonal blocks: what `_Response.of` needs of A whatever B and C."""
+
+    d: np.ndarray
+    T: np.ndarray
+    U: np.ndarray
+    X: np.ndarray
+    eig: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@lru_cache(maxsize=2)
+def _stable_modes(A: _ByValue) -> _StableModes:
+    """`_StableModes` of the lifted closed loop ``A``, kept for the last two: the breaks at the actuators and
+    at the sensors of one loop have the same A (the monodromy matrix), and `margins` at both decomposes it
+    once."""
+    _, (d, _) = linalg.matrix_balance(A.a, permute=False, separate=True)
+    T, U, X = _ordered_schur(A.a * (1 / d)[:, None] * d, lambda z: abs(z) < _EDGE)
+    ns = X.shape[0]
+    return _StableModes(d, T, U, X, (np.linalg.eig(T[:ns, :ns]), np.linalg.eig(T[ns:, ns:])))
 
 
 def _light_modes(sens: _Response, A: np.ndarray, names: list[str], seen: bool = True) -> tuple[LoopMode, ...]:
@@ -500,7 +561,8 @@ def _loop_eigs(s: np.ndarray) -> np.ndarray:
 
 def _tracked(sens: _Response, theta: float, near: complex) -> complex:
     """The eigenvalue ℓ of L(e^jθ) closest to ``near``."""
-    ell = _loop_eigs(np.linalg.eigvals(sens(theta)[0]))
+    S = sens(theta)[0]
+    ell = _loop_eigs(S[0] if S.shape == (1, 1) else np.linalg.eigvals(S))
     return complex(ell[np.argmin(np.abs(ell - near))])
 
 
@@ -545,10 +607,12 @@ def _refined_max(f, theta: np.ndarray, values: np.ndarray) -> tuple[float, float
 
 
 def _sigma_max(S: np.ndarray) -> np.ndarray:
-    """σ̄ of each matrix of a stack (|S| of 1 x 1 ones, without an SVD each)."""
+    """σ̄ of each matrix of a stack: |S| of 1 x 1 ones; else the square root of the largest eigenvalue of
+    SᴴS (Hermitian: half the time of an SVD each; its absolute error eps σ̄² is a relative eps in σ̄²)."""
     if S.shape[-2:] == (1, 1):
         return np.abs(S[..., 0, 0])
-    return np.linalg.norm(S, ord=2, axis=(-2, -1))
+    gram = np.conj(np.swapaxes(S, -1, -2)) @ S
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(gram)[..., -1], 0.0))
 
 
 def _analyse(
@@ -729,7 +793,7 @@ def breaks(plant: Plant, labels) -> list[Break]:
                 f"{', '.join(f'{b}.output' for b in ticks)})"
             )
         idx = plant.discrete.index(label)
-        names = plant.discrete.scalar_labels()
+        names = _scalars(plant, "discrete")
         for i in [idx] if isinstance(idx, int) else range(idx.start, idx.stop):
             out.append(Break(names[i], i, ticks[block]))
     return out
@@ -746,6 +810,14 @@ def loop_breaks(plant: Plant, labels) -> list[Break]:
     return [b for label in labels for b in (breaks if _is_actuator(label) else sensor_breaks)(plant, [label])]
 
 
+@cache
+def _scalars(plant: Plant, table: str) -> tuple[str, ...]:
+    """The scalar labels of the plant's ``table`` ("states", "discrete", "outputs"), expanded once (UARS's
+    outputs: 3 ms a call)."""
+    return tuple(getattr(plant, table).scalar_labels())
+
+
+@cache
 def _readers(plant: Plant) -> dict[str, list[tuple[int, str, int]]]:
     """Sensor label -> its readings (index in ``sensed_update``'s readings, block, period in base ticks),
     in manifest block order: the readings of plant outputs (not of another block's signals)."""
@@ -764,7 +836,7 @@ def _scalar_output(plant: Plant, label: str) -> str:
     """The output table's own label of the scalar output ``label`` (``orbit.shadow[0]`` of a size-1 signal
     is ``orbit.shadow``)."""
     idx = plant.outputs.index(label)
-    return plant.outputs.scalar_labels()[idx if isinstance(idx, int) else idx.start]
+    return _scalars(plant, "outputs")[idx if isinstance(idx, int) else idx.start]
 
 
 def sensor_breaks(plant: Plant, labels) -> list[Break]:
@@ -780,7 +852,7 @@ def sensor_breaks(plant: Plant, labels) -> list[Break]:
                 f"{', '.join(readers) or 'none'})"
             )
         idx = plant.outputs.index(label)
-        scalars = plant.outputs.scalar_labels()
+        scalars = _scalars(plant, "outputs")
         for name in [scalars[idx]] if isinstance(idx, int) else scalars[idx]:
             if name not in readers:
                 raise PlantError(
@@ -981,7 +1053,7 @@ def margins(
         sigma_s[b.label], sigma_t[b.label] = _sigma_max(S[:, sl, sl]), _sigma_max(eye[sl, sl] - S[:, sl, sl])
     alpha, w_alpha = _multi_loop_disk(sens, theta, S, sizes) if together else (math.nan, math.nan)
     rho = float(np.max(np.abs(sens.lam), initial=0.0))
-    names = plant.states.scalar_labels() + plant.discrete.scalar_labels()
+    names = _scalars(plant, "states") + _scalars(plant, "discrete")
     light = _light_modes(sens, H.A, names)
     w_lo, w_hi = theta[0] / H.dt, theta[-1] / H.dt
     # excluded: every nearly undamped mode outside the band that the spectral radius would count, whether
