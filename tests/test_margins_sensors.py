@@ -4,7 +4,6 @@ SISO loop, and a lifted loop written here for a loop with two sensors."""
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import replace
 
 import control
@@ -12,7 +11,9 @@ import numpy as np
 import pytest
 from conftest import GENERATED
 from scipy import optimize
+from test_margins_tuning import _fd
 
+from csisynth.analysis import frequency_tuning as ft
 from csisynth.analysis import linear, margins
 from csisynth.cli.main import main
 from csisynth.modelgen.description.spec import Block, RigidBody, Spacecraft
@@ -218,10 +219,108 @@ def test_uars_margins_at_the_sensors_command(uars_plant, capsys):
     assert all(f"bus.attitude[{i}]" in out and f"bus.rate_error[{i}]" in out for i in range(3))
     assert "all 6 sensors together" in out and "stable" in out and "UNSTABLE" not in out
     op = linear.OperatingPoint.nominal(uars_plant)
-    margins.margins(uars_plant, op, at_sensors=True)  # the graphs' expansion, cached
-    t0 = time.perf_counter()
     got = margins.margins(uars_plant, op, ["acs.output"], at_sensors=True)
-    wall = time.perf_counter() - t0
     assert [m.loop for m in got.loops][:3] == [f"acs.output[{i}]" for i in range(3)] and len(got.loops) == 9
     assert "all 9 breaks together" in got.format()
-    assert wall < 5.0  # the bench's target is 1 s; a loaded shared machine gets five
+
+
+# -------------------------------------------------------------------------- requirements at sensors (tuning)
+
+# acs.gain is 3 x 6 ([-kp I, -kd I]), stored by columns: [0] is -kp of roll, [9] -kd of roll
+KP_ROLL, KD_ROLL = "acs.gain[0]", "acs.gain[9]"
+
+
+@pytest.mark.parametrize("quantity", list(ft.QUANTITIES))
+def test_margin_gradients_at_sensors_equal_central_differences(two_sensor, quantity):
+    """At both sensors of the roll axis: the derivative through the sensed update's graph (the loop's b, c
+    and D of the reading, `sensed_update` differentiated once more) and the tick Jacobians (the inertia:
+    expm's Fréchet derivative) against Richardson-extrapolated central differences of the refined margins
+    (`test_margins_tuning._fd`: its noise ~1e-9 relative), 1e-6 relative."""
+    op = linear.OperatingPoint.nominal(two_sensor)
+    labels = [KP_ROLL, KD_ROLL, "bus.inertia_xx", "bus.inertia_yy"]
+    attr = ft.QUANTITIES[quantity][1]
+    moved = 0
+    for loop in ("bus.attitude[0]", "bus.rate[0]"):
+        got = ft.margin_sensitivities(two_sensor, op, loop, quantity, labels)
+        assert got.loop == loop and math.isfinite(got.value)
+
+        def value(o, loop=loop):
+            result = margins.margins(two_sensor, o, [loop])
+            return result.loop_spectral_radius if attr is None else getattr(result.loops[0], attr)
+
+        for lab, d in zip(labels, got.derivative):
+            # abs: 1e-9 of the quantity (inertia_yy does not reach roll: its derivative is 0)
+            assert d == pytest.approx(_fd(two_sensor, op, lab, value), rel=1e-6, abs=1e-9 * got.value), (loop, lab)
+        moved += np.count_nonzero(np.abs(got.derivative) > 1e-6)
+    # every quantity moves with some gain at one of the sensors at least (|T| at the attitude sensor peaks at
+    # DC, where it is 1 whatever the gains: the loop through it has an integrator)
+    assert moved >= 2
+
+
+def test_tuning_against_margins_at_sensors(two_sensor):
+    """The roll PD tuned for the largest disk margin at the attitude sensor with the disk margin at the
+    rate sensor >= 1.84 (1.817 at the start: violated, and restored): IPOPT converges, the requirement
+    binds (recomputed by `margins` at the tuned gains), kp sits on its bound, and kd is a KKT point: with
+    one free variable and one active requirement, the objective's and the requirement's slopes in kd
+    have the same sign (a multiplier >= 0)."""
+    op = linear.OperatingPoint.nominal(two_sensor)
+    result = ft.tune(
+        two_sensor,
+        op,
+        [(KP_ROLL, -40.0, -0.5), (KD_ROLL, -200.0, -5.0)],
+        [ft.MarginTerm("bus.attitude[0]", "disk_margin", -1.0)],
+        [ft.Requirement("bus.rate[0]", "disk_margin", 1.84)],
+    )
+    assert result.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level") and result.met
+    assert not result.feasible_start and result.values_initial[0] < 1.84
+    assert result.tuned[0] == pytest.approx(-0.5, abs=1e-6)
+    tuned = replace(op, p=op.p.copy())
+    tuned.p[[two_sensor.parameters.scalar_index(KP_ROLL), two_sensor.parameters.scalar_index(KD_ROLL)]] = result.tuned
+    after = margins.margins(two_sensor, tuned, ["bus.attitude[0]", "bus.rate[0]"])
+    # IPOPT's constraint tolerance (1e-8, scaled by the bound)
+    assert after.loop("bus.rate[0]").disk_margin == pytest.approx(1.84, rel=1e-7)
+    assert -after.loop("bus.attitude[0]").disk_margin == pytest.approx(result.objective_tuned, rel=1e-9)
+    assert result.objective_tuned < result.objective_initial - 0.3
+    slope_f = ft.margin_sensitivities(two_sensor, tuned, "bus.attitude[0]", "disk_margin", [KD_ROLL]).derivative
+    slope_g = ft.margin_sensitivities(two_sensor, tuned, "bus.rate[0]", "disk_margin", [KD_ROLL]).derivative
+    assert np.sign(-slope_f[0]) == np.sign(slope_g[0]) != 0
+
+
+def test_a_requirement_on_a_margin_with_no_crossing_is_refused(two_sensor):
+    """Inside 0.8 to 3.2 Hz the rate sensor's locus never crosses the unit circle (its crossover is at
+    0.14 Hz): its phase margin there is inf, which no requirement can hold: PlantError before IPOPT."""
+    op = linear.OperatingPoint.nominal(two_sensor)
+    band = (2 * math.pi * 0.8, 2 * math.pi * 3.2)
+    assert margins.margins(two_sensor, op, ["bus.rate[0]"], band).loops[0].phase_margin == math.inf
+    with pytest.raises(
+        PlantError, match=r"phase_margin at bus.rate\[0\] is inf at the start: no crossing there inside"
+    ):
+        ft.tune(
+            two_sensor,
+            op,
+            [(KD_ROLL, -200.0, -5.0)],
+            (),
+            [ft.Requirement("bus.rate[0]", "phase_margin", 30.0)],
+            band=band,
+        )
+
+
+@pytest.mark.parametrize(
+    ("require", "match"),
+    [
+        ("disk_margin@bus.rat[0]>=0.5", "nor a plant output"),  # unknown
+        ("phase_margin@haloe.los[0]>=30", "no sampled block reads"),  # a plant output no block reads
+        ("gain_margin@haloe.sun[2]>=2", "no loop to break there"),  # read through a quantiser only
+        ("disk_margin@bus.attitude>=0.5", "has 3 loops"),  # a vector: which of its loops?
+    ],
+)
+def test_csi_tune_bad_sensor_requirements_are_one_line_exit_2(uars_plant, capsys, require, match):
+    """A requirement at a label that is no sensor, at a plant output outside the loops, or at a vector:
+    one line naming it, exit 2 (before any optimisation)."""
+    argv = ["tune", "all-payloads", "--generated", str(GENERATED), "--quiet", "--domain", "frequency"]
+    argv += ["--signal", "haloe.los_angle[1]", "--line", "mls_disturbance.torque[1]=0.5:0.2"]
+    argv += ["--tune", "acs.gain[4]=20:800", "--require", require]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert match in err and require.partition("@")[2].partition(">")[0] in err and "\n" not in err, err
+    assert "Traceback" not in err

@@ -175,8 +175,10 @@ def test_bad_tuning_input_and_unstable_start(pd_plant):
         ft.tune(pd_plant, op, [(KP_ROLL, 1.0, 2.0)], margin)
     with pytest.raises(PlantError, match="unknown requirement"):
         ft.Requirement("acs.output[0]", "disk", 0.5)
-    with pytest.raises(PlantError, match="not a block output"):
-        ft.tune(pd_plant, op, [(KP_ROLL, -40.0, -0.5)], margin, [ft.Requirement("bus.rate", "disk_margin", 0.5)])
+    # a requirement is at one loop: an actuator or a sensor, scalar (`test_margins_sensors` for the others)
+    for loop, match in (("bus.rate", r"'bus.rate' has 3 loops"), ("bus.rat[0]", "nor a plant output")):
+        with pytest.raises(PlantError, match=match):
+            ft.tune(pd_plant, op, [(KP_ROLL, -40.0, -0.5)], margin, [ft.Requirement(loop, "disk_margin", 0.5)])
     # roll's gain margin is 2 J / (kd h) = 20.8: kd x 25 is past it
     p = op.p.copy()
     p[pd_plant.parameters.scalar_index(KD_ROLL)] *= 25

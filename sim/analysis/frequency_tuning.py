@@ -3,13 +3,17 @@
 Minimise Σ c_i σ_i(p), σ_i the RMS of an error index of a line-of-sight (or any) output under white
 noise at a disturbance input (`csisynth.analysis.sensitivity`: exact value and gradient of the
 flexible-mode response), subject to requirements on the stability margins of the sampled loop at
-named actuators (`csisynth.analysis.margins`): disk margin >= α, gain margin >= g, phase margin >= φ,
+named actuators or sensors (`csisynth.analysis.margins`): disk margin >= α, gain margin >= g, phase margin >= φ,
 |S| peak <= s, |T| peak <= t, the closed-loop spectral radius <= 1 - ε; and bounds. IPOPT through
 ``casadi.nlpsol`` (limited-memory Hessian) calls back into NumPy for values and gradients (`_Problem`).
 
 Gradients of the margins. With the loop at a single rate (hyper-period of one tick), the break at
 actuator k is H(z) = c (zI - Φ)⁻¹ b, Φ = [[Ad + Bdz Fx, Bdz Fz], [Fx, Fz]], b = [Bdz e_k; 0],
-c = [Fx, Fz]_k (`margins.lifted_break`), and S = 1 + H. Each quantity is the maximum over frequency
+c = [Fx, Fz]_k (`margins.lifted_break`), and S = 1 + H. At a sensor (a plant output read at the readings
+R, the break returning reading i) H(z) = c (zI - Φ)⁻¹ b + D with f = Fd 1_R the update's response to the
+perturbation, b = [Bdz f; f], c = [Rx, Rz]_i, D = Rd_i 1_R (`margins.SensedMaps`, from the graph
+``sensed_update``); their derivatives along each parameter come from that graph's Jacobians differentiated
+once more (`_sensed_derivatives`), and everything below holds with dH gaining dD. Each quantity is the maximum over frequency
 of |f(S(e^jθ))| (f = S - 1/2 for the disk margin α = 1/max|S - 1/2|, S or 1 - S for the peaks);
 at its maximiser θ* (refined by `margins`) the envelope theorem gives
 d max|f| / dp = Re(conj(f)/|f| f'(S) dH(θ*)), dH = c R dΦ R b + dc R b + c R db, R = (zI - Φ)⁻¹.
@@ -100,6 +104,16 @@ def _output_derivatives(plant: Plant, rows: tuple[int, ...]) -> ca.Function:
     return ca.Function("d_outputs", [t, x, zd, u, p, dp], [ca.jtimes(m, p, dp) for m in mats])
 
 
+@cache
+def _sensed_derivatives(plant: Plant) -> ca.Function:
+    """(t, tick, x, zd, u, p, dp) -> directional derivatives along dp of the sensed maps (Fd, Rx, Rz, Rd) of
+    `margins.SensedMaps`: the graph ``sensed_update``'s Jacobians (`margins`), differentiated once more."""
+    t, tick, x, zd, u, p = linear.sx_args(plant, "t", "tick")
+    dp = ca.SX.sym("dp", p.numel())
+    mats = margins._sensed_jacobians(plant)(t, tick, x, zd, u, p)
+    return ca.Function("d_sensed", [t, tick, x, zd, u, p, dp], [ca.jtimes(m, p, dp) for m in mats])
+
+
 def _check_single_rate(plant: Plant) -> None:
     if linear.hyper_period(plant) != 1:
         raise PlantError(
@@ -111,8 +125,9 @@ def _check_single_rate(plant: Plant) -> None:
 def margin_sensitivities(
     plant: Plant, op: linear.OperatingPoint, loop: str, quantity: str, parameters, band=None
 ) -> MarginSensitivity:
-    """The margin ``quantity`` (`QUANTITIES`) of the break at ``loop`` (a scalar held block output) and
-    its exact derivative with respect to ``parameters`` (labels) (module doc); ``band`` (lower, upper)
+    """The margin ``quantity`` (`QUANTITIES`) of the break at ``loop`` (a scalar held block output, an
+    actuator, or a scalar plant output a sampled block reads, a sensor: `margins.loop_breaks`) and its
+    exact derivative with respect to ``parameters`` (labels) (module doc); ``band`` (lower, upper)
     rad/s as in `margins.margins` (the quantity sought inside it, the excluded modes out of the spectral
     radius)."""
     if quantity not in QUANTITIES:
@@ -124,13 +139,18 @@ def margin_sensitivities(
 class _PointMargins:
     """What the margin gradients at one operating point share: the margins of the breaks at ``loops``
     together (each loop's the loop-at-a-time ones, the other loops closed; the spectral radius that of
-    the modes these breaks see), the tick maps and the tick Jacobians' derivatives along each parameter."""
+    the modes these breaks see), the tick maps, the sensed maps if a break is at a sensor, and per
+    parameter the tick Jacobians' derivatives (dAd, dBdz, dFx, dFz) and the sensed maps' (dFd, dRx, dRz,
+    dRd; None without a sensor)."""
 
     plant: Plant
     result: margins.Margins
     maps: linear.TickMaps
+    sensed: margins.SensedMaps | None
+    breaks: dict
     labels: tuple[str, ...]
     derivatives: tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], ...]
+    sensed_derivatives: tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None, ...]
 
     @classmethod
     def of(
@@ -140,44 +160,70 @@ class _PointMargins:
         _check_single_rate(plant)
         labels = tuple(parameters)
         cols = [plant.parameters.scalar_index(lab) for lab in labels]
-        margins.breaks(plant, list(loops))  # requirements are at actuators (their gradients): refuse a sensor
+        breaks = {loop: _one_break(plant, loop) for loop in loops}
         maps = linear.tick_maps(plant, op)
-        result = margins.margins(plant, op, list(loops), band, maps, together=False)
-        return cls(plant, result, maps, labels, tuple(_tick_derivatives(plant, op, maps, cols, directions)))
+        sensed = margins.sensed_maps(plant, op) if any(b.sensor for b in breaks.values()) else None
+        result = margins.margins(plant, op, list(loops), band, maps, together=False, sensed=sensed)
+        ticks = tuple(_tick_derivatives(plant, op, maps, cols, directions))
+        if sensed is None:
+            reads = (None,) * len(cols)
+        else:
+            dfun = _sensed_derivatives(plant)
+            reads = tuple(
+                tuple(np.array(m) for m in dfun(op.t, op.tick, op.x, op.zd, op.u, op.p, np.eye(op.p.size)[col]))
+                for col in cols
+            )
+        return cls(plant, result, maps, sensed, breaks, labels, ticks, reads)
+
+    def _channel(self, brk: margins.Break, dticks=None, dreads=None) -> tuple[np.ndarray, np.ndarray, float]:
+        """(b, c, D) of the break: H(z) = c (zI - Φ)⁻¹ b + D (`margins.lifted_break` at a single rate); with
+        ``dticks`` (dAd, dBdz, dFx, dFz) and ``dreads`` (dFd, dRx, dRz, dRd) of one parameter, their
+        derivatives (db, dc, dD) along it instead. An actuator k: b = [Bdz e_k; 0], c = [Fx, Fz]_k, D = 0.
+        A sensor read at the readings R, its value the reading i: with f = Fd 1_R (the update's response to
+        the perturbation), b = [Bdz f; f], c = [Rx, Rz]_i, D = Rd_i 1_R."""
+        maps, nz = self.maps, self.maps.Bdz.shape[1]
+        if dticks is None:
+            Bdz, Fx, Fz = maps.Bdz, maps.Fx[0], maps.Fz[0]
+        else:
+            _, Bdz, Fx, Fz = dticks
+        if not brk.sensor:
+            return np.concatenate([Bdz[:, brk.index], np.zeros(nz)]), np.concatenate([Fx, Fz], axis=1)[brk.index], 0.0
+        reads = list(brk.readings)
+        S = self.sensed
+        Fd, Rx, Rz, Rd = (S.Fd[0], S.Rx[0], S.Rz[0], S.Rd[0]) if dreads is None else dreads
+        f = Fd[:, reads].sum(axis=1)
+        if dreads is None:
+            b = np.concatenate([Bdz @ f, f])
+        else:  # d(Bdz f) = dBdz f + Bdz df, at the point's f and Bdz
+            b = np.concatenate([Bdz @ S.Fd[0][:, reads].sum(axis=1) + maps.Bdz @ f, f])
+        return b, np.concatenate([Rx, Rz], axis=1)[brk.index], float(Rd[brk.index, reads].sum())
 
     def sensitivity(self, loop: str, quantity: str) -> MarginSensitivity:
         """``quantity`` of the break at ``loop`` (one of the loops) and its derivative."""
         plant, maps, labels = self.plant, self.maps, self.labels
         if quantity == "spectral_radius":
             return self._radius(loop)
-        (brk,) = margins.breaks(plant, [loop])
+        brk = self.breaks[loop]
         m = self.result.loop(brk.label)
         _, attr, freq = QUANTITIES[quantity]
         value, omega = float(getattr(m, attr)), float(getattr(m, freq))
         if not math.isfinite(value) or not math.isfinite(omega):
             return MarginSensitivity(m.loop, quantity, value, labels, np.zeros(len(labels)))
-        k = brk.index
         Phi = maps.transition(0)
-        update = np.hstack([maps.Fx[0], maps.Fz[0]])
-        b = np.concatenate([maps.Bdz[:, k], np.zeros(maps.Bdz.shape[1])])
-        c = update[k]
+        b, c, D = self._channel(brk)
         z = np.exp(1j * omega * plant.base_tick)
         Rz = z * np.eye(Phi.shape[0]) - Phi
-        rb = np.linalg.solve(Rz, b)
-        cr = np.linalg.solve(Rz.T, c)
-        s = 1.0 + c @ rb
+        rb = _solve(Rz, b)
+        cr = _solve(Rz.T, c)
+        s = 1.0 + c @ rb + D
         ell = 1.0 / s - 1.0  # the loop transfer L = S⁻¹ - 1 at the crossing
         # dL/dθ at fixed p: dH/dθ = -j z c R² b, dL = -dH / S²
-        ell_theta = 1j * z * (c @ np.linalg.solve(Rz, rb)) / (s * s)
+        ell_theta = 1j * z * (c @ _solve(Rz, rb)) / (s * s)
         edge = abs(omega * plant.base_tick - math.pi) < 1e-9
-        nz = maps.Bz.shape[1]
         out = np.zeros(len(labels))
-        for i, (dAd, dBdz, dFx, dFz) in enumerate(self.derivatives):
-            Fx, Fz, Bdz = maps.Fx[0], maps.Fz[0], maps.Bdz
-            dPhi = np.block([[dAd + dBdz @ Fx + Bdz @ dFx, dBdz @ Fz + Bdz @ dFz], [dFx, dFz]])
-            db = np.concatenate([dBdz[:, k], np.zeros(nz)])
-            dc = np.hstack([dFx, dFz])[k]
-            dH = cr @ dPhi @ rb + dc @ rb + cr @ db
+        for i, (ticks, reads) in enumerate(zip(self.derivatives, self.sensed_derivatives)):
+            db, dc, dD = self._channel(brk, ticks, reads)
+            dH = cr @ _transition_derivative(maps, ticks) @ rb + dc @ rb + cr @ db + dD
             out[i] = _margin_derivative(quantity, value, s, ell, ell_theta, dH, edge)
         return MarginSensitivity(m.loop, quantity, value, labels, out)
 
@@ -191,13 +237,39 @@ class _PointMargins:
         z = complex(lam[np.argmin(np.abs(np.abs(lam) - value) + 1e-3 * (lam.imag < 0))])
         v, w = _eigenvector(Phi, z), _eigenvector(Phi.conj().T, np.conj(z))
         out = np.zeros(len(self.labels))
-        for i, (dAd, dBdz, dFx, dFz) in enumerate(self.derivatives):
-            Fx, Fz, Bdz = maps.Fx[0], maps.Fz[0], maps.Bdz
-            dPhi = np.block([[dAd + dBdz @ Fx + Bdz @ dFx, dBdz @ Fz + Bdz @ dFz], [dFx, dFz]])
-            dlam = (w.conj() @ dPhi @ v) / (w.conj() @ v)
+        for i, ticks in enumerate(self.derivatives):
+            dlam = (w.conj() @ _transition_derivative(maps, ticks) @ v) / (w.conj() @ v)
             out[i] = float(np.real(np.conj(z) / abs(z) * dlam))
-        (brk,) = margins.breaks(self.plant, [loop])
-        return MarginSensitivity(brk.label, "spectral_radius", float(value), self.labels, out)
+        return MarginSensitivity(self.breaks[loop].label, "spectral_radius", float(value), self.labels, out)
+
+
+def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """M⁻¹ b, M = zI - Φ. At a frequency on an eigenvalue of Φ, M is singular: z = 1 of the free motion that
+    no loop acts on (a translation), where a peak of |T| at the band's edge θ = 0 can be (|T(1)| = 1 for a
+    loop with an integrator in it); the break neither excites nor sees those modes (`margins` leaves them out
+    of H), and the minimum-norm solution leaves them out here too."""
+    try:
+        return np.linalg.solve(M, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(M, b, rcond=None)[0]
+
+
+def _one_break(plant: Plant, loop: str) -> margins.Break:
+    """The one scalar break at ``loop`` (an actuator or a sensor, `margins.loop_breaks`); PlantError for a
+    vector label (a requirement is at one loop)."""
+    found = margins.loop_breaks(plant, [loop])
+    if len(found) != 1:
+        raise PlantError(
+            f"{loop!r} has {len(found)} loops ({', '.join(b.label for b in found)}): a requirement is at one of them"
+        )
+    return found[0]
+
+
+def _transition_derivative(maps: linear.TickMaps, ticks) -> np.ndarray:
+    """dΦ of Φ = [[Ad + Bdz Fx, Bdz Fz], [Fx, Fz]] from (dAd, dBdz, dFx, dFz) of one parameter."""
+    dAd, dBdz, dFx, dFz = ticks
+    Fx, Fz, Bdz = maps.Fx[0], maps.Fz[0], maps.Bdz
+    return np.block([[dAd + dBdz @ Fx + Bdz @ dFx, dBdz @ Fz + Bdz @ dFz], [dFx, dFz]])
 
 
 def _eigenvector(A: np.ndarray, lam: complex) -> np.ndarray:
@@ -751,7 +823,9 @@ def tune(
     parameters are set in each): the requirements hold at every one, and the objective is their
     ``robust`` "worst" (largest) or "mean". With no ``terms`` the objective is 0 (a feasibility
     problem). ``band`` (lower, upper) rad/s: every margin quantity inside it (`margins.margins`).
-    Raises PlantError for unknown names, lower > upper, a start outside the bounds, or a start
+    Requirements are at actuators or sensors (`margin_sensitivities`). Raises PlantError for unknown names,
+    lower > upper, a start outside the bounds, a requirement at a loop that is none (a vector label, a
+    sensor outside the loops) or on a margin with no crossing at the start (inf), or a start
     whose loop is unstable at a point (no margin is a distance to instability there). A start violating
     a requirement is allowed (IPOPT restores feasibility) and reported (``feasible_start``)."""
     labels = tuple(b[0] for b in bounds)
@@ -783,6 +857,15 @@ def tune(
     scale = np.where(scale > 0, scale, 1.0)
     problems = [_Problem(plant, point, labels, tuple(terms), requirements, scale, band) for point in points]
     starts = [p.evaluate(x0 / scale) for p in problems]
+    for k, (_, _, values, _) in enumerate(starts):
+        for r, v in zip(requirements, values):
+            if not math.isfinite(v):
+                where = f" (operating point {k})" if len(points) > 1 else ""
+                raise PlantError(
+                    f"{r.quantity} at {r.loop} is {v:g} at the start{where}: no crossing there"
+                    + (" inside the band" if band is not None else "")
+                    + ", a requirement on it cannot be evaluated"
+                )
     fk = np.array([f for f, _, _, _ in starts])
     f_scale = float(np.max(np.abs(fk))) or 1.0
     worst = robust == "worst" and len(points) > 1

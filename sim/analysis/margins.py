@@ -1003,6 +1003,7 @@ def margins(
     maps=None,
     together: bool = True,
     at_sensors: bool = False,
+    sensed: SensedMaps | None = None,
 ) -> Margins:
     """Stability margins of the sampled closed loop at ``op``, broken at each break in ``loops`` (held
     block outputs, ``acs.output`` or ``acs.output[1]``, are actuators; plant outputs a sampled block
@@ -1011,7 +1012,8 @@ def margins(
     (`actuators`). Frequencies in rad/s; ``band`` (lower, upper) rad/s: margins,
     peaks and nearly undamped modes inside it only (module doc: "A frequency band"); ``maps``: the
     `linear.tick_maps` at ``op`` if known; ``together`` False: the loop-at-a-time margins only (the
-    multi-loop disk margin and the σ̄ peaks at all actuators NaN, no "all" curves: what tuning needs).
+    multi-loop disk margin and the σ̄ peaks at all actuators NaN, no "all" curves: what tuning needs);
+    ``sensed``: the `sensed_maps` at ``op`` if known.
 
     Raises PlantError for an unknown loop, a block output that does not act on the plant, a sensor
     outside the loops, an empty band, or an operating point off the hyper-period's start (multirate
@@ -1021,7 +1023,8 @@ def margins(
         raise PlantError(f"linearise a multirate loop at a tick that is a multiple of its hyper-period ({L} ticks)")
     maps = linear.tick_maps(plant, op) if maps is None else maps
     cuts = [] if loops is None else loop_breaks(plant, loops)
-    sensed = sensed_maps(plant, op) if at_sensors or any(b.sensor for b in cuts) else None
+    if sensed is None and (at_sensors or any(b.sensor for b in cuts)):
+        sensed = sensed_maps(plant, op)
     if at_sensors:
         cuts += [b for b in sensors(plant, sensed) if b.label not in {c.label for c in cuts}]
     elif loops is None:
