@@ -13,8 +13,8 @@ c = [Fx, Fz]_k (`margins.lifted_break`), and S = 1 + H. At a sensor (a plant out
 R, the break returning reading i) H(z) = c (zI - Φ)⁻¹ b + D with f = Fd 1_R the update's response to the
 perturbation, b = [Bdz f; f], c = [Rx, Rz]_i, D = Rd_i 1_R (`margins.SensedMaps`, from the graph
 ``sensed_update``); their derivatives along each parameter come from that graph's Jacobians differentiated
-once more (`_sensed_derivatives`), and everything below holds with dH gaining dD. Each quantity is the maximum over frequency
-of |f(S(e^jθ))| (f = S - 1/2 for the disk margin α = 1/max|S - 1/2|, S or 1 - S for the peaks);
+once more (`_sensed_derivatives`), and everything below holds with dH gaining dD. Each quantity is the
+maximum over frequency of |f(S(e^jθ))| (f = S - 1/2 for the disk margin α = 1/max|S - 1/2|, S or 1 - S for the peaks);
 at its maximiser θ* (refined by `margins`) the envelope theorem gives
 d max|f| / dp = Re(conj(f)/|f| f'(S) dH(θ*)), dH = c R dΦ R b + dc R b + c R db, R = (zI - Φ)⁻¹.
 dΦ, db, dc come from the derivatives of the Jacobians A, Bz (ode) and Fx, Fz (update) along each

@@ -435,7 +435,8 @@ def tune_frequency(
         Window Δt and stability time Ts, s.
     requirements : iterable of str or Requirement
         ``QUANTITY@LOOP>=BOUND`` / ``<=``: disk_margin, gain_margin, phase_margin (>=), peak_sensitivity,
-        peak_complementary, spectral_radius (<=). Without a spectral_radius one, the closed loop's
+        peak_complementary, spectral_radius (<=); LOOP a scalar actuator (``acs.output[1]``) or sensor
+        (``bus.rate_error[1]``), as in `margins`. Without a spectral_radius one, the closed loop's
         spectral radius is kept at most halfway from its start to 1 (the tuned loop stays stable).
     overrides : iterable of str or mapping, optional
         The operating point (`operating_point`), and the scenario's overrides for the check.

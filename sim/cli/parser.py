@@ -416,8 +416,8 @@ def _time_domain_commands(sub) -> None:
         default=[],
         metavar="QUANTITY@LOOP>=BOUND",
         help="--domain frequency: disk_margin@LOOP>=A, gain_margin@LOOP>=G (factor), phase_margin@LOOP>=DEG, "
-        "peak_sensitivity@LOOP<=S, peak_complementary@LOOP<=T, spectral_radius@LOOP<=R (LOOP a held block "
-        "output, as in 'csi margins'; repeatable)",
+        "peak_sensitivity@LOOP<=S, peak_complementary@LOOP<=T, spectral_radius@LOOP<=R (LOOP a scalar held "
+        "block output or a sensor, a scalar plant output a sampled block reads, as in 'csi margins'; repeatable)",
     )
     p.add_argument(
         "--at",
