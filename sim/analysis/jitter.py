@@ -31,13 +31,16 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy import integrate, linalg
-from scipy.interpolate import CubicSpline
-from scipy.ndimage import maximum_filter1d, minimum_filter1d
+from scipy import linalg
 
 from csisynth.lazy import lazy_module
 
 signal = lazy_module("scipy.signal")  # for welch only: 1.4 s of imports the other metrics do not need
+# the metrics' quadrature, spline and window filters: 0.3 s of imports (loaded 2 cores) that the analyses
+# importing this module for its weights (margins, tuning, the environment) do not need
+integrate = lazy_module("scipy.integrate")
+interpolate = lazy_module("scipy.interpolate")
+ndimage = lazy_module("scipy.ndimage")
 
 __all__ = [
     "ARCSEC_PER_RAD",
@@ -155,7 +158,7 @@ def _weighted_integral(omega: np.ndarray, f: np.ndarray, weight: Weight) -> floa
     fx = f[i] + frac * (f[i + 1] - f[i])
     pos = omega > 0
     if pos.sum() >= 2 and np.all(f[pos] > 0):
-        spline = CubicSpline(np.log(omega[pos]), np.log(f[pos]))
+        spline = interpolate.CubicSpline(np.log(omega[pos]), np.log(f[pos]))
         on = x >= omega[pos][0]
         fx[on] = np.exp(spline(np.log(x[on])))
     return float(integrate.simpson(fx * weight(x), x=x))
@@ -294,7 +297,7 @@ def _sliding_extrema(y: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """Max and min of every run of `size` consecutive samples (len(y) − size + 1 values), O(N)."""
     lo = size // 2  # ndimage puts the window for output i at [i − size//2, i − size//2 + size)
     hi = y.size - size + lo + 1
-    return maximum_filter1d(y, size)[lo:hi], minimum_filter1d(y, size)[lo:hi]
+    return ndimage.maximum_filter1d(y, size)[lo:hi], ndimage.minimum_filter1d(y, size)[lo:hi]
 
 
 def _window_moments(y: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
