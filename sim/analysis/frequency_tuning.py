@@ -3,8 +3,8 @@
 Minimise Σ c_i σ_i(p), σ_i the RMS of an error index of a line-of-sight (or any) output under white
 noise at a disturbance input (`csisynth.analysis.sensitivity`: exact value and gradient of the
 flexible-mode response), subject to requirements on the stability margins of the sampled loop at
-named actuators or sensors (`csisynth.analysis.margins`): disk margin >= α, gain margin >= g, phase margin >= φ,
-|S| peak <= s, |T| peak <= t, the closed-loop spectral radius <= 1 - ε; and bounds. IPOPT through
+named actuators or sensors (`csisynth.analysis.margins`): disk margin >= α, gain margin >= g, phase
+margin >= φ, |S| peak <= s, |T| peak <= t, the closed-loop spectral radius <= 1 - ε; and bounds. IPOPT through
 ``casadi.nlpsol`` (limited-memory Hessian) calls back into NumPy for values and gradients (`_Problem`).
 
 Gradients of the margins. With the loop at a single rate (hyper-period of one tick), the break at
@@ -14,8 +14,8 @@ R, the break returning reading i) H(z) = c (zI - Φ)⁻¹ b + D with f = Fd 1_R 
 perturbation, b = [Bdz f; f], c = [Rx, Rz]_i, D = Rd_i 1_R (`margins.SensedMaps`, from the graph
 ``sensed_update``); their derivatives along each parameter come from that graph's Jacobians differentiated
 once more (`_sensed_derivatives`), and everything below holds with dH gaining dD. Each quantity is the
-maximum over frequency of |f(S(e^jθ))| (f = S - 1/2 for the disk margin α = 1/max|S - 1/2|, S or 1 - S for the peaks);
-at its maximiser θ* (refined by `margins`) the envelope theorem gives
+maximum over frequency of |f(S(e^jθ))| (f = S - 1/2 for the disk margin α = 1/max|S - 1/2|, S or 1 - S
+for the peaks); at its maximiser θ* (refined by `margins`) the envelope theorem gives
 d max|f| / dp = Re(conj(f)/|f| f'(S) dH(θ*)), dH = c R dΦ R b + dc R b + c R db, R = (zI - Φ)⁻¹.
 dΦ, db, dc come from the derivatives of the Jacobians A, Bz (ode) and Fx, Fz (update) along each
 parameter (CasADi forward mode on their SX graphs) and, for Ad, Bdz = blocks of expm([[A, Bz], [0, 0]] h),
@@ -244,10 +244,10 @@ class _PointMargins:
 
 
 def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """M⁻¹ b, M = zI - Φ. At a frequency on an eigenvalue of Φ, M is singular: z = 1 of the free motion that
-    no loop acts on (a translation), where a peak of |T| at the band's edge θ = 0 can be (|T(1)| = 1 for a
-    loop with an integrator in it); the break neither excites nor sees those modes (`margins` leaves them out
-    of H), and the minimum-norm solution leaves them out here too."""
+    """M⁻¹ b, M = zI - Φ. M is singular at a frequency on an eigenvalue of Φ: z = 1 of a free motion no
+    loop acts on (a translation) at the band's edge θ = 0, where |T| can peak (|T(1)| = 1 for a loop with
+    an integrator in it). The break neither excites nor sees those modes (`margins` leaves them out of H),
+    and the minimum-norm solution leaves them out here too."""
     try:
         return np.linalg.solve(M, b)
     except np.linalg.LinAlgError:
