@@ -148,8 +148,9 @@ def test_tuning_maximises_a_disk_margin_under_a_peak_requirement(pd_plant):
         [ft.MarginTerm("acs.output[0]", "disk_margin", -1.0)],
         [ft.Requirement("acs.output[0]", "peak_complementary", 1.3)],
     )
-    # IPOPT ends at tol 1e-8 or, where round-off on this machine keeps it just above that, at its
-    # acceptable level (1e-6); the optimum is checked as a KKT point below either way
+    # IPOPT stops at its acceptable level when the last steps reach the margin's evaluation noise (~1e-12):
+    # whether it reports "succeeded" depends on round-off (main 20e90cb, this venv: acceptable, 49
+    # iterations); optimality is checked below instead (kp on its bound, the margin stationary in kd)
     assert result.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert result.met and result.feasible_start
     assert result.objective_tuned < result.objective_initial - 0.2
@@ -174,8 +175,10 @@ def test_bad_tuning_input_and_unstable_start(pd_plant):
         ft.tune(pd_plant, op, [(KP_ROLL, 1.0, 2.0)], margin)
     with pytest.raises(PlantError, match="unknown requirement"):
         ft.Requirement("acs.output[0]", "disk", 0.5)
-    with pytest.raises(PlantError, match="not a block output"):
-        ft.tune(pd_plant, op, [(KP_ROLL, -40.0, -0.5)], margin, [ft.Requirement("bus.rate", "disk_margin", 0.5)])
+    # a requirement is at one loop: an actuator or a sensor, scalar (`test_margins_sensors` for the others)
+    for loop, match in (("bus.rate", r"'bus.rate' has 3 loops"), ("bus.rat[0]", "nor a plant output")):
+        with pytest.raises(PlantError, match=match):
+            ft.tune(pd_plant, op, [(KP_ROLL, -40.0, -0.5)], margin, [ft.Requirement(loop, "disk_margin", 0.5)])
     # roll's gain margin is 2 J / (kd h) = 20.8: kd x 25 is past it
     p = op.p.copy()
     p[pd_plant.parameters.scalar_index(KD_ROLL)] *= 25
