@@ -119,6 +119,31 @@ def test_failure_writes_the_collected_block(tmp_path):
     np.testing.assert_array_equal(result.time, chunk(0, 8)[0])
 
 
+def test_failed_background_write_fails_the_run(tmp_path, monkeypatch):
+    """A block's write fails in the background thread (a full disk): the next append raises it, the
+    status names it, and the blocks written before it are read back."""
+    path, writes = tmp_path / "run.h5", []
+    write = ResultWriter._write
+
+    def full_disk(self, columns):
+        writes.append(len(columns[0][1]))
+        if len(writes) == 2:
+            raise OSError(28, "No space left on device")
+        write(self, columns)
+
+    monkeypatch.setattr(ResultWriter, "_write", full_disk)
+    with (
+        pytest.raises(OSError, match="No space left"),
+        ResultWriter(path, SIGNALS, METADATA, chunk_rows=16, block_bytes=1) as writer,
+    ):
+        for k in range(8):  # blocks of one 16-row chunk: the second one's write fails
+            writer.append(*chunk(16 * k, 16))
+    assert writes[:2] == [16, 16]
+    result = read_result(path)
+    assert result.metadata["status"] == "failed: OSError: [Errno 28] No space left on device"
+    np.testing.assert_array_equal(result.time, chunk(0, 16)[0])
+
+
 def test_append_rejects_bad_shapes_and_labels(tmp_path):
     with ResultWriter(tmp_path / "run.h5", SIGNALS, METADATA) as writer:
         t, values = chunk(0, 3)

@@ -15,7 +15,7 @@ from csisynth.runtime.scenario import named_scenario
 @pytest.mark.parametrize("block_bytes", [session.BLOCK_BYTES, 3 << 20])
 def test_streamed_file_equals_the_run_in_memory(uars_plant, tmp_path, monkeypatch, block_bytes):
     """mls-scan for 100 s (782 ticks, 3129 samples at four per tick): in one block, and in blocks of
-    three 256-row chunks (with a partial last block)."""
+    three chunks of at most 256 rows (241: the 3129 samples in 13 equal chunks), the last block partial."""
     monkeypatch.setattr(session, "BLOCK_BYTES", block_bytes)
     monkeypatch.setattr(session, "CHUNK_ROWS", 256 if block_bytes != session.BLOCK_BYTES else session.CHUNK_ROWS)
     plant = uars_plant

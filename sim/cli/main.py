@@ -6,6 +6,7 @@ one line on stderr); ``--debug`` shows the traceback.
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 import sys
@@ -29,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     module, _, function = args.target.partition(":")
     try:
         _check_outputs(args)
-        return getattr(importlib.import_module(f"csisynth.cli.{module}"), function)(args)
+        return _imported(f"csisynth.cli.{module}", function)(args)
     except UserError as exc:  # before RunFailure: a missing compiler is both
         if args.debug:
             raise
@@ -43,6 +44,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("csi: interrupted", file=sys.stderr)
         return 130
+
+
+def _imported(module: str, function: str):
+    """``module.function``, imported with the cyclic garbage collector paused: importing the runtime
+    (NumPy, SciPy, CasADi, h5py) makes some 10^5 objects, none of them garbage, and the collections
+    they set off took 0.04-0.06 s of a 1-s `csi simulate` (8 full passes of the second generation). The
+    objects the import made are then frozen (:func:`gc.freeze`): the collector passes over them no more."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return getattr(importlib.import_module(module), function)
+    finally:
+        if enabled:
+            gc.freeze()
+            gc.enable()
 
 
 def _check_outputs(args) -> None:

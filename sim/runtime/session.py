@@ -2,22 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import math
 from pathlib import Path
-
-from tqdm import tqdm
 
 from csisynth.runtime.plant import Plant
 from csisynth.runtime.results import ResultWriter, RunMetadata
 from csisynth.runtime.run import Stepper, Trajectory, tick_count
 from csisynth.runtime.scenario import Scenario
 
-PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar
-# rows per HDF5 chunk, and bytes of samples collected before a write: a few large writes (UARS: one
-# per 19 000 samples) instead of one per dataset and compiled chunk of ticks (measured 2.5x less CPU
-# for three orbits of mls-scan), in bounded memory (64 MiB)
+PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar (nor tqdm's import and monitor thread)
+# rows per HDF5 chunk at most (a run's chunks are of equal length, so that the last is not mostly
+# padding: mls-scan's 700 s, 21 877 samples, in six chunks of 3647 rows: 76 MB, not 85 MB in 4096-row
+# chunks), and bytes of samples collected before a write: a few large writes instead of one per dataset
+# and compiled chunk of ticks (measured 2.5x less CPU for three orbits of mls-scan), each in the
+# background while the run goes on (UARS: a block of one chunk, 12.7 MB), in bounded memory (two blocks)
 CHUNK_ROWS = 4096
-BLOCK_BYTES = 64 << 20
+BLOCK_BYTES = 16 << 20
 
 
 def run_scenario(
@@ -61,20 +63,31 @@ def run_scenario(
             out,
             signals,
             meta,
-            chunk_rows=min(CHUNK_ROWS, samples),  # a short run: one chunk of its length
+            chunk_rows=math.ceil(samples / math.ceil(samples / CHUNK_ROWS)),  # a short run: one chunk
             overwrite=overwrite,
             states=states,
             vectors=vectors,
             block_bytes=BLOCK_BYTES,
         ) as writer,
-        tqdm(
-            total=n_ticks, unit="tick", disable=not progress or n_ticks < PROGRESS_MIN_TICKS, desc=scenario.name
-        ) as bar,
+        _progress_bar(n_ticks, scenario.name, progress and n_ticks >= PROGRESS_MIN_TICKS) as update,
     ):
 
         def sink(t, y, x, zd):
             writer.append(t, {e.label: y[:, e.slice] for e in plant.outputs.entries}, {"x": x, "zd": zd})
 
-        traj = stepper.run(scenario.duration, x0=x0, u=u, p=p, sink=sink, progress=bar.update, keep=keep)
+        traj = stepper.run(scenario.duration, x0=x0, u=u, p=p, sink=sink, progress=update, keep=keep)
     log(f"{scenario.name}: {scenario.duration:g} s simulated ({stepper.settings.method}), {samples} samples -> {out}")
     return traj
+
+
+@contextlib.contextmanager
+def _progress_bar(ticks: int, name: str, shown: bool):
+    """``update(ticks done)`` of a tqdm bar on stderr while the block runs; None when not ``shown``,
+    and tqdm is not imported (10-20 ms, and the monitor thread its first bar starts)."""
+    if not shown:
+        yield None
+        return
+    from tqdm import tqdm  # noqa: PLC0415  (only when a bar is shown)
+
+    with tqdm(total=ticks, unit="tick", desc=name) as bar:
+        yield bar.update
