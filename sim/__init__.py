@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import importlib
 
+__version__ = "0.1.0"  # the one place of the version: pyproject.toml's is read from here (dynamic)
+
 __all__ = [
     "FrequencyResponse",
     "RunFailure",

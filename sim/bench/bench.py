@@ -443,11 +443,15 @@ def _linear(directory: str) -> dict:
 
 def _command_run(argv: list[str]) -> tuple[float, float, float]:
     """(wall s, peak RSS MB, CPU s: user and system, with its children's) of one `csi` process, its
-    output discarded; a failure raises."""
+    output discarded; a failure raises. The process may cache its modules' bytecode, as an installed
+    `csi` has it (pip compiles it at the install; an editable install's first run writes it, here
+    the untimed run): a PYTHONDONTWRITEBYTECODE in the bench's environment would have every timed
+    run compile csisynth's 30 modules anew (measured 0.05 s of `csi simulate` on an idle machine)."""
     csi = Path(sys.executable).with_name("csi")
     command = [str(csi)] if csi.is_file() else [sys.executable, "-m", "csisynth.cli.main"]
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
     t0 = time.perf_counter()
-    proc = subprocess.Popen([*command, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([*command, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage, not the bench's other children
     wall = time.perf_counter() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)

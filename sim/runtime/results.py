@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import datetime
 import difflib
-import importlib.metadata
 import json
 import logging
 import threading
@@ -47,6 +46,7 @@ import h5py
 import numpy as np
 from h5py import h5s
 
+import csisynth
 from csisynth.modelgen.contract.errors import OutputExists, UserError
 from csisynth.modelgen.contract.labels import Label
 
@@ -437,8 +437,5 @@ def _one_line(exc: BaseException) -> str:
 
 
 def csisynth_version() -> str:
-    """The installed csisynth version (stored with every result)."""
-    try:
-        return importlib.metadata.version("csisynth")
-    except importlib.metadata.PackageNotFoundError:
-        return "0+unknown"
+    """The csisynth version (stored with every result): ``csisynth.__version__``, the installed one."""
+    return csisynth.__version__
