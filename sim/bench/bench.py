@@ -446,7 +446,8 @@ def _command_run(argv: list[str]) -> tuple[float, float, float]:
     output discarded; a failure raises. The process may cache its modules' bytecode, as an installed
     `csi` has it (pip compiles it at the install; an editable install's first run writes it, here
     the untimed run): a PYTHONDONTWRITEBYTECODE in the bench's environment would have every timed
-    run compile csisynth's 30 modules anew (measured 0.05 s of `csi simulate` on an idle machine)."""
+    run compile csisynth's modules anew (28 for `csi simulate`: 0.05 s in its profile, 20-30 ms of CPU
+    in the processes' rusage on a loaded machine)."""
     csi = Path(sys.executable).with_name("csi")
     command = [str(csi)] if csi.is_file() else [sys.executable, "-m", "csisynth.cli.main"]
     env = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
