@@ -119,15 +119,15 @@ def test_failure_writes_the_collected_block(tmp_path):
     np.testing.assert_array_equal(result.time, chunk(0, 8)[0])
 
 
-def test_failed_background_write_fails_the_run(tmp_path, monkeypatch):
-    """A block's write fails in the background thread (a full disk): the next append raises it, the
-    status names it, and the blocks written before it are read back."""
+def test_failed_block_write_fails_the_run(tmp_path, monkeypatch):
+    """A block's write fails (a full disk): the append raises it, the status names it, and the blocks
+    written before it are read back."""
     path, writes = tmp_path / "run.h5", []
     write = ResultWriter._write
 
     def full_disk(self, columns):
         writes.append(len(columns[0][1]))
-        if len(writes) == 2:
+        if len(writes) >= 2:  # the disk stays full: the close's write of the block fails too
             raise OSError(28, "No space left on device")
         write(self, columns)
 

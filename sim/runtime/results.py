@@ -21,10 +21,10 @@ Readers take ``/committed_rows`` as the length of the run, so a writer killed at
 any moment leaves a file holding every row written: by default every row of
 every ``append`` that returned; with ``block_bytes`` the appends are collected
 and written in blocks of whole chunks (a few large writes instead of one per
-dataset and append: measured 3x faster for UARS), each by a background thread
-while the next is collected (the run's compiled loop releases the GIL, so the
-writes overlap it), and a kill loses at most the block being collected and the
-one being written.  The status attribute is a fixed-size string rewritten
+dataset and append: measured 3x faster for UARS), and a kill loses at most the
+block being collected (a run hands its chunks to the writer on a worker thread,
+:class:`csisynth.runtime.run.ChunkDelivery`, so the writes overlap the
+integration).  The status attribute is a fixed-size string rewritten
 in place at close, still in SWMR mode, so a kill at that moment leaves the file
 readable.  This covers a killed process (data handed to the OS survives it), not
 a power loss.
@@ -36,7 +36,6 @@ import datetime
 import difflib
 import json
 import logging
-import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -135,9 +134,8 @@ class ResultWriter:
         A constant vector's name ("u", "p") -> (values, scalar labels).
     block_bytes : int
         0: each append is written when it returns; else appends are collected in
-        memory blocks of about this many bytes (whole chunks, one at least), each
-        written by a background thread while the next one is collected: two blocks
-        in memory at most (the module doc).
+        memory blocks of about this many bytes (whole chunks, one at least) and
+        written block by block (the module doc).
 
     Use as a context manager: a normal exit records status "completed", an
     exception records "failed: <exception>" and keeps the data written so far.
@@ -222,21 +220,16 @@ class ResultWriter:
                 )
         self._committed = self._file.create_dataset("committed_rows", data=np.int64(0))
         self._rows = 0
-        # the block: one array per dataset (time, signals, states), filled up to _filled rows; the
-        # spare one is the block being written in the background (made when a second is needed)
+        # the block: one array per dataset (time, signals, states), filled up to _filled rows
         self._targets = [self._time, *self._datasets.values(), *self._states.values()]
-        self._block = self._new_block()
-        self._spare: list[np.ndarray] | None = None
+        self._block = [np.empty((self._block_rows, *ds.shape[1:])) for ds in self._targets] if self._block_rows else []
         self._filled = 0
-        self._writing: threading.Thread | None = None
-        self._failure: BaseException | None = None  # of the background write, raised in the caller's thread
         self._file.swmr_mode = True
         self._file.flush()
 
     @property
     def rows(self) -> int:
-        """Number of committed rows (with ``block_bytes``, the collected ones and those being written
-        are not yet)."""
+        """Number of committed rows (with ``block_bytes``, the collected ones are not yet)."""
         return self._rows
 
     def append(
@@ -268,8 +261,6 @@ class ResultWriter:
                 raise ValueError(f"state {name!r}: expected shape {(m, ds.shape[1])}, got {np.shape(states[name])}")
         if m == 0:
             return
-        if self._failure is not None:
-            self._wait()
         columns = [t, *rows.values(), *(states[k] for k in self._states)]
         if not self._block_rows:
             self._write(list(zip(self._targets, columns)))
@@ -284,33 +275,11 @@ class ResultWriter:
             if self._filled == self._block_rows:
                 self._write_block()
 
-    def _new_block(self) -> list[np.ndarray]:
-        return [np.empty((self._block_rows, *ds.shape[1:])) for ds in self._targets] if self._block_rows else []
-
     def _write_block(self) -> None:
-        """Hand the collected rows, if any, to a background thread that writes them (once the
-        previous block is written: its arrays become the block collected next)."""
+        """Write the collected rows, if any, and empty the block."""
         if self._filled:
-            self._wait()
-            columns = [(ds, block[: self._filled]) for ds, block in zip(self._targets, self._block)]
-            self._block, self._spare = self._spare or self._new_block(), self._block
+            self._write([(ds, block[: self._filled]) for ds, block in zip(self._targets, self._block)])
             self._filled = 0
-            self._writing = threading.Thread(target=self._write_in_background, args=(columns,), name="result-writer")
-            self._writing.start()
-
-    def _write_in_background(self, columns: list[tuple[h5py.Dataset, np.ndarray]]) -> None:
-        try:
-            self._write(columns)
-        except BaseException as exc:  # raised by _wait, in the thread that appends or closes
-            self._failure = exc
-
-    def _wait(self) -> None:
-        """Return once the block being written, if any, is; raise what its write raised."""
-        if self._writing is not None:
-            self._writing.join()
-            self._writing = None
-        if self._failure is not None:
-            raise self._failure
 
     def _write(self, columns: list[tuple[h5py.Dataset, np.ndarray]]) -> None:
         """Extend every dataset by the rows given, write them, then commit them (the module doc).
@@ -349,13 +318,10 @@ class ResultWriter:
             return
         try:
             self._write_block()
-            self._wait()
         except BaseException as exc:
             status = f"failed: {_one_line(exc)}"
             raise
         finally:
-            if self._writing is not None:  # interrupted while waiting: the file is not closed under it
-                self._writing.join()
             self._file.attrs.modify("status", _status_bytes(status))
             self._file.close()
             self._file = None

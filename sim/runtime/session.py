@@ -17,7 +17,8 @@ PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar (nor 
 # padding: mls-scan's 700 s, 21 877 samples, in six chunks of 3647 rows: 76 MB, not 85 MB in 4096-row
 # chunks), and bytes of samples collected before a write: a few large writes instead of one per dataset
 # and compiled chunk of ticks (measured 2.5x less CPU for three orbits of mls-scan), each in the
-# background while the run goes on (UARS: a block of one chunk, 12.7 MB), in bounded memory (two blocks)
+# background while the run goes on (the sink's worker thread; UARS: a block of one chunk, 12.7 MB),
+# in bounded memory (one block)
 CHUNK_ROWS = 4096
 BLOCK_BYTES = 16 << 20
 
