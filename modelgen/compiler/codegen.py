@@ -77,8 +77,9 @@ from csisynth.modelgen.contract.manifest import BuildTiming, CSource, Manifest, 
 from csisynth.modelgen.contract.toolchain import CFLAGS, COLD_CFLAGS, COLD_FUNCTIONS, TICK_LOOP_CFLAGS
 from csisynth.modelgen.description.spec import Spacecraft
 
-# the etd tick loop, a fixed source linked into every library (compiled with TICK_LOOP_CFLAGS)
-TICK_LOOP = Path(__file__).with_name("tickloop.c")
+# the etd tick loop and its forward sensitivities, fixed sources linked into every library (compiled
+# with TICK_LOOP_CFLAGS)
+TICK_LOOPS = (Path(__file__).with_name("tickloop.c"), Path(__file__).with_name("sensloop.c"))
 # the object cache: <out_root>/.objcache/<key>.o, the most recently used CACHE_OBJECTS kept
 # (UARS uses 5, about 2 MB; the test models about 150)
 OBJECT_CACHE = ".objcache"
@@ -151,7 +152,7 @@ def _feed_sources(h, craft: Spacecraft) -> None:
             for path in (data, data.with_suffix(".op4")) if data.suffix.lower() in (".op2", ".pch") else (data,):
                 if path.is_file():
                     h.update(path.read_bytes())
-    for src in sorted([*Path(__file__).parents[1].rglob("*.py"), TICK_LOOP]):
+    for src in sorted([*Path(__file__).parents[1].rglob("*.py"), *TICK_LOOPS]):
         h.update(src.read_bytes())
     h.update(ca.__version__.encode())
 
@@ -756,7 +757,8 @@ class ObjectBuilder:
         compiled : int
             The units compiled (the others came from the cache).
         """
-        self.submit(TICK_LOOP, TICK_LOOP_CFLAGS)
+        for src in TICK_LOOPS:
+            self.submit(src, TICK_LOOP_CFLAGS)
         self._wait()
         # -Bsymbolic: the tick loop calls this library's ode, update and outputs, never those of
         # another plant's library loaded earlier into the same process

@@ -190,7 +190,8 @@ class PulseTable:
         g(sigma) = F1(i hq) B + sum_k delta^(k+1) / (k+1)! E(i hq) A^k B,  k = 0 .. m - 1,
 
     (F1(a + b) = E(a) F1(b) + F1(a), and the Taylor series of F1(delta)). The vectors come from
-    one matrix exponential of hq and q products with it. q puts the spectral radius of hq A
+    one matrix exponential of hq [[A, B / beta], [0, 0]] (E and F1(hq) B / beta in its first block row,
+    beta scaling the block to A's norm) and q products with it. q puts the spectral radius of hq A
     at 1 at most and m = TAYLOR_TERMS leaves 1/25! of it; since a non-normal A can make the
     terms grow beyond that (UARS: ||A||_1 is 2000 times the spectral radius), the series over
     one whole hq is checked against the next table entry, and q doubled until they agree to
@@ -201,13 +202,14 @@ class PulseTable:
     A : (n, n) the Jacobian (1/s).
     B : (n, S) the responses (state units / s per unit pulse).
     h : the step (s).
+    fewest : the fewest table entries q (tables that must share one grid).
     """
 
     TAYLOR_TERMS = 24
 
-    def __init__(self, A: np.ndarray, B: np.ndarray, h: float):
+    def __init__(self, A: np.ndarray, B: np.ndarray, h: float, fewest: int = 8):
         rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
-        self.m, q = self.TAYLOR_TERMS, max(8, int(np.ceil(rho * h)))
+        self.m, q = self.TAYLOR_TERMS, max(fewest, int(np.ceil(rho * h)))
         while True:
             self.q, self.hq = q, h / q
             self.table = self._build(A, B)
@@ -221,10 +223,12 @@ class PulseTable:
 
     def _build(self, A, B):
         n, S, m = B.shape[0], B.shape[1], self.m
-        aug = np.zeros((2 * n, 2 * n))
-        aug[:n, :n], aug[:n, n:] = A, np.eye(n)
+        norm = np.linalg.norm(B, 1)
+        beta = norm / np.linalg.norm(A, 1) if norm > 0 and np.any(A) else 1.0
+        aug = np.zeros((n + S, n + S))
+        aug[:n, :n], aug[:n, n:] = A, B / beta
         step = scipy.linalg.expm(aug * self.hq)
-        E, F1B = step[:n, :n], step[:n, n:] @ B
+        E, F1B = step[:n, :n], step[:n, n:] * beta
         M = np.zeros((n, S, m + 1))  # per stepper: F1(i hq) B, then E(i hq) A^k B
         M[:, :, 1] = B
         for k in range(2, m + 1):

@@ -8,9 +8,11 @@ g(sigma) = sigma phi_1(sigma A) B0 of the stepper blocks' responses B0 there, an
 drivers' cycloid integrals S, C of each step length (:func:`csisynth.runtime.exponential.cycloid_integrals`)
 for their responses v there (:func:`csisynth.runtime.run.driver_responses`), the forcing of pulse j
 being amp_j sin(omega (t - start_j)) v with the amplitudes amp_j measured there too. Each step is
-therefore taken here on the columns X = [x | dx/dp_1 | .. | dx/dp_q] at once, with
+therefore taken on the columns X = [x | dx/dp_1 | .. | dx/dp_q] at once, with
 F = [f | df/dp_j], where df/dp_j = f_x dx/dp_j + f_zd dzd/dp_j + f_p e_j is the generated forward
-derivative of the ode (``fwd1_ode``, one call per parameter), and the updates and the outputs are
+derivative of the ode (``fwd1_ode``, one call per parameter): the steps of a tick in compiled code,
+``csisynth_etd_sensitivity_tick`` of modelgen/compiler/sensloop.c, linked into every generated
+library beside the tick loop; the updates and the outputs, once per tick and output sample, here,
 differentiated on their saved graphs (SX functions, called through CasADi's buffers).
 
 The step matrices depend on the parameters too (A, B0, v and amp_j are taken at the run's start
@@ -32,7 +34,9 @@ graph of 4.5 million SX operations on UARS, 6 s to build): their relative error 
 (measured against that graph) enters the derivatives at below 1e-11 of them.
 
 The cost is that of the values with q more columns: q more forward derivatives of the ode per
-right-hand side and matrices of (1 + q) n rows, set up from q tables of 2 n.
+right-hand side (each some 3 times the ode's cost) and q + 1 times the products per step, set up
+from q tables of 2 n. On UARS (all-payloads, 30 s, two parameters) some 0.2 s of CPU go to the
+compiled steps, 0.2 s to the set-up, 0.1 s to the updates, outputs and chunks here.
 
 The logic of the loop (which step, where the history restarts, splits at kinks and pulse
 edges, the pulse edges' side; the drivers' pulse ends split the steps they fall in but restart
@@ -50,23 +54,17 @@ along dzd/dp is taken with g'(sigma) = e^(sigma A) B0); the rates are piecewise 
 
 from __future__ import annotations
 
-import math
+import ctypes
 
 import casadi as ca
 import numpy as np
 
 from csisynth.runtime import run as runtime
-from csisynth.runtime.exponential import KINK_RESOLUTION, PhiTable, StepMatrices, kink_plan
+from csisynth.runtime.exponential import KINK_RESOLUTION, PhiTable, PulseTable, StepMatrices, kink_plan
 from csisynth.runtime.plant import Plant, PlantError
 
 NO_PULSE = 1e29  # NO_PULSE of tickloop.c: slots at or beyond this hold no pulse
-EDGE_ULPS = 64.0  # edge_width of tickloop.c: 64 ulp of max(|t|, h)
 START_STEP = 1e-6  # relative step of the central differences of A and B0 (module doc)
-
-
-def edge_width(t: float, h: float) -> float:
-    """The width (s) within which a pulse edge counts as at t (edge_width of tickloop.c)."""
-    return EDGE_ULPS * np.finfo(float).eps * max(abs(t), h)
 
 
 class _Buffered:
@@ -124,6 +122,40 @@ class _Functions:
         out[3][:, 0], out[4][:, 0], out[7][:] = u, p, dp
 
 
+SENSITIVITY_LOOP_VERSION = 1  # csisynth_etd_sensitivity_version() of modelgen/compiler/sensloop.c
+
+
+def _fields(kind, names: str) -> list[tuple]:
+    return [(name, kind) for name in names.split()]
+
+
+class _Model(ctypes.Structure):
+    """sens_model of modelgen/compiler/sensloop.c: what stays fixed over a run (the drivers' pulses over a chunk)."""
+
+    _fields_ = [
+        *_fields(ctypes.c_int, "n q np nz nu substeps steps Q"),
+        ("h", ctypes.c_double),
+        *_fields(ctypes.c_void_p, "full fractions p u dp"),
+        *_fields(ctypes.c_int, "S Qp m"),
+        ("hq", ctypes.c_double),
+        *_fields(ctypes.c_void_p, "d B table"),
+        *_fields(ctypes.c_int, "D n_runs"),
+        *_fields(ctypes.c_void_p, "omega V forcing run_driver run_start run_end run_amp run_damp"),
+    ]
+
+
+class _Live(ctypes.Structure):
+    """live_pulses of modelgen/compiler/sensloop.c: the stepper pulses the held zd of a tick schedules."""
+
+    _fields_ = [("n", ctypes.c_int), *_fields(ctypes.c_void_p, "start dir owner slot")]
+
+
+def _address(a: np.ndarray) -> int:
+    """The data address of a C-contiguous array (kept alive by its owner while the loop runs)."""
+    assert a.flags.c_contiguous
+    return a.ctypes.data
+
+
 class EtdSensitivity:
     """Forward sensitivities of fixed-step etd runs of one plant (module doc).
 
@@ -139,229 +171,90 @@ class EtdSensitivity:
             raise PlantError("etd sensitivities need integrator.method = 'etd' with fixed steps")
         self.plant, self.settings = plant, settings
         self._functions: dict[tuple, _Functions] = {}
+        lib = ctypes.CDLL(str(plant.library))
+        try:
+            if lib.csisynth_etd_sensitivity_version() != SENSITIVITY_LOOP_VERSION:
+                raise AttributeError
+            self._tick = lib.csisynth_etd_sensitivity_tick
+        except AttributeError:
+            raise PlantError(
+                f"{plant.library}: no etd sensitivity loop in this library (made by an older csisynth); regenerate"
+            ) from None
+        self._tick.argtypes = [ctypes.POINTER(_Model), ctypes.POINTER(_Live), ctypes.c_double, *[ctypes.c_void_p] * 7]
+        self._tick.restype = ctypes.c_int
 
-    # ---- the right-hand side on the columns ---------------------------------------------
-    def _f(self, t: float, X: np.ndarray, zd: np.ndarray, Sz: np.ndarray) -> np.ndarray:
-        """[f | df/dp_j] at (t, X[:, 0], zd), the pulses' rates taken out (pulse_smooth of tickloop.c)."""
-        ode = self._fn.ode
-        args = ode.args
-        args[0][0, 0] = t
-        args[1][:, 0] = X[:, 0]
-        args[2][:] = X[:, 1:]
-        args[3][:, 0] = zd
-        args[4][:] = Sz
-        ode()
-        F = np.hstack(ode.res)
-        if self._pulse_a.size:
-            rate = self._pulse_dir * ((t >= self._pulse_a) & (t < self._pulse_b))
-            r = np.bincount(self._pulse_owner, weights=rate, minlength=len(self._B))
-            for s in np.flatnonzero(r):
-                F -= r[s] * self._B[s]
-        for j in np.flatnonzero((t >= self._run_a) & (t < self._run_b)):  # amp sin(omega (t - start)) v
-            k = self._run_k[j]
-            omega, V = self._drivers[k]
-            sine = math.sin(omega * (t - self._run_a[j]))
-            F[:, 0] -= self._run_amp[j] * sine * V[:, 0]
-            F[:, 1:] -= sine * (self._run_amp[j] * V[:, 1:] + np.outer(V[:, 0], self._run_damp[j]))
-        return F
-
-    # ---- the stepper pulses -------------------------------------------------------------
+    # ---- the stepper pulses and the drivers' pulses -------------------------------------
     def _hold(self, zd: np.ndarray) -> None:
-        """The pulses that the held zd of a tick schedules (a slot with a direction, below NO_PULSE):
-        their start and end times (s), directions, steppers and slots in zd."""
+        """The pulses that the held zd of a tick schedules (a slot with a direction, below NO_PULSE) into
+        the loop's live pulses: their start times (s), directions, steppers and slots in zd."""
+        live = self._live
         if self._slots is None:
-            self._pulse_a, self._edges = np.zeros(0), np.zeros(0)
+            live.n = 0
             return
         a, dirs = zd[self._slots], zd[self._slots + self._K]
-        live = np.flatnonzero((dirs != 0.0) & (a < NO_PULSE))
-        self._pulse_a, self._pulse_dir = a[live], dirs[live]
-        self._pulse_b = self._pulse_a + self._d[live]
-        self._pulse_owner, self._pulse_slot = self._owner[live], self._slots[live]
-        self._edges = np.sort(np.concatenate([self._pulse_a, self._pulse_b]))
-
-    def _edge_at(self, t: float, width: float) -> bool:
-        """Whether a pulse edge lies within ``width`` of t (pulse_edge_at of tickloop.c)."""
-        near = self._edges[
-            np.searchsorted(self._edges, t - 2 * width) : np.searchsorted(self._edges, t + 2 * width, "right")
-        ]
-        return bool(np.any(np.abs(near - t) <= width))  # the loop's own test on the edges near t
-
-    def _series(self, table, sigma: np.ndarray, owner: np.ndarray, coef: np.ndarray, rate: bool, values=None):
-        """sum_k coef_k g_s(sigma_k), s = owner_k, from a pulse table as pulse_add_g of tickloop.c takes
-        g_s (the table at i hq, the Taylor series in the rest); ``rate``: g_s'(sigma) = e^(sigma A) B0_s (the
-        series' derivative in the rest) instead; ``coef``: (k,) or (k, c) (then c sums); ``values``: the rows
-        from this array of the table's layout instead. The terms beyond ``self._terms`` (below 1e-17 of the
-        first at delta = hq on this table) are left out, and the rows of one (stepper, i) gathered once."""
-        i = np.clip((sigma / table.hq).astype(int), 0, table.q)
-        delta = sigma - i * table.hq
-        terms = self._terms - 1 if rate else self._terms
-        w = delta[:, None] ** np.arange(terms) * self._inverse_factorials[:terms]
-        rows = table.table if values is None else values
-        keys, inverse = np.unique(owner * (table.q + 1) + i, return_inverse=True)
-        weights = np.zeros((keys.size, terms, *coef.shape[1:]))
-        np.add.at(weights, inverse, w[:, :, None] * coef[:, None] if coef.ndim > 1 else w * coef[:, None])
-        picked = rows[keys // (table.q + 1), keys % (table.q + 1)]
-        picked = picked[:, 1 : terms + 1] if rate else picked[:, :terms]
-        return np.tensordot(weights, picked, axes=([0, 1], [0, 1]))
-
-    def _pulse_integral(self, Sz: np.ndarray, t: float, h: float, jq: int):
-        """(found, I): the pulses' integral over [t, t + h] on the columns, h = jq / Q of the step
-        (pulse_integral of tickloop.c; found 1: a stepper pulse's edge in [t, t + h), 2: a pulse or a
-        driver's cycloid runs but no edge, 0: none runs; I None if none runs): the stepper pulses'
-        (:meth:`_stepper_integral`) and the cycloids' running at the step's middle,
-        amp (cos phi S + sin phi C), phi the phase at t, with their derivatives
-        d amp (cos phi S + sin phi C) + amp (cos phi dS + sin phi dC), dS and dC from the parameters'
-        block tables (along A and the response v)."""
-        found, I = self._stepper_integral(Sz, t, h)
-        mid = t + 0.5 * h
-        for j in np.flatnonzero((mid >= self._run_a) & (mid < self._run_b)):
-            k = self._run_k[j]
-            omega, amp = self._drivers[k][0], self._run_amp[j]
-            phi = omega * (t - self._run_a[j])
-            cos, sin = math.cos(phi), math.sin(phi)
-            cs, sn = amp * cos, amp * sin
-            S, C = self._cycloids(jq)[k]  # (n, 1 + q) each: the value's and the derivatives' integrals
-            if I is None:
-                I = np.zeros((self._n, 1 + len(self._cols)))
-            I[:, 0] += cs * S[:, 0] + sn * C[:, 0]
-            I[:, 1:] += cs * S[:, 1:] + sn * C[:, 1:] + np.outer(cos * S[:, 0] + sin * C[:, 0], self._run_damp[j])
-            if not found:
-                found = 2
-        return found, I
-
-    def _stepper_integral(self, Sz: np.ndarray, t: float, h: float):
-        """(found, I) of the stepper pulses alone (:meth:`_pulse_integral`): sum_j dir_j (g(t + h - a_j) -
-        g(t + h - b_j)) over the parts [a_j, b_j] of the pulses inside the step, and the start times'
-        derivatives dzd/dp moving the edges inside it, -+ dir g'(t + h - edge)."""
-        if not self._pulse_a.size:
-            return 0, None
-        a, b, dirs = self._pulse_a, self._pulse_b, self._pulse_dir
-        t1, n = t + h, self._n
-        edge = ((a >= t) & (a < t1)) | ((b >= t) & (b < t1))
-        inside = np.flatnonzero(~((b <= t) | (a >= t1)))
-        if not inside.size:
-            return (1 if edge.any() else 0), None
-        ends = inside[b[inside] < t1]
-        sigma = np.concatenate([t1 - np.maximum(a[inside], t), t1 - b[ends]])
-        owner = np.concatenate([self._pulse_owner[inside], self._pulse_owner[ends]])
-        coef = np.concatenate([dirs[inside], -dirs[ends]])
-        if self._pulse_joint is not None:  # one table of [g | dg/dp_j] (tables of one grid)
-            I = self._series(self._mats.pulses, sigma, owner, coef, False, self._pulse_joint)
-        else:
-            I = np.empty((n, 1 + len(self._c)))
-            for j, table in enumerate((self._mats.pulses, *(block.pulses for block in self._blocks))):
-                g = self._series(table, sigma, owner, coef, False)
-                I[:, j] = g if j == 0 else g[:n] / self._c[j - 1]
-        starts = inside[a[inside] > t]
-        moving = np.concatenate([starts, ends])
-        seeds = Sz[self._pulse_slot[moving]]  # (k, q): the edges' da/dp (the pulse length is fixed)
-        if np.any(seeds):
-            sigma = np.concatenate([t1 - a[starts], t1 - b[ends]])
-            sign = np.concatenate([-dirs[starts], dirs[ends]])
-            coef = sign[:, None] * seeds
-            I[:, 1:] += self._series(self._mats.pulses, sigma, self._pulse_owner[moving], coef, True).T
-        return (1 if edge.any() else 2), I
+        on = np.flatnonzero((dirs != 0.0) & (a < NO_PULSE))
+        self._live_arrays = (a[on], dirs[on], self._owner[on], self._slots_c[on])
+        live.n = on.size
+        live.start, live.dir, live.owner, live.slot = map(_address, self._live_arrays)
 
     def _chunk_runs(self, p: np.ndarray, t_a: float, t_b: float) -> None:
         """The kinematic drivers' pulses that overlap the chunk [t_a, t_b) (s), as :meth:`Stepper._chunk`
-        gives them to the loop (:func:`csisynth.runtime.run.driver_pulses`): their drivers (index in
-        ``self._drivers``), start and end times (s), amplitudes and the amplitudes' derivatives (n_runs, q)."""
+        gives them to the loop (:func:`csisynth.runtime.run.driver_pulses`), into the loop's model: their
+        drivers (index in ``self._driver_index``), start and end times (s), amplitudes and the amplitudes'
+        derivatives (n_runs, q)."""
         pulses = runtime.driver_pulses(self.plant, p, t_a, t_b)
         rows = [(k, t, pulses[i][1]) for k, i in enumerate(self._driver_index) for t in [pulses[i][0]]]
         plant, q = self.plant, len(self._cols)
-        self._run_k = np.concatenate([np.full(t.size, k) for k, t, _ in rows]).astype(int) if rows else np.zeros(0, int)
-        self._run_a = np.concatenate([t for _, t, _ in rows]) if rows else np.zeros(0)
-        self._run_b = (
-            np.concatenate([t + plant.drivers[self._driver_index[k]].step_time for k, t, _ in rows])
+        steps = [plant.drivers[self._driver_index[k]].step_time for k, _, _ in rows]
+        self._runs = (
+            np.concatenate([np.full(t.size, k, dtype=np.intc) for k, t, _ in rows]) if rows else np.zeros(0, np.intc),
+            np.concatenate([t for _, t, _ in rows]) if rows else np.zeros(0),
+            np.concatenate([t + d for (_, t, _), d in zip(rows, steps)]) if rows else np.zeros(0),
+            np.concatenate([self._amplitudes[k][0][j] for k, _, j in rows]) if rows else np.zeros(0),
+            np.ascontiguousarray(np.concatenate([self._amplitudes[k][1][j] for k, _, j in rows]))
             if rows
-            else np.zeros(0)
+            else np.zeros((0, q)),
         )
-        self._run_amp = np.concatenate([self._amplitudes[k][0][j] for k, _, j in rows]) if rows else np.zeros(0)
-        self._run_damp = np.concatenate([self._amplitudes[k][1][j] for k, _, j in rows]) if rows else np.zeros((0, q))
+        model = self._model
+        model.n_runs = self._runs[1].size
+        model.run_driver, model.run_start, model.run_end, model.run_amp, model.run_damp = map(_address, self._runs)
 
-    # ---- the steps ----------------------------------------------------------------------
-    def _times(self, M: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """M V on the columns, M = [M_1 .. M_k] stacked over [dM_1/dp_j .. dM_k/dp_j] ((1 + q) n, k n)
-        and V = [V_1; ..; V_k] ((k n, 1 + q)): the value's products and the matrices' derivatives
-        times the value column, M V + [0 | dM/dp_j v]. As 1 + q matrix-vector products (numpy's
-        product with a matrix of 1 + q columns takes some 5 times as long, measured)."""
-        n = self._n
-        first = M @ V[:, 0]
-        out = np.empty((n, V.shape[1]))
-        out[:, 0] = first[:n]
-        value = M[:n]
-        for c in range(1, V.shape[1]):
-            out[:, c] = value @ V[:, c] + first[c * n : (c + 1) * n]
-        return out
-
-    def _rk_step(self, M, t: float, h: float, X, F0, zd, Sz, I):
-        """ETD2RK on the columns (rk_step of tickloop.c), M: the stacked P1 and [R, P2] (:meth:`_matrices`)."""
-        P1, RP2 = M["P1"], M["R P2"]
-        t1 = t + h
-        if self._edge_at(t1, edge_width(t1, h)):
-            t1 -= 2 * edge_width(t1, h)
-        a = X + self._times(P1, F0)
-        if I is not None:
-            a += I
-        F1 = self._f(t1, a, zd, Sz)
-        X = X + self._times(RP2, np.vstack([F0, F1]))
-        if I is not None:
-            X += 2.0 * I - self._times(P1, I) / h
-        return X
-
-    def _matrices(self, j: int | None) -> dict[str, np.ndarray]:
-        """The stacked matrices (:meth:`_times`) of the full step (None: P1, [R, P2], [P1, P2], [P1, P2, P3])
-        or of the split step of j / Q (P1, [R, P2]): the values the run takes, over their derivatives,
-        the upper right blocks of the parameters' tables (:meth:`_prepare`)."""
-        n = self._n
-        sets = [(m.full[:4] if j is None else m.fractions[j]) for m in (self._mats, *self._blocks)]
-        stacked = [
-            np.vstack([sets[0][k].T, *(M[k].T[:n, n:] / c for M, c in zip(sets[1:], self._c))])
-            for k in range(len(sets[0]))
-        ]
-        out = {"P1": stacked[0], "R P2": np.hstack(stacked[1:3])}
-        if j is None:
-            out["P1 P2"] = np.hstack([stacked[0], stacked[2]])
-            out["P1 P2 P3"] = np.hstack([stacked[0], stacked[2], stacked[3]])
-        return out
-
-    def _cycloids(self, jq: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per driver, the integrals (S, C) of its cycloid over the step of jq / Q (:func:`cycloid_integrals`)
-        on the columns, (n, 1 + q) each: the value's, then the derivatives', the upper blocks of the
-        parameters' tables (made when first needed)."""
-        if jq not in self._forcing:
-            sets = (self._mats, *self._blocks)
-            for m in sets if jq < KINK_RESOLUTION else ():  # the full step's are made with the set
-                m.ensure_substeps([jq])
-            n = self._n
-            self._forcing[jq] = [
-                tuple(
-                    np.column_stack(
-                        [
-                            self._mats.forcing[jq, k, i],
-                            *(b.forcing[jq, k, i, :n] / c for b, c in zip(self._blocks, self._c)),
-                        ]
-                    )
-                    for i in range(2)
-                )
-                for k in range(len(self._drivers))
-            ]
-        return self._forcing[jq]
-
-    def _split(self, j: int) -> dict[str, np.ndarray]:
-        """The matrices of the split step of j / Q (made when first needed)."""
-        if j not in self._fractions:
-            plan = np.array([j], dtype=np.intc)
+    # ---- the step matrices ----------------------------------------------------------------
+    def _ensure_splits(self, plan: np.ndarray) -> None:
+        """The matrices and cycloid integrals of the split steps of a plan (both parts of each) in the
+        loop's arrays: the values', then the derivatives', the upper right blocks of the parameters'
+        tables over c (:meth:`_prepare`)."""
+        n, Q = self._n, KINK_RESOLUTION
+        split = np.unique(plan[plan > 0])
+        for j in np.union1d(split, Q - split):
+            if self._have_split[j]:
+                continue
             for m in (self._mats, *self._blocks):
-                m.ensure_fractions(plan)
-            self._fractions[j] = self._matrices(j)
-        return self._fractions[j]
+                m.ensure_substeps([j])
+            self._fractions[j, :, 0] = self._mats.fractions[j]
+            for c, (block, scale) in enumerate(zip(self._blocks, self._c)):
+                self._fractions[j, :, 1 + c] = block.fractions[j][:, n:, :n] / scale
+            self._fill_forcing(j)
+            self._have_split[j] = True
+
+    def _fill_forcing(self, jq: int) -> None:
+        """Per driver, the integrals (S, C) of its cycloid over the step of jq / Q on the columns
+        (:func:`cycloid_integrals`): the value's, then the derivatives', the upper blocks of the tables."""
+        n = self._n
+        for k in range(len(self._driver_index)):
+            for i in range(2):
+                self._forcing[jq, k, i, 0] = self._mats.forcing[jq, k, i]
+                for c, (block, scale) in enumerate(zip(self._blocks, self._c)):
+                    self._forcing[jq, k, i, 1 + c] = block.forcing[jq, k, i, :n] / scale
 
     def _prepare(self, x, zd, u, p) -> None:
-        """The step matrices of the run's start and their derivatives along the parameters ``self._cols``."""
+        """The step matrices of the run's start and their derivatives along the parameters ``self._cols``,
+        into the loop's model."""
         plant, s = self.plant, self.settings
         n = self._n = plant.states.size
-        self._held = runtime._held_by_ode(plant, u, p)  # the run's own rule
+        nf = len(self._cols)
+        self._held, switches = runtime.ode_structure(plant, u, p)  # the run's own rule and switches
+        self._crossings = runtime.SwitchCrossings(switches)
         self._m, self._steps = s.log_substeps, s.etd_steps(plant)
         self._h = plant.base_tick / (self._m * self._steps)
 
@@ -377,15 +270,16 @@ class EtdSensitivity:
         self._driver_index = [i for i, *_ in drivers]
         if pulses:  # every slot of every stepper: its start's index in zd, its stepper, the pulse length
             self._slots = np.concatenate([off + np.arange(K) for off, K, _, _ in pulses])
+            self._slots_c = self._slots.astype(np.intc)
             self._K = np.concatenate([np.full(K, K) for _, K, _, _ in pulses])
-            self._owner = np.concatenate([np.full(K, i) for i, (_, K, _, _) in enumerate(pulses)])
-            self._d = np.concatenate([np.full(K, d) for _, K, d, _ in pulses])
+            self._owner = np.concatenate([np.full(K, i, dtype=np.intc) for i, (_, K, _, _) in enumerate(pulses)])
         else:
             self._slots = None
         forced = (V, omega) if drivers else None
         self._mats = StepMatrices(PhiTable(A, self._h / KINK_RESOLUTION, self._h, 3), 1, B if pulses else None, forced)
-        self._blocks, self._c, dB = [], np.ones(len(self._cols)), np.zeros((len(self._cols), *B.shape))
-        dV, dAmp = np.zeros((len(self._cols), *V.shape)), [np.zeros((len(a), len(self._cols))) for *_, a in drivers]
+        self._blocks, self._c, dB = [], np.ones(nf), np.zeros((nf, *B.shape))
+        dV, dAmp = np.zeros((nf, *V.shape)), [np.zeros((len(a), nf)) for *_, a in drivers]
+        responses = []  # the blocks' pulse responses [c dB0; B0]
         for j, col in enumerate(self._cols):
             e = START_STEP * max(abs(p[col]), 1e-3)  # a zero parameter: an absolute step
             hi, lo = p.copy(), p.copy()
@@ -403,31 +297,55 @@ class EtdSensitivity:
             c = self._c[j] = np.linalg.norm(A, 1) / norm if norm > 0 else 1.0  # blocks of a like size in the table
             # phi([[A, c dA], [0, A]]) holds c L_phi(A, dA) in its upper right block
             W = np.block([[A, c * dA], [np.zeros((n, n)), A]])
-            Bw = np.hstack([c * dB[j], B]) if pulses else None
+            responses.append(np.hstack([c * dB[j], B]) if pulses else None)
             Vw = (np.hstack([c * dV[j], V]), omega) if drivers else None  # the same trick for the cycloids
-            self._blocks.append(StepMatrices(PhiTable(W, self._h / KINK_RESOLUTION, self._h, 3), 1, Bw, Vw))
-        tables = [self._mats.pulses, *(block.pulses for block in self._blocks)] if pulses else []
-        self._pulse_joint = None
-        if tables and all((t.q, t.hq, t.m) == (tables[0].q, tables[0].hq, tables[0].m) for t in tables):
-            derivatives = [t.table[..., :n] / c for t, c in zip(tables[1:], self._c)]
-            self._pulse_joint = np.ascontiguousarray(np.stack([tables[0].table, *derivatives], axis=-1))
-        self._B = [np.column_stack([B[k], *dB[:, k]]) for k in range(len(B))]  # [B0_s, dB0_s/dp_j]
-        # per driver: omega and [v | dv/dp_j]; per pulse of its cycle, the amplitude and its derivatives
-        self._drivers = [(omega[k], np.column_stack([V[k], *dV[:, k]])) for k in range(len(drivers))]
+            self._blocks.append(StepMatrices(PhiTable(W, self._h / KINK_RESOLUTION, self._h, 3), 1, responses[-1], Vw))
+        # per driver, per pulse of its cycle, the amplitude and its derivatives
         self._amplitudes = [(a, dAmp[k]) for k, (*_, a) in enumerate(drivers)]
-        self._full = self._matrices(None)
-        self._fractions: dict[int, dict] = {}
-        self._forcing: dict[int, list] = {}
-        m_terms = max([self._mats.pulses.m if pulses else 0, *(b.pulses.m for b in self._blocks if pulses)]) + 1
-        self._inverse_factorials = 1.0 / np.array([math.factorial(k) for k in range(m_terms)], dtype=float)
-        self._terms = m_terms
-        if tables:  # the terms that count at delta = hq, on every table
-            counts = []
-            for t in tables:
-                size = np.abs(t.table).max(axis=(0, 1, 3)) * t.hq ** np.arange(t.m + 1) * self._inverse_factorials
-                counts.append(1 + int(np.flatnonzero(size > 1e-17 * size.max()).max()))
-            self._terms = min(m_terms, max(counts) + 1)
+        self._arrays(B, dB, V, dV, omega, pulses, responses, p, u)
 
+    def _arrays(self, B, dB, V, dV, omega, pulses, responses, p, u) -> None:
+        """The loop's model (:class:`_Model`) of the step matrices, pulse tables and responses on the columns."""
+        n, nf, Q, mats = self._n, len(self._cols), KINK_RESOLUTION, self._mats
+        model = self._model = _Model(n=n, q=nf, np=p.size, nz=self.plant.discrete.size, nu=u.size, Q=Q, h=self._h)
+        model.substeps, model.steps = self._m, self._steps
+        self._full = np.empty((4, 1 + nf, n, n))  # column-major matrices: the values, then the derivatives
+        self._full[:, 0] = mats.full[:4]
+        for c, (block, scale) in enumerate(zip(self._blocks, self._c)):
+            self._full[:, 1 + c] = block.full[:4, n:, :n] / scale
+        self._fractions = np.empty((Q, 3, 1 + nf, n, n))  # filled as the plans need them (_ensure_splits)
+        self._have_split = np.zeros(Q, dtype=bool)
+        D = len(self._driver_index)
+        self._forcing = np.zeros((Q + 1, max(D, 1), 2, 1 + nf, n))
+        self._fill_forcing(Q)
+        dp = np.zeros((nf, p.size))
+        dp[range(nf), self._cols] = 1.0
+        self._p, self._u, self._dp = np.array(p, dtype=float), np.array(u, dtype=float), dp
+        if pulses:
+            owners = [(mats, B.T), *((block, r.T) for block, r in zip(self._blocks, responses))]
+            while len({o.pulses.q for o, _ in owners}) > 1:  # the tables on one grid, the finest
+                q_most = max(o.pulses.q for o, _ in owners)
+                for o, response in owners:
+                    if o.pulses.q < q_most:
+                        o.pulses = PulseTable(o.table.A, response, o.h, fewest=q_most)
+            tables = [o.pulses for o, _ in owners]
+            derivatives = [t.table[..., :n] / c for t, c in zip(tables[1:], self._c)]
+            self._table = np.ascontiguousarray(np.stack([tables[0].table, *derivatives], axis=-2))
+            self._B = np.ascontiguousarray(np.concatenate([B[:, None], dB.transpose(1, 0, 2)], axis=1))
+            self._d = np.array([d for _, _, d, _ in pulses])
+            model.S, model.Qp, model.m, model.hq = len(pulses), tables[0].q, tables[0].m, tables[0].hq
+        else:
+            self._table, self._B, self._d = np.zeros(1), np.zeros(1), np.zeros(1)
+        self._V = (
+            np.ascontiguousarray(np.concatenate([V[:, None], dV.transpose(1, 0, 2)], axis=1)) if D else np.zeros(1)
+        )
+        self._omega = np.array(omega, dtype=float) if D else np.zeros(1)
+        model.D = D
+        for name in ("full", "fractions", "p", "u", "dp", "d", "B", "table", "omega", "V", "forcing"):
+            setattr(model, name, _address(getattr(self, "_" + name)))
+        self._live = _Live()
+
+    # ---- the run --------------------------------------------------------------------------
     def run(self, duration: float, rows, cols, x0=None, zd0=None, u=None, p=None, progress=None):
         """A fixed-step etd run of ``duration`` s (whole ticks, as :meth:`Stepper.run`) with the
         forward sensitivities of its outputs weighted by ``rows`` ((r, n_y)) to the parameters
@@ -454,115 +372,81 @@ class EtdSensitivity:
         fn = self._fn = self._functions[key]
         self._prepare(x, zd, u, p)
         n, m, steps, h, dt = self._n, self._m, self._steps, self._h, plant.base_tick
-        dp = np.zeros((p.size, nf))
-        dp[self._cols, range(nf)] = 1.0
-        fn.start(u, p, dp)
-        X = np.zeros((n, 1 + nf))
-        X[:, 0] = x
-        Sz = np.zeros((zd.size, nf))
+        fn.start(u, p, self._dp.T)
+        X = np.zeros((1 + nf, n))  # the columns [x | dx/dp_j], each contiguous, as the loop takes them
+        X[0] = x
+        Szt = np.zeros((nf, zd.size))  # dzd/dp, per parameter
         n_ticks = runtime.tick_count(duration, dt)
         ys, dys = np.empty((n_ticks * m + 1, rows.shape[0])), np.empty((n_ticks * m + 1, rows.shape[0], nf))
         self._ys, self._dys = ys, dys
-        self._crossings = runtime.SwitchCrossings(runtime.state_switches(plant, u, p))
-        # the state: X, zd, dzd/dp, and the history: how many steps it holds, X1, X2, F1, F2
-        state = (X, zd, Sz, 0, [None, None, None, None])
+        # the state: X, zd, dzd/dp, the history's length and its X1, X2, F1, F2
+        state = (X, zd, Szt, 0, np.zeros((4, 1 + nf, n)))
         for k0 in range(0, n_ticks, self.settings.chunk_ticks):  # the kink plans as the run's chunks take them
             n_chunk = min(self.settings.chunk_ticks, n_ticks - k0)
             # the drivers in closed form split the steps at their pulses' ends (edges), restarting nothing
             kinks = runtime.pulse_kinks(plant, p, k0 * dt, (k0 + n_chunk) * dt, exclude=self._driver_index)
             self._chunk_runs(p, k0 * dt, (k0 + n_chunk) * dt)
-            edges, located = np.r_[self._run_a, self._run_b], []
+            edges, located = np.r_[self._runs[1], self._runs[2]], []
             while True:  # again from the chunk's start with each crossing of a switch found as a kink (Stepper._chunk)
                 plan = kink_plan(np.r_[kinks, located], k0 * dt, h, n_chunk * m * steps, edges)
                 end, x_log, zd_log = self._chunk(k0, n_chunk, plan, state)
-                crossing = self._crossings.first(plant, m, k0, n_chunk, end[0][:, 0], zd_log, x_log, located)
+                crossing = self._crossings.first(plant, m, k0, n_chunk, end[0][0], zd_log, x_log, located)
                 if crossing is None or len(located) == runtime.SPLITS_PER_CHUNK:
                     break
                 located.append(crossing)
             state = end
             if progress is not None:
                 progress(n_chunk)
-        X, zd, Sz = state[:3]
-        self._outputs(n_ticks * dt, X, zd, Sz, n_ticks * m)
+        X, zd, Szt = state[:3]
+        self._outputs(n_ticks * dt, X, zd, Szt, n_ticks * m)
         return np.append(runtime.sample_times(0, n_ticks, m, dt), n_ticks * dt), ys, dys
 
-    def _outputs(self, t: float, X: np.ndarray, zd: np.ndarray, Sz: np.ndarray, row: int) -> None:
+    def _outputs(self, t: float, X: np.ndarray, zd: np.ndarray, Szt: np.ndarray, row: int) -> None:
         """The weighted outputs and their derivatives at (t, X, zd) into row ``row`` of the run's record."""
         fn = self._fn
         out = fn.outputs.args
-        out[0][0, 0], out[1][:, 0], out[2][:, 0], out[5][:], out[6][:] = t, X[:, 0], zd, X[:, 1:], Sz
+        out[0][0, 0], out[1][:, 0], out[2][:, 0], out[5][:], out[6][:] = t, X[0], zd, X[1:].T, Szt.T
         fn.outputs()
         self._ys[row], self._dys[row] = fn.outputs.res[0][:, 0], fn.outputs.res[1]
 
     def _chunk(self, k0: int, n_chunk: int, plan: np.ndarray, state: tuple):
         """Ticks k0 .. k0 + n_chunk - 1 with the kink plan ``plan`` from ``state`` (X, zd, dzd/dp, the
-        history's length and its X1, X2, F1, F2), as etd_loop of tickloop.c takes them, their outputs
-        into the run's record: (the state at the end, the states at the output samples (n_chunk m, n_x),
-        the held zd per tick (n_chunk, n_zd)), the logs of the value column for the switches' crossings."""
-        plant, Q, fn = self.plant, KINK_RESOLUTION, self._fn
+        history's length and its X1, X2, F1, F2; left as it is): per tick the update on the columns here,
+        then its steps in the compiled loop (csisynth_etd_sensitivity_tick), their outputs into the run's
+        record: (the state at the end, the states at the output samples (n_chunk m, n_x), the held zd per
+        tick (n_chunk, n_zd)), the logs of the value column for the switches' crossings."""
+        plant, fn = self.plant, self._fn
         n, m, steps, h, dt = self._n, self._m, self._steps, self._h, plant.base_tick
-        X, zd, Sz, level, hist = state
+        X, zd, Szt, level, history = state
+        X, history, level = X.copy(), history.copy(), ctypes.c_int(level)
+        plan = np.ascontiguousarray(plan, dtype=np.intc)
+        self._ensure_splits(plan)
         up = fn.update.args
-        full = self._full
         x_log, zd_log = np.empty((n_chunk * m, n)), np.empty((n_chunk, zd.size))
+        samples = np.empty((m, *X.shape))
+        model, live = ctypes.byref(self._model), ctypes.byref(self._live)
+        X_at, history_at, samples_at, level_at = _address(X), _address(history), _address(samples), ctypes.byref(level)
         for i in range(n_chunk):
             tick = k0 + i
             tk = tick * dt
-            up[0][0, 0], up[1][0, 0], up[2][:, 0], up[3][:, 0], up[6][:], up[7][:] = tk, tick, X[:, 0], zd, X[:, 1:], Sz
+            up[0][0, 0], up[1][0, 0], up[2][:, 0], up[3][:, 0], up[6][:], up[7][:] = tk, tick, X[0], zd, X[1:].T, Szt.T
             fn.update()
-            z_new, Sz = fn.update.res[0][:, 0].copy(), fn.update.res[1].copy()
+            z_new, Szt = fn.update.res[0][:, 0].copy(), np.ascontiguousarray(fn.update.res[1].T)
             if np.any(self._held & (z_new != zd)):
-                level = 0
+                level.value = 0
             zd = zd_log[i] = z_new
             self._hold(zd)
+            plan_at = _address(plan) + i * m * steps * plan.itemsize
+            if self._tick(
+                model, live, tk, plan_at, X_at, _address(zd), _address(Szt), history_at, level_at, samples_at
+            ):
+                raise PlantError(f"the etd sensitivity run failed in t = {tk:g} .. {tk + dt:g} s (the ode failed)")
             for s in range(m):
-                x_log[i * m + s] = X[:, 0]
-                self._outputs(tk + s * steps * h, X, zd, Sz, tick * m + s)
-                for j in range(steps):
-                    split = int(plan[(i * m + s) * steps + j])
-                    t = tk + (s * steps + j) * h
-                    t_f = t + 2 * edge_width(t, h) if self._edge_at(t, edge_width(t, h)) else t
-                    F0 = self._f(t_f, X, zd, Sz)  # on the step's side of a pulse edge at t
-                    if split > 0:  # a kink inside: two ETD2RK steps, the history restarts
-                        h1 = h * split / Q
-                        found, I = self._pulse_integral(Sz, t, h1, split)
-                        X = self._rk_step(self._split(split), t, h1, X, F0, zd, Sz, I)
-                        t += h1
-                        t_f = t + 2 * edge_width(t, h) if self._edge_at(t, edge_width(t, h)) else t
-                        F0 = self._f(t_f, X, zd, Sz)
-                        found, I = self._pulse_integral(Sz, t, h - h1, Q - split)
-                        X = self._rk_step(self._split(Q - split), t, h - h1, X, F0, zd, Sz, I)
-                        level = 0
-                        continue
-                    running, I = self._pulse_integral(Sz, t, h, Q)
-                    if running == 1:  # a pulse edge in the step: ETD2RK across it, the history restarts
-                        X = self._rk_step(full, t, h, X, F0, zd, Sz, I)
-                        level = 0
-                        continue
-                    if split == 0:
-                        level = 0
-                    X_start = X
-                    if level >= 2:  # ETD3
-                        X1, X2, F1, F2 = hist
-                        d = X - X1
-                        D = d - (X1 - X2)
-                        df = F0 - F1
-                        D2f = df - (F1 - F2)
-                        X = X + d + D
-                        V = np.vstack([F0 - (d + 0.5 * D) / h, df + 0.5 * D2f - D / h, D2f])
-                        X += self._times(full["P1 P2 P3"], V)
-                    elif level == 1:  # ETD2
-                        d = X - hist[0]
-                        X = X + d + self._times(full["P1 P2"], np.vstack([F0 - d / h, F0 - hist[2]]))
-                    else:
-                        X = self._rk_step(full, t, h, X, F0, zd, Sz, I)
-                    if I is not None and level > 0:  # the multistep steps add the pulses
-                        X = X + I
-                    hist = [X_start, hist[0], F0, hist[2]]
-                    level = min(level + 1, 3)
+                x_log[i * m + s] = samples[s, 0]
+                self._outputs(tk + s * steps * h, samples[s], zd, Szt, tick * m + s)
             if not np.isfinite(X).all():
                 raise PlantError(f"the etd sensitivity run failed in t = {tk:g} .. {tk + dt:g} s (non-finite state)")
-        return (X, zd, Sz, level, hist), x_log, zd_log
+        return (X, zd, Szt, level.value, history), x_log, zd_log
 
 
 def applies(settings: runtime.IntegratorSettings) -> bool:
