@@ -116,6 +116,17 @@ import scipy.linalg
 from csisynth.runtime.plant import PlantError
 
 
+def _product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a b of two matrices, or of two stacks (1 + r, n, n) of dual matrices (a value, then its
+    derivatives along r directions): (X + e Y)(X' + e Y') = X X' + e (X Y' + Y X')."""
+    if a.ndim == 2:
+        return a @ b
+    out = np.empty((len(a), a.shape[1], b.shape[2]))
+    out[0] = a[0] @ b[0]
+    out[1:] = a[0] @ b[1:] + a[1:] @ b[0]
+    return out
+
+
 class PhiTable:
     """The step matrices of the Jacobian A for the steps j ``unit``, j = 1, 2, .. up to ``top``.
 
@@ -127,15 +138,25 @@ class PhiTable:
     balanced (LAPACK's gebal, scaling only: UARS's ||A||_1 of 1e6 becomes 1.5e3, against a spectral
     radius of 500 rad/s), phi_k(A) = D phi_k(A_b) D^-1. Every step length
     of the tick grid (unit times a power of two) reads the same table, so the error control's
-    changes of step cost no matrix exponential."""
+    changes of step cost no matrix exponential.
+
+    ``A`` may also be a stack (1 + r, n, n) of A and r directions dA_i: then every matrix of the
+    table is a stack of its value and its Frechet derivatives along them (the same operations on
+    dual numbers, :func:`_product`; the value as from A alone), at 1 + 2 r products of n x n per
+    product where the block-triangular [[A, dA_i], [0, A]] would take 8 per direction."""
 
     TAYLOR_TERMS = 13
 
     def __init__(self, A: np.ndarray, unit: float, top: float, order: int = 4):
         self.A, self.unit, self.order = A, unit, order
-        balanced, (d, _) = scipy.linalg.matrix_balance(A, permute=False, separate=True) if A.size else (A, (1, 0))
-        self._scale = np.outer(d, 1 / d) if A.size else np.ones((0, 0))  # D . D^-1, elementwise
-        norm = float(np.linalg.norm(balanced, 1)) if A.size else 0.0
+        value = A[0] if A.ndim == 3 else A
+        balanced, (d, _) = (
+            scipy.linalg.matrix_balance(value, permute=False, separate=True) if value.size else (value, (1, 0))
+        )
+        self._scale = np.outer(d, 1 / d) if value.size else np.ones((0, 0))  # D . D^-1, elementwise
+        norm = float(np.linalg.norm(balanced, 1)) if value.size else 0.0
+        if A.ndim == 3:  # the directions balanced alike (D holds powers of 2: exact)
+            balanced = np.concatenate([balanced[None], A[1:] / self._scale])
         self._shift = max(0, math.ceil(math.log2(2 * unit * norm))) if norm > 0 else 0
         b = unit / 2**self._shift
         self._doublings = [(b, self._taylor(balanced, b, order))]  # U(2^k b) of A_b
@@ -146,13 +167,17 @@ class PhiTable:
     @classmethod
     def _taylor(cls, A: np.ndarray, b: float, order: int):
         """U(b) by its Taylor series: F_k(b) = b^k sum_j (bA)^j / (j + k)!, E = F_0, k <= order."""
-        n = A.shape[0]
-        term, sums = np.eye(n), [np.zeros((n, n)) for _ in range(order + 1)]
+        term = np.zeros_like(A)
+        if A.ndim == 3:
+            term[0] = np.eye(A.shape[-1])
+        else:
+            term = np.eye(A.shape[-1])
+        sums = [np.zeros_like(A) for _ in range(order + 1)]
         for j in range(cls.TAYLOR_TERMS + 1):
             for k in range(order + 1):
                 sums[k] += term / float(math.factorial(j + k))
             if j < cls.TAYLOR_TERMS:
-                term = term @ (b * A)
+                term = _product(term, b * A)
         return tuple(b**k * sums[k] for k in range(order + 1))
 
     @staticmethod
@@ -160,9 +185,9 @@ class PhiTable:
         """U(a + b) from U(a) = u and U(b) = v: F_k(a + b) = E(a) F_k(b) + sum_j b^(k-j) / (k-j)! F_j(a)
         (the lower block rows of exp(b W) are [I, b I, b^2 I / 2, ..] shifted)."""
         E = u[0]
-        out = [E @ v[0]]
+        out = [_product(E, v[0])]
         for k in range(1, len(u)):
-            out.append(E @ v[k] + sum(b ** (k - j) / math.factorial(k - j) * u[j] for j in range(1, k + 1)))
+            out.append(_product(E, v[k]) + sum(b ** (k - j) / math.factorial(k - j) * u[j] for j in range(1, k + 1)))
         return tuple(out)
 
     def phi(self, j: int) -> list[np.ndarray]:
@@ -179,7 +204,7 @@ class PhiTable:
     def matrices(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P1, R, P2, P3) of the step a = j unit: P_k = a phi_k(a A) and R = P1 - P2 - P2 A P1."""
         P1, P2, P3, *_ = self.phi(j)
-        return P1, P1 - P2 - P2 @ self.A @ P1, P2, P3
+        return P1, P1 - P2 - _product(_product(P2, self.A), P1), P2, P3
 
 
 class PulseTable:
@@ -199,8 +224,9 @@ class PulseTable:
 
     Parameters
     ----------
-    A : (n, n) the Jacobian (1/s).
-    B : (n, S) the responses (state units / s per unit pulse).
+    A : (n, n) the Jacobian (1/s), or a stack (1 + r, n, n) of it and r directions (:class:`PhiTable`).
+    B : (n, S) the responses (state units / s per unit pulse), or a stack (1 + r, n, S) of them and their
+        derivatives along the directions; then the table is a stack of the values' and their derivatives'.
     h : the step (s).
     fewest : the fewest table entries q (tables that must share one grid).
     """
@@ -208,37 +234,48 @@ class PulseTable:
     TAYLOR_TERMS = 24
 
     def __init__(self, A: np.ndarray, B: np.ndarray, h: float, fewest: int = 8):
-        rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
+        value = A[0] if A.ndim == 3 else A
+        rho = float(np.max(np.abs(np.linalg.eigvals(value)))) if value.size else 0.0
         self.m, q = self.TAYLOR_TERMS, max(fewest, int(np.ceil(rho * h)))
         while True:
             self.q, self.hq = q, h / q
             self.table = self._build(A, B)
             w = np.r_[1.0, np.cumprod(self.hq / np.arange(1, self.m + 1))]  # the series over the last hq
-            mismatch = np.max(np.abs(np.einsum("k,skn->sn", w, self.table[:, -2]) - self.table[:, -1, 0]))
-            scale = max(np.max(np.abs(self.table[:, -1, 0])), 1e-300)
+            series = np.einsum("k,...skn->...sn", w, self.table[..., -2, :, :])
+            mismatch = np.max(np.abs(series - self.table[..., -1, 0, :]))
+            scale = max(np.max(np.abs(self.table[..., -1, 0, :])), 1e-300)
             if mismatch <= 1e-12 * scale or q >= 1 << 16:
                 break
             q *= 2
         self.accuracy = mismatch / scale
 
     def _build(self, A, B):
-        n, S, m = B.shape[0], B.shape[1], self.m
-        norm = np.linalg.norm(B, 1)
-        beta = norm / np.linalg.norm(A, 1) if norm > 0 and np.any(A) else 1.0
-        aug = np.zeros((n + S, n + S))
-        aug[:n, :n], aug[:n, n:] = A, B / beta
-        step = scipy.linalg.expm(aug * self.hq)
-        E, F1B = step[:n, :n], step[:n, n:] * beta
-        M = np.zeros((n, S, m + 1))  # per stepper: F1(i hq) B, then E(i hq) A^k B
-        M[:, :, 1] = B
+        """The table (S, q + 1, m + 1, n); of stacks A (1 + r, n, n), B (1 + r, n, S) of values and
+        directions (:class:`PhiTable`), (1 + r, S, q + 1, m + 1, n): the values' and their derivatives
+        (the exponential's by scipy's expm_frechet)."""
+        single = A.ndim == 2
+        A, B = (A[None], B[None]) if single else (A, B)
+        r, n, S, m = A.shape[0], B.shape[1], B.shape[2], self.m
+        norm = np.linalg.norm(B[0], 1)
+        beta = norm / np.linalg.norm(A[0], 1) if norm > 0 and np.any(A[0]) else 1.0
+        aug = np.zeros((r, n + S, n + S))
+        aug[:, :n, :n], aug[:, :n, n:] = A, B / beta
+        step = np.empty_like(aug)
+        step[0] = scipy.linalg.expm(aug[0] * self.hq)
+        for i in range(1, r):
+            step[i] = scipy.linalg.expm_frechet(aug[0] * self.hq, aug[i] * self.hq, compute_expm=False)
+        E, F1B = step[:, :n, :n], step[:, :n, n:] * beta
+        M = np.zeros((r, n, S, m + 1))  # per stepper: F1(i hq) B, then E(i hq) A^k B
+        M[..., 1] = B
         for k in range(2, m + 1):
-            M[:, :, k] = A @ M[:, :, k - 1]
-        rows = [M.reshape(n, -1)]
+            M[..., k] = _product(A, M[..., k - 1])
+        rows = [M.reshape(r, n, -1)]
         for _ in range(self.q):
-            nxt = E @ rows[-1]
-            nxt[:, :: m + 1] += F1B
+            nxt = _product(E, rows[-1])
+            nxt[..., :: m + 1] += F1B
             rows.append(nxt)
-        return np.ascontiguousarray(np.stack(rows).reshape(self.q + 1, n, S, m + 1).transpose(2, 0, 3, 1))
+        table = np.stack(rows, axis=1).reshape(r, self.q + 1, n, S, m + 1).transpose(0, 3, 1, 4, 2)
+        return np.ascontiguousarray(table[0] if single else table)
 
     def g(self, s: int, sigma: float) -> np.ndarray:
         """g of stepper s at sigma (s), as the loop evaluates it."""

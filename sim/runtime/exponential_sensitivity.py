@@ -55,6 +55,7 @@ along dzd/dp is taken with g'(sigma) = e^(sigma A) B0); the rates are piecewise 
 from __future__ import annotations
 
 import ctypes
+import functools
 
 import casadi as ca
 import numpy as np
@@ -87,20 +88,13 @@ class _Buffered:
 
 
 class _Functions:
-    """The ode, the updates and the outputs (weighted by ``rows``) with their forward derivatives
-    along q parameters: (t, x, S, zd, Sz, p, u, dp) -> (f, [df/dp_j]) from the generated C and its
-    fwd1_ode; the updates (t, k, x, zd, u, p, S, Sz, dp) -> (zd_next, dzd_next/dp) and the outputs
-    (t, x, zd, u, p, S, Sz, dp) -> (W y, W dy/dp) as SX functions of the saved graphs."""
+    """The updates and the outputs (weighted by ``rows``) with their forward derivatives along q
+    parameters (the ode's are the compiled loop's): the updates (t, k, x, zd, u, p, S, Sz, dp) ->
+    (zd_next, dzd_next/dp) and the outputs (t, x, zd, u, p, S, Sz, dp) -> (W y, W dy/dp) as SX
+    functions of the saved graphs."""
 
     def __init__(self, plant: Plant, rows: np.ndarray, nf: int):
         nx, nz, nu, n_p = plant.states.size, plant.discrete.size, plant.inputs.size, plant.parameters.size
-        t = ca.MX.sym("t")
-        x, zd, u, p = ca.MX.sym("x", nx), ca.MX.sym("zd", nz), ca.MX.sym("u", nu), ca.MX.sym("p", n_p)
-        sx, sz, sp = ca.MX.sym("sx", nx, nf), ca.MX.sym("sz", nz, nf), ca.MX.sym("sp", n_p, nf)
-        pa, spa = ca.vertcat(p, zd, u), ca.vertcat(sp, sz, ca.MX(nu, nf))
-        f = plant.ode(t, x, ca.MX(0, 1), pa, ca.MX(0, 1))[0]
-        df = ca.densify(ca.jtimes(f, ca.vertcat(x, pa), ca.vertcat(sx, spa))) if nf else ca.MX(nx, 0)
-        self.ode = _Buffered(ca.Function("ode_fwd", [t, x, sx, zd, sz, p, u, sp], [f, df]))
         t, k = ca.SX.sym("t"), ca.SX.sym("k")
         x, zd, u, p = ca.SX.sym("x", nx), ca.SX.sym("zd", nz), ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
         sx, sz, sp = ca.SX.sym("sx", nx, nf), ca.SX.sym("sz", nz, nf), ca.SX.sym("sp", n_p, nf)
@@ -116,8 +110,7 @@ class _Functions:
 
     def start(self, u: np.ndarray, p: np.ndarray, dp: np.ndarray) -> None:
         """The run's inputs, parameters and parameter seeds."""
-        o, up, out = self.ode.args, self.update.args, self.outputs.args
-        o[5][:, 0], o[6][:, 0], o[7][:] = p, u, dp
+        up, out = self.update.args, self.outputs.args
         up[4][:, 0], up[5][:, 0], up[8][:] = u, p, dp
         out[3][:, 0], out[4][:, 0], out[7][:] = u, p, dp
 
@@ -154,6 +147,28 @@ def _address(a: np.ndarray) -> int:
     """The data address of a C-contiguous array (kept alive by its owner while the loop runs)."""
     assert a.flags.c_contiguous
     return a.ctypes.data
+
+
+class _Direction:
+    """The step matrices of W = [[A, dA_i], [0, A]] for direction i of a :class:`PhiTable` of A with
+    directions, as :class:`StepMatrices` reads a table (``A``, ``unit``, ``phi``, ``matrices``): each
+    assembled from a matrix's stack, phi(W) = [[phi(A), L_phi(A, dA_i)], [0, phi(A)]]. ``phi`` and
+    ``matrices``: the table's, cached (the directions share them)."""
+
+    def __init__(self, table: PhiTable, phi, matrices, i: int):
+        self.unit, self.order, self._i = table.unit, table.order, i
+        self._phi, self._matrices = phi, matrices
+        self.A = self._assemble(table.A)
+
+    def _assemble(self, stack: np.ndarray) -> np.ndarray:
+        value = stack[0]
+        return np.block([[value, stack[self._i]], [np.zeros_like(value), value]])
+
+    def phi(self, j: int) -> list[np.ndarray]:
+        return [self._assemble(P) for P in self._phi(j)]
+
+    def matrices(self, j: int) -> tuple[np.ndarray, ...]:
+        return tuple(self._assemble(M) for M in self._matrices(j))
 
 
 class EtdSensitivity:
@@ -279,7 +294,7 @@ class EtdSensitivity:
         self._mats = StepMatrices(PhiTable(A, self._h / KINK_RESOLUTION, self._h, 3), 1, B if pulses else None, forced)
         self._blocks, self._c, dB = [], np.ones(nf), np.zeros((nf, *B.shape))
         dV, dAmp = np.zeros((nf, *V.shape)), [np.zeros((len(a), nf)) for *_, a in drivers]
-        responses = []  # the blocks' pulse responses [c dB0; B0]
+        directions, forcings = [], []  # per parameter c dA and [c dv; v]
         for j, col in enumerate(self._cols):
             e = START_STEP * max(abs(p[col]), 1e-3)  # a zero parameter: an absolute step
             hi, lo = p.copy(), p.copy()
@@ -295,16 +310,19 @@ class EtdSensitivity:
                 dV[j, k], dAmp[k][:, j] = (v_hi - v_lo) / (2 * e), (a_hi - a_lo) / (2 * e)
             norm = np.linalg.norm(dA, 1)
             c = self._c[j] = np.linalg.norm(A, 1) / norm if norm > 0 else 1.0  # blocks of a like size in the table
-            # phi([[A, c dA], [0, A]]) holds c L_phi(A, dA) in its upper right block
-            W = np.block([[A, c * dA], [np.zeros((n, n)), A]])
-            responses.append(np.hstack([c * dB[j], B]) if pulses else None)
-            Vw = (np.hstack([c * dV[j], V]), omega) if drivers else None  # the same trick for the cycloids
-            self._blocks.append(StepMatrices(PhiTable(W, self._h / KINK_RESOLUTION, self._h, 3), 1, responses[-1], Vw))
+            directions.append(c * dA)
+            forcings.append((np.hstack([c * dV[j], V]), omega) if drivers else None)  # the same trick for the cycloids
+        # phi([[A, c dA], [0, A]]) holds c L_phi(A, dA) in its upper right block: from one table of A with the
+        # directions c dA (:class:`_Direction`)
+        table = PhiTable(np.stack([A, *directions]), self._h / KINK_RESOLUTION, self._h, 3) if nf else None
+        phi, matrices = (functools.cache(table.phi), functools.cache(table.matrices)) if nf else (None, None)
+        for j, forcing in enumerate(forcings):
+            self._blocks.append(StepMatrices(_Direction(table, phi, matrices, j + 1), 1, None, forcing))
         # per driver, per pulse of its cycle, the amplitude and its derivatives
         self._amplitudes = [(a, dAmp[k]) for k, (*_, a) in enumerate(drivers)]
-        self._arrays(B, dB, V, dV, omega, pulses, responses, p, u)
+        self._arrays(A, directions, B, dB, V, dV, omega, pulses, p, u)
 
-    def _arrays(self, B, dB, V, dV, omega, pulses, responses, p, u) -> None:
+    def _arrays(self, A, directions, B, dB, V, dV, omega, pulses, p, u) -> None:
         """The loop's model (:class:`_Model`) of the step matrices, pulse tables and responses on the columns."""
         n, nf, Q, mats = self._n, len(self._cols), KINK_RESOLUTION, self._mats
         model = self._model = _Model(n=n, q=nf, np=p.size, nz=self.plant.discrete.size, nu=u.size, Q=Q, h=self._h)
@@ -322,18 +340,18 @@ class EtdSensitivity:
         dp[range(nf), self._cols] = 1.0
         self._p, self._u, self._dp = np.array(p, dtype=float), np.array(u, dtype=float), dp
         if pulses:
-            owners = [(mats, B.T), *((block, r.T) for block, r in zip(self._blocks, responses))]
-            while len({o.pulses.q for o, _ in owners}) > 1:  # the tables on one grid, the finest
-                q_most = max(o.pulses.q for o, _ in owners)
-                for o, response in owners:
-                    if o.pulses.q < q_most:
-                        o.pulses = PulseTable(o.table.A, response, o.h, fewest=q_most)
-            tables = [o.pulses for o, _ in owners]
-            derivatives = [t.table[..., :n] / c for t, c in zip(tables[1:], self._c)]
-            self._table = np.ascontiguousarray(np.stack([tables[0].table, *derivatives], axis=-2))
+            # the pulse tables of A with the directions c dA for the responses' c dB0 (:class:`PulseTable`), on the
+            # value's grid (both made again on the finer if one needs it)
+            stacks = np.stack([A, *directions]), np.stack([B.T, *(c * d.T for c, d in zip(self._c, dB))])
+            joint = PulseTable(*stacks, mats.h, fewest=mats.pulses.q)
+            while joint.q != mats.pulses.q:
+                mats.pulses = PulseTable(A, B.T, mats.h, fewest=joint.q)
+                joint = PulseTable(*stacks, mats.h, fewest=mats.pulses.q)
+            derivatives = [d / c for d, c in zip(joint.table[1:], self._c)]
+            self._table = np.ascontiguousarray(np.stack([mats.pulses.table, *derivatives], axis=-2))
             self._B = np.ascontiguousarray(np.concatenate([B[:, None], dB.transpose(1, 0, 2)], axis=1))
             self._d = np.array([d for _, _, d, _ in pulses])
-            model.S, model.Qp, model.m, model.hq = len(pulses), tables[0].q, tables[0].m, tables[0].hq
+            model.S, model.Qp, model.m, model.hq = len(pulses), joint.q, joint.m, joint.hq
         else:
             self._table, self._B, self._d = np.zeros(1), np.zeros(1), np.zeros(1)
         self._V = (
