@@ -28,12 +28,15 @@
 typedef long long int casadi_int; /* CasADi's default, as in the generated sources */
 
 int ode(const double **, double **, casadi_int *, double *, int);
-int fwd1_ode(const double **, double **, casadi_int *, double *, int);
 int ode_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
-int fwd1_ode_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+/* weak: a library without the ode's forward derivative (one of bare functions, as some tests make) still
+ * loads, without the sensitivity loop (version 0) */
+int fwd1_ode(const double **, double **, casadi_int *, double *, int) __attribute__((weak));
+int fwd1_ode_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *) __attribute__((weak));
 
-/* the version of this interface (csisynth_etd_sensitivity_tick); the Python side takes only its own */
-int csisynth_etd_sensitivity_version(void) { return 1; }
+/* the version of this interface (csisynth_etd_sensitivity_tick), 0 without fwd1_ode; the Python side takes
+ * only its own */
+int csisynth_etd_sensitivity_version(void) { return fwd1_ode && fwd1_ode_work ? 1 : 0; }
 
 /* What stays fixed over a run (set by the caller once, the runs of the drivers once per chunk). */
 typedef struct {

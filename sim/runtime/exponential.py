@@ -393,12 +393,19 @@ def cycloid_integrals(
 
     Parameters
     ----------
-    A : (n, n) the Jacobian (1/s).
-    V : (D, n) the responses v_k (state units / s).
+    A : (n, n) the Jacobian (1/s), or a stack (1 + r, n, n) of it and r directions (:class:`PhiTable`).
+    V : (D, n) the responses v_k (state units / s), or a stack (1 + r, D, n) of them and their derivatives.
     omega : (D,) the cycloids' angular frequencies (rad/s).
     a : the step (s).
-    P1 : (n, n) a phi_1(aA).
-    factors : :func:`cycloid_factors` of (A, omega) if made already."""
+    P1 : (n, n) a phi_1(aA), or its stack (1 + r, n, n) with its derivatives.
+    factors : :func:`cycloid_factors` of (A, omega) (of the value A) if made already.
+
+    Returns
+    -------
+    (D, 2, n), or with stacks (1 + r, D, 2, n): the integrals and their derivatives along the directions
+    (the solves' by the value's factors, the exponentials' by scipy's expm_frechet)."""
+    if A.ndim == 3:
+        return _cycloid_directions(A, V, omega, a, P1, factors)
     n, D = A.shape[0], len(omega)
     factors = cycloid_factors(A, omega) if factors is None else factors
     out = np.empty((D, 2, n))
@@ -407,11 +414,46 @@ def cycloid_integrals(
             K = scipy.linalg.lu_solve(factors[k], V[k] + P1 @ (A @ V[k]) - np.exp(1j * omega[k] * a) * V[k])
             out[k, 0], out[k, 1] = K.imag, K.real
             continue
-        M = np.zeros((n + 2, n + 2))
-        M[:n, :n], M[:n, n] = A, V[k]
-        M[n, n + 1], M[n + 1, n] = omega[k], -omega[k]
-        E = scipy.linalg.expm(a * M)  # z from (0, 1): (sin, cos); from (1, 0): (cos, -sin)
+        E = scipy.linalg.expm(
+            a * _cycloid_system(A, V[k], omega[k])
+        )  # z from (0, 1): (sin, cos); from (1, 0): (cos, -sin)
         out[k, 0], out[k, 1] = E[:n, n + 1], E[:n, n]
+    return out
+
+
+def _cycloid_system(A: np.ndarray, v: np.ndarray, omega: float) -> np.ndarray:
+    """The augmented system of :func:`cycloid_integrals`: y' = A y + v z_1, z' = [[0, omega], [-omega, 0]] z."""
+    n = A.shape[0]
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n], M[:n, n] = A, v
+    M[n, n + 1], M[n + 1, n] = omega, -omega
+    return M
+
+
+def _cycloid_directions(A, V, omega, a, P1, factors) -> np.ndarray:
+    """:func:`cycloid_integrals` of stacks: K = (A - i omega)^-1 y, y = v + P1 A v - e^(i omega a) v, moves by
+    (A - i omega)^-1 (dy - dA K) along a direction (dA, dv, dP1)."""
+    n, D = A.shape[-1], len(omega)
+    factors = cycloid_factors(A[0], omega) if factors is None else factors
+    out = np.empty((len(A), D, 2, n))
+    out[0] = cycloid_integrals(A[0], V[0], omega, a, P1[0], factors)
+    for k in range(D):
+        v, turn = V[0, k], np.exp(1j * omega[k] * a)
+        if factors[k] is not None:
+            Av = A[0] @ v
+            K = scipy.linalg.lu_solve(factors[k], v + P1[0] @ Av - turn * v)
+            for i in range(1, len(A)):
+                dv = V[i, k]
+                dy = dv + P1[i] @ Av + P1[0] @ (A[i] @ v + A[0] @ dv) - turn * dv
+                dK = scipy.linalg.lu_solve(factors[k], dy - A[i] @ K)
+                out[i, k, 0], out[i, k, 1] = dK.imag, dK.real
+            continue
+        M = a * _cycloid_system(A[0], v, omega[k])
+        for i in range(1, len(A)):
+            dM = np.zeros_like(M)
+            dM[:n, :n], dM[:n, n] = a * A[i], a * V[i, k]
+            dE = scipy.linalg.expm_frechet(M, dM, compute_expm=False)
+            out[i, k, 0], out[i, k, 1] = dE[:n, n + 1], dE[:n, n]
     return out
 
 

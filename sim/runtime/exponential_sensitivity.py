@@ -17,11 +17,12 @@ differentiated on their saved graphs (SX functions, called through CasADi's buff
 
 The step matrices depend on the parameters too (A, B0, v and amp_j are taken at the run's start
 with the run's parameters), and that dependence is differentiated, not held: each matrix M adds dM/dp_j
-times the step's value vector, dM the Fréchet derivative of its phi function, read from the upper
-right block of the same table made of the block-triangular W = [[A, c dA/dp_j], [0, A]] (phi(W)
-holds c L_phi(A, dA/dp_j) there; :class:`PhiTable` and :class:`PulseTable` take W as any matrix,
-c scales the block to A's norm; the cycloid integrals of W for the responses [c dv/dp_j; v] hold
-c (dS, dC) in their upper block the same way, and the amplitudes' derivatives multiply S and C).
+times the step's value vector, dM the Fréchet derivative of its phi function, c L_phi(A, dA/dp_j) =
+the upper right block of phi(W), W = [[A, c dA/dp_j], [0, A]] block-triangular, c scaling the block to
+A's norm. :class:`PhiTable` and :class:`PulseTable` take A with the directions c dA/dp_j (and B0 with
+c dB0/dp_j) as stacks of dual numbers and give every matrix with its derivatives (the same operations,
+1 + 2 q products of n x n per product); the cycloid integrals likewise (:func:`cycloid_integrals`
+of the stacks, for the responses with c dv/dp_j), and the amplitudes' derivatives multiply S and C.
 Holding A and B0 leaves the derivatives off by 2e-3 to 1e-2 on all-payloads (measured,
 tests/test_etd_sensitivity.py): the scheme is exact for any A and B0 as h -> 0, so the run depends
 on them through its discretisation error only, but that error's derivative is that large. v is
@@ -34,8 +35,8 @@ graph of 4.5 million SX operations on UARS, 6 s to build): their relative error 
 (measured against that graph) enters the derivatives at below 1e-11 of them.
 
 The cost is that of the values with q more columns: q more forward derivatives of the ode per
-right-hand side (each some 3 times the ode's cost) and q + 1 times the products per step, set up
-from q tables of 2 n. On UARS (all-payloads, 30 s, two parameters) some 0.2 s of CPU go to the
+right-hand side (each some 3 times the ode's cost) and 1 + 2 q times the products per step and in
+the set-up. On UARS (all-payloads, 30 s, two parameters) some 0.2 s of CPU go to the
 compiled steps, 0.2 s to the set-up, 0.1 s to the updates, outputs and chunks here.
 
 The logic of the loop (which step, where the history restarts, splits at kinks and pulse
@@ -61,7 +62,15 @@ import casadi as ca
 import numpy as np
 
 from csisynth.runtime import run as runtime
-from csisynth.runtime.exponential import KINK_RESOLUTION, PhiTable, PulseTable, StepMatrices, kink_plan
+from csisynth.runtime.exponential import (
+    KINK_RESOLUTION,
+    PhiTable,
+    PulseTable,
+    StepMatrices,
+    cycloid_factors,
+    cycloid_integrals,
+    kink_plan,
+)
 from csisynth.runtime.plant import Plant, PlantError
 
 NO_PULSE = 1e29  # NO_PULSE of tickloop.c: slots at or beyond this hold no pulse
@@ -149,28 +158,6 @@ def _address(a: np.ndarray) -> int:
     return a.ctypes.data
 
 
-class _Direction:
-    """The step matrices of W = [[A, dA_i], [0, A]] for direction i of a :class:`PhiTable` of A with
-    directions, as :class:`StepMatrices` reads a table (``A``, ``unit``, ``phi``, ``matrices``): each
-    assembled from a matrix's stack, phi(W) = [[phi(A), L_phi(A, dA_i)], [0, phi(A)]]. ``phi`` and
-    ``matrices``: the table's, cached (the directions share them)."""
-
-    def __init__(self, table: PhiTable, phi, matrices, i: int):
-        self.unit, self.order, self._i = table.unit, table.order, i
-        self._phi, self._matrices = phi, matrices
-        self.A = self._assemble(table.A)
-
-    def _assemble(self, stack: np.ndarray) -> np.ndarray:
-        value = stack[0]
-        return np.block([[value, stack[self._i]], [np.zeros_like(value), value]])
-
-    def phi(self, j: int) -> list[np.ndarray]:
-        return [self._assemble(P) for P in self._phi(j)]
-
-    def matrices(self, j: int) -> tuple[np.ndarray, ...]:
-        return tuple(self._assemble(M) for M in self._matrices(j))
-
-
 class EtdSensitivity:
     """Forward sensitivities of fixed-step etd runs of one plant (module doc).
 
@@ -193,7 +180,8 @@ class EtdSensitivity:
             self._tick = lib.csisynth_etd_sensitivity_tick
         except AttributeError:
             raise PlantError(
-                f"{plant.library}: no etd sensitivity loop in this library (made by an older csisynth); regenerate"
+                f"{plant.library}: no etd sensitivity loop in this library (made by an older csisynth, or without the "
+                "ode's forward derivative); regenerate"
             ) from None
         self._tick.argtypes = [ctypes.POINTER(_Model), ctypes.POINTER(_Live), ctypes.c_double, *[ctypes.c_void_p] * 7]
         self._tick.restype = ctypes.c_int
@@ -237,30 +225,33 @@ class EtdSensitivity:
     # ---- the step matrices ----------------------------------------------------------------
     def _ensure_splits(self, plan: np.ndarray) -> None:
         """The matrices and cycloid integrals of the split steps of a plan (both parts of each) in the
-        loop's arrays: the values', then the derivatives', the upper right blocks of the parameters'
-        tables over c (:meth:`_prepare`)."""
-        n, Q = self._n, KINK_RESOLUTION
+        loop's arrays: the values', then the derivatives' (:meth:`_derivatives`)."""
+        Q = KINK_RESOLUTION
         split = np.unique(plan[plan > 0])
         for j in np.union1d(split, Q - split):
             if self._have_split[j]:
                 continue
-            for m in (self._mats, *self._blocks):
-                m.ensure_substeps([j])
+            self._mats.ensure_substeps([j])
             self._fractions[j, :, 0] = self._mats.fractions[j]
-            for c, (block, scale) in enumerate(zip(self._blocks, self._c)):
-                self._fractions[j, :, 1 + c] = block.fractions[j][:, n:, :n] / scale
+            self._fractions[j, :, 1:] = self._derivatives(self._matrices(j)[:3])
             self._fill_forcing(j)
             self._have_split[j] = True
 
+    def _derivatives(self, stacks) -> np.ndarray:
+        """(k, q, n, n): the derivatives of k matrices along the parameters, column-major, from their stacks
+        of the table with the directions c dA (:meth:`_prepare`)."""
+        return np.array([[M[1 + c].T / scale for c, scale in enumerate(self._c)] for M in stacks])
+
     def _fill_forcing(self, jq: int) -> None:
         """Per driver, the integrals (S, C) of its cycloid over the step of jq / Q on the columns
-        (:func:`cycloid_integrals`): the value's, then the derivatives', the upper blocks of the tables."""
-        n = self._n
-        for k in range(len(self._driver_index)):
-            for i in range(2):
-                self._forcing[jq, k, i, 0] = self._mats.forcing[jq, k, i]
-                for c, (block, scale) in enumerate(zip(self._blocks, self._c)):
-                    self._forcing[jq, k, i, 1 + c] = block.forcing[jq, k, i, :n] / scale
+        (:func:`cycloid_integrals`): the value's, then the derivatives'."""
+        if not self._driver_index:
+            return
+        self._forcing[jq, :, :, 0] = self._mats.forcing[jq, : len(self._driver_index)]
+        if self._cols:
+            a, P1 = self._h * jq / KINK_RESOLUTION, self._matrices(jq)[0]
+            dual = cycloid_integrals(self._dual_A, self._dual_V, self._omega, a, P1, self._factors)
+            self._forcing[jq, :, :, 1:] = (dual[1:] / self._c[:, None, None, None]).transpose(1, 2, 0, 3)
 
     def _prepare(self, x, zd, u, p) -> None:
         """The step matrices of the run's start and their derivatives along the parameters ``self._cols``,
@@ -291,10 +282,11 @@ class EtdSensitivity:
         else:
             self._slots = None
         forced = (V, omega) if drivers else None
-        self._mats = StepMatrices(PhiTable(A, self._h / KINK_RESOLUTION, self._h, 3), 1, B if pulses else None, forced)
-        self._blocks, self._c, dB = [], np.ones(nf), np.zeros((nf, *B.shape))
+        unit = self._h / KINK_RESOLUTION
+        self._mats = StepMatrices(PhiTable(A, unit, self._h, 3), 1, B if pulses else None, forced)
+        self._c, dB = np.ones(nf), np.zeros((nf, *B.shape))
         dV, dAmp = np.zeros((nf, *V.shape)), [np.zeros((len(a), nf)) for *_, a in drivers]
-        directions, forcings = [], []  # per parameter c dA and [c dv; v]
+        directions = []  # per parameter c dA
         for j, col in enumerate(self._cols):
             e = START_STEP * max(abs(p[col]), 1e-3)  # a zero parameter: an absolute step
             hi, lo = p.copy(), p.copy()
@@ -309,15 +301,15 @@ class EtdSensitivity:
             for k, ((_, _, v_hi, a_hi), (_, _, v_lo, a_lo)) in enumerate(zip(d_hi, d_lo)):
                 dV[j, k], dAmp[k][:, j] = (v_hi - v_lo) / (2 * e), (a_hi - a_lo) / (2 * e)
             norm = np.linalg.norm(dA, 1)
-            c = self._c[j] = np.linalg.norm(A, 1) / norm if norm > 0 else 1.0  # blocks of a like size in the table
+            c = self._c[j] = np.linalg.norm(A, 1) / norm if norm > 0 else 1.0  # of A's size in the tables
             directions.append(c * dA)
-            forcings.append((np.hstack([c * dV[j], V]), omega) if drivers else None)  # the same trick for the cycloids
-        # phi([[A, c dA], [0, A]]) holds c L_phi(A, dA) in its upper right block: from one table of A with the
-        # directions c dA (:class:`_Direction`)
-        table = PhiTable(np.stack([A, *directions]), self._h / KINK_RESOLUTION, self._h, 3) if nf else None
-        phi, matrices = (functools.cache(table.phi), functools.cache(table.matrices)) if nf else (None, None)
-        for j, forcing in enumerate(forcings):
-            self._blocks.append(StepMatrices(_Direction(table, phi, matrices, j + 1), 1, None, forcing))
+        # the step matrices with their derivatives along c dA, the Frechet derivatives c L_phi(A, dA), from one
+        # table of dual numbers (PhiTable), the cycloid integrals likewise for the responses' c dv
+        self._dual_A = np.stack([A, *directions])
+        self._dual_V = np.stack([V, *(c * d for c, d in zip(self._c, dV))])
+        self._omega = np.array(omega, dtype=float)
+        self._factors = cycloid_factors(A, self._omega) if drivers else None
+        self._matrices = functools.cache(PhiTable(self._dual_A, unit, self._h, 3).matrices) if nf else None
         # per driver, per pulse of its cycle, the amplitude and its derivatives
         self._amplitudes = [(a, dAmp[k]) for k, (*_, a) in enumerate(drivers)]
         self._arrays(A, directions, B, dB, V, dV, omega, pulses, p, u)
@@ -329,8 +321,8 @@ class EtdSensitivity:
         model.substeps, model.steps = self._m, self._steps
         self._full = np.empty((4, 1 + nf, n, n))  # column-major matrices: the values, then the derivatives
         self._full[:, 0] = mats.full[:4]
-        for c, (block, scale) in enumerate(zip(self._blocks, self._c)):
-            self._full[:, 1 + c] = block.full[:4, n:, :n] / scale
+        if nf:
+            self._full[:, 1:] = self._derivatives(self._matrices(Q))
         self._fractions = np.empty((Q, 3, 1 + nf, n, n))  # filled as the plans need them (_ensure_splits)
         self._have_split = np.zeros(Q, dtype=bool)
         D = len(self._driver_index)
@@ -357,7 +349,7 @@ class EtdSensitivity:
         self._V = (
             np.ascontiguousarray(np.concatenate([V[:, None], dV.transpose(1, 0, 2)], axis=1)) if D else np.zeros(1)
         )
-        self._omega = np.array(omega, dtype=float) if D else np.zeros(1)
+        self._omega = self._omega if D else np.zeros(1)
         model.D = D
         for name in ("full", "fractions", "p", "u", "dp", "d", "B", "table", "omega", "V", "forcing"):
             setattr(model, name, _address(getattr(self, "_" + name)))
