@@ -95,9 +95,9 @@ def test_a_block_change_compiles_only_the_units_it_changes(tmp_path):
     slower = replace(small, blocks=(replace(gain, period=0.256),))
     messages = []
     codegen.generate(small, tmp_path, log=messages.append)
-    assert "(6 compiled, 0 objects from the cache)" in messages[-1]
+    assert "(7 compiled, 0 objects from the cache)" in messages[-1]  # 5 units, the two loops
     d = codegen.generate(slower, tmp_path, log=messages.append)
-    assert "(1 compiled, 5 objects from the cache)" in messages[-1]
+    assert "(1 compiled, 6 objects from the cache)" in messages[-1]
     manifest = Manifest.from_json(d / "manifest.json")
     assert [s.functions for s in manifest.sources if s.file == "observatory_update.c"] == [("update",)]
     assert sorted(name for s in manifest.sources for name in s.functions) == [
@@ -143,7 +143,7 @@ def test_a_block_structure_change_leaves_the_plant_code_as_it_was(tmp_path):
     messages = []
     codegen.generate(small, tmp_path, log=messages.append)
     d = codegen.generate(changed, tmp_path, log=messages.append)
-    assert "(2 compiled, 4 objects from the cache)" in messages[-1]
+    assert "(2 compiled, 5 objects from the cache)" in messages[-1]
     plant, system = Plant(d), synthesis.synthesise(changed)
     assert "filt_out" in [e.label for e in plant.outputs.entries]
     assert [e.label for e in plant.states.entries if e.label.startswith("filt.")]  # the filter's state

@@ -306,9 +306,10 @@ def _build(
     c_bytes = sum((target / src.file).stat().st_size for src in sources)
     timing = BuildTiming(t_synth, t_gen, t_cc)
     _manifest(craft, system, digest, lib.name, c_bytes, timing, tuple(sources)).to_json(target / "manifest.json")
+    cached = len(sources) + len(TICK_LOOPS) - compiled
     log(
         f"{craft.name}: generated {c_bytes / 1e3:.0f} kB of C in {len(sources)} units ({compiled} compiled, "
-        f"{len(sources) + 1 - compiled} objects from the cache), synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, "
+        f"{cached} objects from the cache), synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, "
         f"compile {t_cc:.1f} s -> {lib}"
     )
     return target

@@ -597,16 +597,17 @@ def _margins(directory: str, generated: str) -> dict:
 
 
 def _derivatives(directory: str, method: str) -> dict:
-    """D: the scenario sensitivity of DERIVATIVES with ``method`` ("auto": the default): wall of
+    """D: the scenario sensitivity of DERIVATIVES with ``method`` ("auto": the default): wall and CPU of
     scenario_sensitivity (the plant's loading apart), the metric and its gradient; for the default
     also the central differences of the default run's metric (FD_STEP)."""
     _, plant, _, _, _, _ = _load(directory)
     name, duration, signal, metric, parameters = DERIVATIVES
     sc = named_scenario(default_model(), name, duration=duration)
     sc = replace(sc, integrator=replace(sc.integrator, method=method))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     s = trajectory_sensitivity.scenario_sensitivity(plant, sc, signal, list(parameters), metric)
-    out = {"wall": time.perf_counter() - t0, "value": s.value, "gradient": np.asarray(s.derivative)}
+    out = {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0}
+    out |= {"value": s.value, "gradient": np.asarray(s.derivative)}
     if method == "auto":
         x0, u, p = sc.vectors(plant)
         stepper = Stepper(plant, sc.integrator)
@@ -638,7 +639,8 @@ def _print_derivatives(directory: str, generated: str, ctx, verdict) -> None:
     error = float(np.max(np.abs(default["gradient"] - default["fd"]) / np.abs(default["fd"])))
     print(
         f"  D `csi sensitivity --scenario {name} --duration {duration:g}`, {metric} of {signal} to "
-        f"{', '.join(parameters)}: the default ({default['method']}) {default['wall']:.2f} s, RK4 {rk4['wall']:.2f} s; "
+        f"{', '.join(parameters)}: the default ({default['method']}) {default['wall']:.2f} s "
+        f"(CPU {default['cpu']:.2f} s), RK4 {rk4['wall']:.2f} s (CPU {rk4['cpu']:.2f} s); "
         f">= {TARGET_DERIVATIVES:.0f}x faster: {ratio:.1f}x, {verdict(ratio >= TARGET_DERIVATIVES)}; derivatives "
         f"within {TARGET_DERIVATIVE_ERROR:g} of central differences of the default run: {error:.1e}, "
         f"{verdict(error <= TARGET_DERIVATIVE_ERROR)} (RK4's differ from them by "
@@ -646,10 +648,10 @@ def _print_derivatives(directory: str, generated: str, ctx, verdict) -> None:
     )
     argv = ["sensitivity", "--scenario", name, "--duration", f"{duration:g}", "--signal", signal, "--metric", metric]
     argv += [a for label in parameters for a in ("--parameter", label)] + ["--generated", generated, "--quiet"]
-    walls = [_command_run(argv + extra)[0] for extra in ([], ["--set", "integrator.method=rk4"])]
+    walls, _, cpus = zip(*(_command_run(argv + extra) for extra in ([], ["--set", "integrator.method=rk4"])))
     print(
-        f"    whole commands (process wall, imports included): the default {walls[0]:.2f} s, RK4 {walls[1]:.2f} s "
-        f"({walls[1] / walls[0]:.1f}x)"
+        f"    whole commands (process wall, imports included): the default {walls[0]:.2f} s (CPU {cpus[0]:.2f} s), "
+        f"RK4 {walls[1]:.2f} s (CPU {cpus[1]:.2f} s) ({walls[1] / walls[0]:.1f}x)"
     )
 
 

@@ -128,6 +128,7 @@ SENSITIVITY_LOOP_VERSION = 1  # csisynth_etd_sensitivity_version() of modelgen/c
 
 
 def _fields(kind, names: str) -> list[tuple]:
+    """ctypes fields of one type, named by the words of ``names``."""
     return [(name, kind) for name in names.split()]
 
 
@@ -233,7 +234,8 @@ class EtdSensitivity:
                 continue
             self._mats.ensure_substeps([j])
             self._fractions[j, :, 0] = self._mats.fractions[j]
-            self._fractions[j, :, 1:] = self._derivatives(self._matrices(j)[:3])
+            if self._cols:
+                self._fractions[j, :, 1:] = self._derivatives(self._matrices(j)[:3])
             self._fill_forcing(j)
             self._have_split[j] = True
 
