@@ -36,8 +36,9 @@ graph of 4.5 million SX operations on UARS, 6 s to build): their relative error 
 
 The cost is that of the values with q more columns: q more forward derivatives of the ode per
 right-hand side (each some 3 times the ode's cost) and 1 + 2 q times the products per step and in
-the set-up. On UARS (all-payloads, 30 s, two parameters) some 0.2 s of CPU go to the
-compiled steps, 0.2 s to the set-up, 0.1 s to the updates, outputs and chunks here.
+the set-up. On UARS (all-payloads, 30 s, two parameters; measured on a loaded machine) some 0.2 s
+of CPU go to the compiled steps (over half of it to the ode's forward derivatives), 0.12 s to the
+set-up, 0.05 s to the updates, outputs and chunks here.
 
 The logic of the loop (which step, where the history restarts, splits at kinks and pulse
 edges, the pulse edges' side; the drivers' pulse ends split the steps they fall in but restart
