@@ -79,8 +79,9 @@ from csisynth.modelgen.contract.manifest import BuildTiming, CSource, Manifest, 
 from csisynth.modelgen.contract.toolchain import CFLAGS, COLD_CFLAGS, COLD_FUNCTIONS, TICK_LOOP_CFLAGS
 from csisynth.modelgen.description.spec import Spacecraft
 
-# the etd tick loop, a fixed source linked into every library (compiled with TICK_LOOP_CFLAGS)
-TICK_LOOP = Path(__file__).with_name("tickloop.c")
+# the etd tick loop and its forward sensitivities, fixed sources linked into every library (compiled
+# with TICK_LOOP_CFLAGS)
+TICK_LOOPS = (Path(__file__).with_name("tickloop.c"), Path(__file__).with_name("sensloop.c"))
 # the object cache: <out_root>/.objcache/<key>.o, the most recently used CACHE_OBJECTS kept
 # (UARS uses 5, about 2 MB; the test models about 150)
 OBJECT_CACHE = ".objcache"
@@ -153,7 +154,7 @@ def _feed_sources(h, craft: Spacecraft) -> None:
             for path in (data, data.with_suffix(".op4")) if data.suffix.lower() in (".op2", ".pch") else (data,):
                 if path.is_file():
                     h.update(path.read_bytes())
-    for src in sorted([*Path(__file__).parents[1].rglob("*.py"), TICK_LOOP]):
+    for src in sorted([*Path(__file__).parents[1].rglob("*.py"), *TICK_LOOPS]):
         h.update(src.read_bytes())
     h.update(ca.__version__.encode())
 
@@ -334,9 +335,10 @@ def _build(
     c_bytes = sum((target / src.file).stat().st_size for src in sources)
     timing = BuildTiming(t_synth, t_gen, t_cc)
     _manifest(craft, system, digest, lib.name, c_bytes, timing, tuple(sources)).to_json(target / "manifest.json")
+    cached = len(sources) + len(TICK_LOOPS) - compiled
     log(
         f"{craft.name}: generated {c_bytes / 1e3:.0f} kB of C in {len(sources)} units ({compiled} compiled, "
-        f"{len(sources) + 1 - compiled} objects from the cache), synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, "
+        f"{cached} objects from the cache), synthesis {t_synth:.1f} s, codegen {t_gen:.1f} s, "
         f"compile {t_cc:.1f} s -> {lib}"
     )
     return target
@@ -785,7 +787,8 @@ class ObjectBuilder:
         compiled : int
             The units compiled (the others came from the cache).
         """
-        self.submit(TICK_LOOP, TICK_LOOP_CFLAGS)
+        for src in TICK_LOOPS:
+            self.submit(src, TICK_LOOP_CFLAGS)
         self._wait()
         # -Bsymbolic: the tick loop calls this library's ode, update and outputs, never those of
         # another plant's library loaded earlier into the same process
