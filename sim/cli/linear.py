@@ -11,7 +11,6 @@ from csisynth.api import linear as linear_api
 from csisynth.api import metrics, models
 from csisynth.cli.commands import say
 from csisynth.modelgen.contract.errors import UsageError
-from csisynth.report.plots import plot_bode, plot_interaction
 
 __all__ = ["cmd_bode", "cmd_jitter", "cmd_linearize", "cmd_sensitivity"]
 
@@ -58,6 +57,8 @@ def cmd_bode(args) -> int:
         if args.result:
             res = models.read_result(args.result)
             overlay = (res.time, np.asarray(res.signal(args.signal), float), args.signal)
+        from csisynth.report.plots import plot_bode  # noqa: PLC0415  (matplotlib, scipy.signal: --plot only)
+
         plot_bode(fr.omega, fr.response, args.plot, f"{args.input} -> {args.output}", overlay)
     if not (args.csv or args.plot):
         for w, m, ph in zip(fr.omega, fr.magnitude, fr.phase):
@@ -73,6 +74,8 @@ def cmd_jitter(args) -> int:
         if note := linear.surrogate_note(plant):
             print(note)
         if args.plot:
+            from csisynth.report.plots import plot_interaction  # noqa: PLC0415  (--plot only)
+
             plot_interaction(table, args.plot)
         return 0
     if not args.result or not args.signal:
