@@ -18,13 +18,16 @@ GENERATED = Path(__file__).resolve().parents[1] / "generated"
 
 @pytest.fixture(scope="session")
 def compile_plant(tmp_path_factory):
-    """compile_plant(craft) -> Plant, generated into one session folder (cached by hash); the
-    objects go to the object cache of generated/, so that a later session compiles only the
-    test models whose code changed."""
+    """compile_plant(craft) -> Plant, generated once per session into a folder of the model's own
+    hash (test models share names: "observatory" has many variants, and one folder per name would
+    synthesise and generate a variant again, 1 to 2 s, each time another one came in between); the
+    objects go to the object cache of generated/, so that a later session compiles only the test
+    models whose code changed."""
     root = tmp_path_factory.mktemp("generated")
 
     def build(craft):
-        return Plant(codegen.generate(craft, root, log=lambda *_: None, cache=GENERATED / codegen.OBJECT_CACHE))
+        folder = root / codegen.fingerprint(craft)[:16]
+        return Plant(codegen.generate(craft, folder, log=lambda *_: None, cache=GENERATED / codegen.OBJECT_CACHE))
 
     return build
 

@@ -29,6 +29,7 @@ from models import observatory
 
 from csisynth.api.fmu import StaleModelError, export_fmu
 from csisynth.cli.main import main
+from csisynth.modelgen.compiler.codegen import OBJECT_CACHE
 from csisynth.modelgen.contract.manifest import Manifest
 from csisynth.modelgen.embedded import default_model
 from csisynth.modelgen.fmu.variables import MAX_DESCRIPTION, FmiNameError, check_name, layout
@@ -184,11 +185,20 @@ def test_every_variable_is_described_with_its_unit(cs_fmu, me_fmu, uars_plant):
     assert me["der(x.bus.rate[0])"].unit == "rad/s^2" and "x.bus.rate[0]" in me["der(x.bus.rate[0])"].description
 
 
-def test_descriptions_reach_the_xml_escaped_and_checked(tmp_path):
+def _beside_the_object_cache(plant, folder: Path) -> Path:
+    """A copy of the plant's system folder in ``folder``, beside a link to the object cache it was
+    compiled into: an FMU's generated units come from the cache beside the system's folder (the same
+    C text and flags), not from an empty one that compiles them again."""
+    (folder / OBJECT_CACHE).symlink_to(GENERATED / OBJECT_CACHE)
+    return Path(shutil.copytree(plant.directory, folder / plant.name))
+
+
+def test_descriptions_reach_the_xml_escaped_and_checked(compile_plant, tmp_path):
     """A description with XML's special characters reaches modelDescription.xml escaped (FMPy reads
-    it back as written); one with a control character, or too long, is refused in one line."""
-    folder = tmp_path / "uars"
-    shutil.copytree(GENERATED / "uars", folder)
+    it back as written); one with a control character, or too long, is refused in one line. On the
+    small observatory: FMPy's check of UARS's 723 variable names alone takes 7 to 20 s (an Earley parse
+    of each), and the descriptions are written the same way whatever the model."""
+    folder = _beside_the_object_cache(compile_plant(observatory()), tmp_path)
     mf = folder / "manifest.json"
     data = json.loads(mf.read_text())
     entry = next(e for e in data["parameters"] if e["label"] == "bus.mass")
@@ -412,6 +422,9 @@ def test_invalid_fmi_names_are_refused():
 def test_a_system_name_fmi_cannot_take_is_one_line(tmp_path):
     folder = tmp_path / "uars"
     shutil.copytree(GENERATED / "uars", folder)
+    # the FMU's generated units come from the object cache beside the system's folder: generated/'s (the
+    # same C text and flags), not an empty one that would compile all of UARS again (20 s)
+    (tmp_path / OBJECT_CACHE).symlink_to(GENERATED / OBJECT_CACHE)
     data = json.loads((folder / "manifest.json").read_text())
     data["system"] = "my craft"
     (folder / "manifest.json").write_text(json.dumps(data))
@@ -488,7 +501,8 @@ def test_fmpy_compile_rebuilds_the_binary_from_sources(compile_plant, tmp_path):
     compiler configuration: -O0, no fused multiply-add) steps a small observatory as the shipped binary
     does, to round-off (1e-12 rad/s on rates of 1e-4 rad/s and more)."""
     plant = compile_plant(observatory())
-    shipped = write_fmu(plant.directory, "cs", tmp_path / "obs.fmu", rk_steps=8, log=lambda *_: None)
+    system = _beside_the_object_cache(plant, tmp_path)
+    shipped = write_fmu(system, "cs", tmp_path / "obs.fmu", rk_steps=8, log=lambda *_: None)
     names = plant.outputs.scalar_labels()[plant.outputs.index("bus.rate")]
     rates = []
     for folder, rebuild in (("shipped", False), ("rebuilt", True)):

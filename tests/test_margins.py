@@ -9,7 +9,7 @@ import models
 import numpy as np
 import pytest
 from conftest import GENERATED
-from scipy import optimize
+from scipy import linalg, optimize
 
 from csisynth.analysis import linear, margins
 from csisynth.cli.main import main
@@ -279,6 +279,40 @@ def test_uars_orbit_rate_margins_are_the_wheel_momentum_mode(uars_plant):
     assert "nearly undamped mode in the loops" in got.format() and "rw_roll.speed" in got.format()
 
 
+def _dense_sensitivity_peaks(lifted, zz: np.ndarray) -> np.ndarray:
+    """max over the points ``zz`` of |s_k(z) - 1/2| for each loop k of a lifted break, with s_k(z) =
+    1 + c_k (zI - A)⁻¹ b_k + d_kk by LU solves of zI - A, written here.
+
+    Solving at every point of a dense grid takes minutes at UARS's 226 lifted states, so the grid is first
+    swept in the orthogonal Hessenberg form A = Q Hs Qᵀ (banded LU solves of zI - Hs, ten times cheaper,
+    backward stable as the dense solves; measured within 3e-8 of them at the peaks), and the dense solves
+    are made at the points where the sweep is within 1e-4 of its maximum. Elsewhere the sweep is lower by
+    more than the two formulations differ (checked at those points: 1e-6), so the maxima are those that
+    solving at every point gives."""
+    n = lifted.A.shape[0]
+    hess, q = linalg.hessenberg(lifted.A, calc_q=True)
+    cq, qb, d = lifted.C @ q, q.T @ lifted.B, np.diag(lifted.D)
+    i, j = np.indices((n, n))
+    upper = i <= j + 1  # the Hessenberg band in LAPACK's banded storage, (l, u) = (1, n - 1)
+    band = np.zeros((n + 1, n), complex)
+    band[(n - 1 + i - j)[upper], j[upper]] = -hess[upper]
+    sweep = np.empty((zz.size, d.size))
+    for row, z in enumerate(zz):
+        shifted = band.copy()
+        shifted[n - 1] += z  # the main diagonal of zI - Hs
+        x = linalg.solve_banded((1, n - 1), shifted, qb, check_finite=False)
+        sweep[row] = np.abs(1 + np.sum(cq.T * x, axis=0) + d - 0.5)
+    near = np.flatnonzero(np.any(sweep >= (1 - 1e-4) * np.max(sweep, axis=0), axis=1))
+    solved = np.array(
+        [
+            np.abs(1 + np.diag(lifted.C @ np.linalg.solve(zz[r] * np.eye(n) - lifted.A, lifted.B)) + d - 0.5)
+            for r in near
+        ]
+    )
+    np.testing.assert_allclose(sweep[near] / np.max(sweep, axis=0), solved / np.max(sweep, axis=0), rtol=0, atol=1e-6)
+    return np.max(solved, axis=0)
+
+
 def test_uars_margins_over_the_attitude_band_exclude_the_momentum_mode_by_name(uars_plant):
     """A band from 1 mHz (above the orbit rate, 0.17 mHz): the precessing wheel momentum is named as
     excluded, with its eigenvalue; the spectral radius is the lifted loop's without that pair alone
@@ -306,13 +340,9 @@ def test_uars_margins_over_the_attitude_band_exclude_the_momentum_mode_by_name(u
     assert got.stable and whole.loop_spectral_radius > got.loop_spectral_radius
     lifted = margins.lifted_break(maps, margins.breaks(uars_plant, ["acs.output"]))
     omega = np.geomspace(band[0], math.pi / uars_plant.base_tick, 20000)
-    zz = np.exp(1j * omega * lifted.dt)
+    peaks = _dense_sensitivity_peaks(lifted, np.exp(1j * omega * lifted.dt))
     for k, m in enumerate(got.loops):
-        c, d = lifted.C[k], lifted.D[k, k]
-        s = np.array(
-            [1 + c @ np.linalg.solve(w * np.eye(lifted.A.shape[0]) - lifted.A, lifted.B[:, k]) + d for w in zz]
-        )
-        dense = 1 / np.max(np.abs(s - 0.5))
+        dense = 1 / peaks[k]
         # ours is refined between its grid points: at or below the dense grid's by its quadratic error
         # (log spacing 4.7e-4: a relative 1e-6 at most about a smooth maximum)
         assert dense * (1 - 1e-6) <= m.disk_margin <= dense * (1 + 1e-9)

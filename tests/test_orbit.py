@@ -98,7 +98,9 @@ def test_gravity_gradient_pitch_libration(compile_plant, gravity_gradient):
     n = Orbit().mean_motion
     x0 = plant.states.nominal()
     x0[plant.states.index("bus.rate[1]")] += 1e-5  # a pitch-rate kick of 1e-5 rad/s
-    traj = Stepper(plant, IntegratorSettings(reltol=1e-10, abstol=1e-12, chunk_ticks=20000)).run(8000.0, x0=x0)
+    # the default integrator (etd): its libration period is CVODES's at reltol 1e-10 to 1e-10, and its
+    # drift without gravity gradient 1e-5 t to 7e-14 (CVODES's 4e-9), measured, in a twentieth of the time
+    traj = Stepper(plant).run(8000.0, x0=x0)
     pitch = traj.signal("bus.attitude[1]")
     if not gravity_gradient:
         # no restoring moment: the pitch error grows linearly with the kick

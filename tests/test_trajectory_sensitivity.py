@@ -15,6 +15,7 @@ from test_sampling import J_ROLL, _rigid_bus
 
 from csisynth.analysis import jitter, tune
 from csisynth.analysis import trajectory_sensitivity as sens
+from csisynth.cli.main import main
 from csisynth.modelgen.description.spec import Block
 from csisynth.runtime.run import IntegratorSettings, Stepper
 
@@ -160,7 +161,9 @@ def _csi(*args):
     )
 
 
-def test_tune_and_time_domain_sensitivity_commands(tmp_path):
+def test_tune_and_time_domain_sensitivity_commands(tmp_path, capsys):
+    """`csi tune` as a process; `csi sensitivity` and the user errors in this process (the same main,
+    without a Python start and imports of 2 to 5 s for each of seven commands)."""
     model = tmp_path / "axis.toml"
     model.write_text(textwrap.dedent(MODEL))
     (tmp_path / "axis.scenarios.toml").write_text(textwrap.dedent(SCENARIOS))
@@ -181,22 +184,10 @@ def test_tune_and_time_domain_sensitivity_commands(tmp_path):
     assert out.returncode == 0, out.stderr
     tuned = float(out.stdout.split("--set damper.gain=")[1].split()[0])
     assert tuned == pytest.approx(-400.0 / 0.128, rel=1e-5)  # the deadbeat gain, as above
-    out = _csi(
-        "sensitivity",
-        "--scenario",
-        "kick",
-        "--signal",
-        "bus.rate[0]",
-        "--metric",
-        "peak_to_peak",
-        "--parameter",
-        "damper.gain",
-        "--parameter",
-        "bus.inertia_xx",
-        *common,
-    )
-    assert out.returncode == 0, out.stderr
-    assert "damper.gain" in out.stdout and "bus.inertia_xx" in out.stdout
+    sensitivity = ["sensitivity", "--scenario", "kick", "--signal", "bus.rate[0]", "--metric", "peak_to_peak"]
+    assert main([*sensitivity, "--parameter", "damper.gain", "--parameter", "bus.inertia_xx", *map(str, common)]) == 0
+    out = capsys.readouterr()
+    assert "damper.gain" in out.out and "bus.inertia_xx" in out.out, out.err
     for args, message in [
         (("tune", "kick", "--signal", "bus.rate[0]", "--tune", "damper.gain=0:-5"), "LOWER < UPPER"),
         (("tune", "kick", "--signal", "bus.rat[0]", "--tune", "damper.gain=-9000:0"), "unknown output 'bus.rat'"),
@@ -230,5 +221,6 @@ def test_tune_and_time_domain_sensitivity_commands(tmp_path):
             "given twice",
         ),
     ]:
-        bad = _csi(*args, *common)
-        assert bad.returncode == 2 and message in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr
+        assert main([*args, *map(str, common)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
