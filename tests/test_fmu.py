@@ -355,7 +355,10 @@ def test_me_agrees_with_the_plant(me_fmu, uars_plant):
     x = ca.MX.sym("x", plant.states.size)
     t = ca.MX.sym("t")
     dae = {"x": x, "t": t, "ode": plant.ode(t, x, ca.MX(0, 1), pa, ca.MX(0, 1))[0]}
-    cvodes = ca.integrator("ref", "cvodes", dae, 0.0, grid, {"reltol": 1e-12, "abstol": 1e-14})
+    # Adams with functional iteration, as the runtime's CVODES: no Jacobians of the 110 states (BDF's Newton
+    # took ten times as long here) and the same states as BDF's to 6e-11 (measured), far inside ME_TOL
+    adams = {"linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional"}
+    cvodes = ca.integrator("ref", "cvodes", dae, 0.0, grid, {"reltol": 1e-12, "abstol": 1e-14, **adams})
     X = np.array(cvodes(x0=x0)["xf"]).T
     states = [f"x.{label}" for label in plant.states.scalar_labels()]
     result = simulate_fmu(

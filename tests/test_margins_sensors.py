@@ -129,6 +129,16 @@ def _crossing(f, lo, hi):
     return optimize.brentq(lambda x: f(x) - 1, lo, hi, xtol=1e-300, rtol=4 * np.finfo(float).eps)
 
 
+def _mu_two_scalars(M: np.ndarray) -> np.ndarray:
+    """μ of each 2x2 M[i] for diag(δ1, δ2), δ complex scalars: min over d of σ̄(diag(d, 1) M diag(1/d, 1))
+    (exact for two scalar blocks), in closed form. The scaling keeps the determinant; σ̄² = (F +
+    sqrt(F² - 4 |det M|²)) / 2 grows with F, the squared Frobenius norm, least at d² = |m21 / m12|:
+    F = |m11|² + |m22|² + 2 |m12 m21|."""
+    F = np.abs(M[:, 0, 0]) ** 2 + np.abs(M[:, 1, 1]) ** 2 + 2 * np.abs(M[:, 0, 1] * M[:, 1, 0])
+    det = np.abs(np.linalg.det(M))
+    return np.sqrt((F + np.sqrt(np.maximum(F * F - 4 * det * det, 0.0))) / 2)
+
+
 def test_two_sensor_loop_against_a_lifted_loop_written_here(two_sensor):
     """Attitude and rate read by one PD: each sensor break leaves the other loop closed, so the sensor
     margins differ from the actuator's; they match the closed form, python-control, and the gain and
@@ -161,14 +171,10 @@ def test_two_sensor_loop_against_a_lifted_loop_written_here(two_sensor):
     Phi, Gam = _axis(0)
     K = np.array([[KP[0], KD[0]]])
     theta = np.linspace(1e-4, math.pi, 4001)
-    mu = [
-        margins.mu_upper_bound(
-            np.linalg.inv(np.eye(2) + np.linalg.solve(np.exp(1j * t) * np.eye(2) - Phi, Gam) @ K) - np.eye(2) / 2,
-            [1, 1],
-        )[0]
-        for t in theta
-    ]
-    alpha = 1 / max(mu)
+    eye = np.eye(2)
+    zI_Phi = np.exp(1j * theta)[:, None, None] * eye - Phi
+    S = np.linalg.inv(eye + np.linalg.solve(zI_Phi, np.broadcast_to(Gam, (theta.size, 2, 1))) @ K)
+    alpha = 1 / np.max(_mu_two_scalars(S - eye / 2))
     # ours refined between grid points of its own: at or below the dense grid's by its quadratic error
     assert alpha * (1 - 1e-4) <= both.multi_loop_disk_margin <= alpha * (1 + 1e-9)
     assert both.multi_loop_disk_margin <= min(m.disk_margin for m in both.loops) * (1 + 1e-9)
