@@ -69,7 +69,7 @@ def test_pd_loop_matches_closed_form_and_python_control(pd_plant):
         z = np.exp(1j * m.peak_complementary_frequency * H)
         assert m.peak_complementary == pytest.approx(abs(complex(loop(z)) / (1 + complex(loop(z)))), rel=1e-9)
         grid = np.exp(1j * omega * H)
-        ell = np.array([complex(loop(zz)) for zz in grid[::40]])
+        ell = loop(grid[::40])  # python-control's response at the points at once (the same as point by point)
         assert m.peak_sensitivity >= np.max(np.abs(1 / (1 + ell))) * (1 - 1e-12)
     # decoupled axes: μ of a diagonal S - I/2 is its largest entry, the multi-loop margin the smallest
     assert got.multi_loop_disk_margin == pytest.approx(min(m.disk_margin for m in got.loops), rel=1e-6)
