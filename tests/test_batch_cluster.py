@@ -64,8 +64,8 @@ def assert_identical(a, b):
 
 def _stop(processes: list[subprocess.Popen]) -> None:
     """Stop each process in turn (SIGTERM, SIGKILL after 30 s). Sent SIGTERM together, the second of the
-    two workers hung in its close until the 30 s were out (30.4 s of this module's teardown in the suite's
-    profile, and so alone); one at a time the three end in about 4 s."""
+    two workers at times hung in its close until the 30 s were out (30.4 s of this module's teardown in a
+    profile of the suite, and in a probe alone); one at a time the three ended in about 4 s."""
     for p in processes:
         p.terminate()
         try:
