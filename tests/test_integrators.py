@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import casadi as ca
 import numpy as np
@@ -312,17 +313,21 @@ def test_kink_plan_marks_the_steps_with_a_kink():
     assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
 
 
-def test_a_streamed_run_keeps_one_chunk_and_gives_the_sink_every_sample(compile_plant):
+def test_a_streamed_run_keeps_two_chunk_buffers_and_gives_the_sink_every_sample(compile_plant):
     """Stepper.run(keep=False), as `csi simulate` runs: the same samples reach the sink as in a
-    run that keeps them, chunk by chunk (a run of 25 chunks of 20 ticks), and the returned
+    run that keeps them, chunk by chunk (a run of 25 chunks of 20 ticks; the sink slower than a
+    chunk, so a chunk integrated into the buffer the sink still reads would show), and the returned
     Trajectory holds the final sample only."""
     plant = compile_plant(observatory(kinematic=True, damping=0.01))
     settings = IntegratorSettings(method="etd", log_substeps=2, chunk_ticks=20)
     kept = Stepper(plant, settings).run(64.0)
     seen = []
-    streamed = Stepper(plant, settings).run(
-        64.0, sink=lambda t, y, x, zd: seen.append((t.copy(), y.copy())), keep=False
-    )
+
+    def slow_sink(t, y, x, zd):
+        time.sleep(0.005)  # the next chunk integrates meanwhile: into the other buffer, not this one
+        seen.append((t.copy(), y.copy()))
+
+    streamed = Stepper(plant, settings).run(64.0, sink=slow_sink, keep=False)
     np.testing.assert_array_equal(np.concatenate([t for t, _ in seen]), kept.time)
     np.testing.assert_array_equal(np.vstack([y for _, y in seen]), kept.y)
     assert streamed.time.shape == (1,) and streamed.y.shape == (1, plant.outputs.size)

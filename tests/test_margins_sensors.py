@@ -316,7 +316,7 @@ def test_a_requirement_on_a_margin_with_no_crossing_is_refused(two_sensor):
     [
         ("disk_margin@bus.rat[0]>=0.5", "nor a plant output"),  # unknown
         ("phase_margin@haloe.los[0]>=30", "no sampled block reads"),  # a plant output no block reads
-        ("gain_margin@haloe.sun[2]>=2", "no loop to break there"),  # read through a quantiser only
+        ("gain_margin@haloe.sun[2]>=2", "no loop to break there"),  # HALOE at night: its mode's gains are 0
         ("disk_margin@bus.attitude>=0.5", "has 3 loops"),  # a vector: which of its loops?
     ],
 )

@@ -138,7 +138,7 @@ def test_failed_block_write_fails_the_run(tmp_path, monkeypatch):
     ):
         for k in range(8):  # blocks of one 16-row chunk: the second one's write fails
             writer.append(*chunk(16 * k, 16))
-    assert writes[:2] == [16, 16]
+    assert writes == [16, 16, 16]  # the second append's write raised; the close's retry of its block too
     result = read_result(path)
     assert result.metadata["status"] == "failed: OSError: [Errno 28] No space left on device"
     np.testing.assert_array_equal(result.time, chunk(0, 16)[0])

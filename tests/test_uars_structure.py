@@ -86,9 +86,10 @@ def test_stored_files_equal_a_fresh_rebuild(appendage):
     # The stiffness carries the calibrated stiffnesses (the array's yoke root, the ZEPS boom's EI),
     # roots of the lowest frequencies, which move by only 0.04 of a root stiffness's relative change
     # (the array) and are computed to ~1e-8 on this ill-conditioned model (K_ff's condition number
-    # 4.5e8): a root found on another machine differs by up to ~2e-7 (seen: 8.5e-8). The entries
-    # they feed are compared to 1e-6 of themselves, every other entry to round-off; a changed element
-    # formula moves entries by far more.
+    # 4.5e8): a root found on another machine differs by up to ~2e-7 (seen: 8.5e-8). Every entry is
+    # compared to 1e-6 of itself (plus round-off of the largest): an entry the roots do not feed
+    # comes out the same to round-off, so a changed element formula shows unless it moves entries by
+    # less than 1e-6 of themselves.
     difference = np.abs(stored["KGG"] - model.stiffness)
     assert np.all(difference <= 1e-12 * np.abs(model.stiffness).max() + 1e-6 * np.abs(model.stiffness)), "KGG"
     # an eigenvalue moves by at most the relative change of a stiffness (lambda is at most

@@ -26,11 +26,23 @@ os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "20")
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``csi`` with ``argv`` (None: the process's arguments, as the console command runs it).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after ``csi``.
+
+    Returns
+    -------
+    int
+        The exit code (the module doc).
+    """
     args = build_parser().parse_args(argv)
     module, _, function = args.target.partition(":")
     try:
         _check_outputs(args)
-        return _imported(f"csisynth.cli.{module}", function)(args)
+        return _imported(f"csisynth.cli.{module}", function, freeze=argv is None)(args)
     except UserError as exc:  # before RunFailure: a missing compiler is both
         if args.debug:
             raise
@@ -46,18 +58,23 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _imported(module: str, function: str):
+def _imported(module: str, function: str, freeze: bool):
     """``module.function``, imported with the cyclic garbage collector paused: importing the runtime
     (NumPy, SciPy, CasADi, h5py) makes some 10^5 objects, none of them garbage, and the collections
-    they set off took 0.04-0.06 s of a 1-s `csi simulate` (8 full passes of the second generation). The
-    objects the import made are then frozen (:func:`gc.freeze`): the collector passes over them no more."""
+    they set off took 0.04-0.06 s of a 1-s `csi simulate` (8 full passes of the second generation).
+    With ``freeze`` (the console command, whose process is the command's alone) the objects that exist
+    then are frozen (:func:`gc.freeze`): the collector passes over them no more. A caller's own process
+    (``main(argv)`` from Python, the tests) keeps its collector as it was."""
+    if module in sys.modules:
+        return getattr(sys.modules[module], function)
     enabled = gc.isenabled()
     gc.disable()
     try:
         return getattr(importlib.import_module(module), function)
     finally:
         if enabled:
-            gc.freeze()
+            if freeze:
+                gc.freeze()
             gc.enable()
 
 

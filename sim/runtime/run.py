@@ -6,8 +6,9 @@ generated ``update``), their outputs are held, and the integrator (CVODES, RK4 o
 exponential etd) integrates to t_{k+1}. The
 whole tick loop of a chunk runs outside Python (CVODES and RK4: a ``Function.mapaccum``
 over ticks in CasADi's virtual machine, calling the generated C; etd: the C loop of
-modelgen/compiler/tickloop.c), so Python runs only between chunks (for streaming results and
-progress), never per tick.
+modelgen/compiler/tickloop.c), so Python runs only between chunks (progress) and beside them (the
+results' sink, on a worker thread while the next chunk integrates: :class:`ChunkDelivery`), never
+per tick.
 """
 
 from __future__ import annotations
@@ -289,12 +290,20 @@ class SwitchCrossings:
 
 
 class ChunkDelivery:
-    """Hands a run's chunks to its ``sink`` (None: nothing to hand) on one worker thread, in order, while
-    the next chunk integrates: the compiled loops release the GIL (etd's through ctypes), so writing the
-    results (HDF5 in `csi simulate`) takes the other core instead of the run's wall. At most one chunk
-    is with the sink: :meth:`submit` waits for the one before, so a run needs two chunks' buffers. An
-    exception of the sink is raised by the next :meth:`submit` or :meth:`wait`; leaving the context waits
-    for the sink and ends the thread."""
+    """Hands a run's chunks to its ``sink`` on one worker thread, in order, while the next chunk
+    integrates: the compiled loops release the GIL (etd's through ctypes), so writing the results (HDF5
+    in `csi simulate`) takes the other core instead of the run's wall.
+
+    At most one chunk is with the sink: :meth:`submit` waits for the one before, so a run needs two
+    chunks' buffers. An exception of the sink is raised by the next :meth:`submit` or :meth:`wait`;
+    leaving the context waits for the sink and ends the thread (where the run itself failed, its
+    exception is the one raised: the sink's call in progress is let finish, its own error dropped).
+
+    Parameters
+    ----------
+    sink : callable or None
+        Called with each chunk's arguments as :meth:`submit` gets them; None: nothing to hand.
+    """
 
     def __init__(self, sink):
         self._sink, self._pool, self._pending = sink, None, None
@@ -628,9 +637,10 @@ class Stepper:
         ``sink(t, y, x, zd)`` receives each chunk as it is done (rows: samples; ``zd`` the held
         discrete state, i.e. after the update of the tick); the last row is the final state (with
         the update due at its tick, as a longer run's row there). The chunks reach it in order, one
-        at a time, on a worker thread while the next chunk integrates (:class:`ChunkDelivery`); its
-        exception ends the run. With ``keep`` False, ``y`` is a buffer filled again two chunks later:
-        the sink copies what it keeps.
+        at a time, on a worker thread while the next chunk integrates (:class:`ChunkDelivery`); the
+        last row, and a failed run's good ticks, come from the caller's thread once the worker has
+        every chunk before them (never two calls at once). Its exception ends the run. With ``keep``
+        False, ``y`` is a buffer filled again two chunks later: the sink copies what it keeps.
         ``keep``: the returned Trajectory holds every sample; False (with a sink): only the
         final one, so that memory stays that of two chunks (the sink has the rest)."""
         self._say_note()
@@ -647,9 +657,9 @@ class Stepper:
         if not keep and sink is None:
             raise ValueError("Stepper.run(keep=False) needs a sink for the samples it does not keep")
         rows_kept = times.size if keep else min(s.chunk_ticks, n_ticks) * m + 1
-        ys = np.empty((rows_kept, plant.outputs.size))  # filled chunk by chunk (keep=False: one chunk, reused)
+        ys = np.empty((rows_kept, plant.outputs.size))  # filled chunk by chunk (keep=False: a chunk's buffer)
         # keep=False: the chunks alternate between two buffers, one integrated while the sink has the other
-        buffers = (ys,) if keep else (ys, np.empty_like(ys))
+        buffers = (ys,) if keep or n_ticks <= s.chunk_ticks else (ys, np.empty_like(ys))
         history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
         delivery = ChunkDelivery(sink)
         k0 = 0
@@ -657,7 +667,7 @@ class Stepper:
             while k0 < n_ticks:
                 n = min(s.chunk_ticks, n_ticks - k0)
                 rows = slice(k0 * m, (k0 + n) * m)
-                y_out = ys[rows] if keep else buffers[(k0 // s.chunk_ticks) % 2][: n * m]
+                y_out = ys[rows] if keep else buffers[(k0 // s.chunk_ticks) % len(buffers)][: n * m]
                 start = None if history is None else history.copy()
                 try:
                     x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, y_out)

@@ -18,7 +18,7 @@ PROGRESS_MIN_TICKS = 5000  # below this a run takes about a second: no bar (nor 
 # chunks), and bytes of samples collected before a write: a few large writes instead of one per dataset
 # and compiled chunk of ticks (measured 2.5x less CPU for three orbits of mls-scan), each in the
 # background while the run goes on (the sink's worker thread; UARS: a block of one chunk, 12.7 MB),
-# in bounded memory (one block)
+# in bounded memory (one block beside the run's two chunk buffers)
 CHUNK_ROWS = 4096
 BLOCK_BYTES = 16 << 20
 
