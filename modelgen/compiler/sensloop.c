@@ -70,7 +70,7 @@ typedef struct {
 typedef struct {
     const sens_model *M;
     const live_pulses *L;
-    const double *zd, *Szt; /* Szt: q x n_zd, dzd/dp */
+    const double *Szt;      /* q x n_zd, dzd/dp */
     double *pa, *seeds;     /* [p; zd; u] and per parameter its seed [dp_c; dzd/dp_c; 0] */
     double *dcoef;          /* 2 q scratch: a pulse's start derivatives and their coefficients */
     const double **arg;
@@ -270,7 +270,7 @@ static int rk_cols(sens_work *W, const double *P, double t, double h, double *X,
     return 0;
 }
 
-static void *workspace(sens_work *W, size_t *n_w) {
+static void *workspace(sens_work *W) {
     casadi_int sizes[2][4];
     if (ode_work(&sizes[0][0], &sizes[0][1], &sizes[0][2], &sizes[0][3])) return NULL;
     if (fwd1_ode_work(&sizes[1][0], &sizes[1][1], &sizes[1][2], &sizes[1][3])) return NULL;
@@ -281,7 +281,6 @@ static void *workspace(sens_work *W, size_t *n_w) {
     W->res = calloc(most[1], sizeof(double *));
     W->iw = malloc(most[2] * sizeof(casadi_int));
     W->w = malloc(most[3] * sizeof(double));
-    *n_w = (size_t)most[3];
     return W->arg && W->res && W->iw && W->w ? W : NULL;
 }
 
@@ -296,10 +295,10 @@ int csisynth_etd_sensitivity_tick(const sens_model *M, const live_pulses *L, dou
     const int n = M->n, q = M->q, Q = M->Q, npa = M->np + M->nz + M->nu;
     const size_t cols = (size_t)(1 + q) * n, stacked = cols * n;
     const double h = M->h;
-    sens_work W = {M, L, zd, Szt, NULL, NULL, NULL, NULL, NULL, NULL, NULL, cols};
-    size_t n_w = 0;
-    double *buf = malloc(((size_t)npa * (1 + q) + 2 * q + 10 * cols) * sizeof(double));
-    int status = (!buf || !workspace(&W, &n_w)) ? -1 : 0;
+    sens_work W = {M, L, Szt, NULL, NULL, NULL, NULL, NULL, NULL, NULL, cols};
+    /* [p; zd; u] and q seeds, 2 q coefficients, then F0, a, F1, I, X_start, V1, V2, V3 */
+    double *buf = malloc(((size_t)npa * (1 + q) + 2 * q + 8 * cols) * sizeof(double));
+    int status = (!buf || !workspace(&W)) ? -1 : 0;
     if (status) goto done;
     W.pa = buf, W.seeds = buf + npa;
     memcpy(W.pa, M->p, M->np * sizeof(double));

@@ -450,15 +450,22 @@ class EtdSensitivity:
             zd = zd_log[i] = z_new
             self._hold(zd)
             plan_at = _address(plan) + i * m * steps * plan.itemsize
-            if self._tick(
+            status = self._tick(
                 model, live, tk, plan_at, X_at, _address(zd), _address(Szt), history_at, level_at, samples_at
-            ):
-                raise PlantError(f"the etd sensitivity run failed in t = {tk:g} .. {tk + dt:g} s (the ode failed)")
+            )
+            if status < 0:
+                raise MemoryError(f"the etd sensitivity loop's workspace in t = {tk:g} s")
+            if status:
+                raise runtime.SimulationError(
+                    f"the etd sensitivity run failed in t = {tk:g} .. {tk + dt:g} s (the ode failed)"
+                )
             for s in range(m):
                 x_log[i * m + s] = samples[s, 0]
                 self._outputs(tk + s * steps * h, samples[s], zd, Szt, tick * m + s)
             if not np.isfinite(X).all():
-                raise PlantError(f"the etd sensitivity run failed in t = {tk:g} .. {tk + dt:g} s (non-finite state)")
+                raise runtime.SimulationError(
+                    f"the etd sensitivity run failed in t = {tk:g} .. {tk + dt:g} s (non-finite state)"
+                )
         return (X, zd, Szt, level.value, history), x_log, zd_log
 
 
