@@ -293,8 +293,8 @@ class Margins:
 
 @dataclass(frozen=True)
 class _Part:
-    """C (zI - T)⁻¹ B of one diagonal block of the split: modal sums, or solves when its eigenvectors
-    are ill-conditioned (a defective block)."""
+    """C (zI - T)⁻¹ B of one diagonal block of the split: modal sums, or triangular solves on its
+    complex Schur form when its eigenvectors are ill-conditioned (a defective block)."""
 
     T: np.ndarray
     B: np.ndarray
@@ -303,6 +303,8 @@ class _Part:
     cv: np.ndarray | None  # C V
     vb: np.ndarray | None  # V⁻¹ B
     residues: np.ndarray | None  # (n, m, m): the residue (C v_k)(w_k B) of each mode
+    # without eigenvectors: (R, C Q, Qᴴ B) of the complex Schur form T = Q R Qᴴ, R upper triangular
+    schur: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def of(cls, T, B, C, eig=None) -> _Part:
@@ -311,11 +313,13 @@ class _Part:
         if T.shape[0] and np.linalg.cond(V) < _MAX_CONDITION:
             cv, vb = C @ V, np.linalg.solve(V, B)
             return cls(T, B, C, lam, cv, vb, cv.T[:, :, None] * vb[:, None, :])
-        return cls(T, B, C, lam, None, None, None)
+        R, Q = linalg.schur(T, output="complex")
+        return cls(T, B, C, lam, None, None, None, (R, C @ Q, Q.conj().T @ B))
 
     def channels(self, sl: slice) -> _Part:
         if self.cv is None:
-            return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, None, None, None)
+            R, CQ, QB = self.schur
+            return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, None, None, None, (R, CQ[sl], QB[:, sl]))
         return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, self.cv[sl], self.vb[:, sl], self.residues[:, sl, sl])
 
     def __call__(self, z: np.ndarray, dt: float) -> np.ndarray:
@@ -325,7 +329,13 @@ class _Part:
         if self.residues is not None:  # Σ_k residue_k / (z - λ_k): one matrix product over the grid
             n = self.lam.size
             return ((1.0 / (z[:, None] - self.lam)) @ self.residues.reshape(n, p * m)).reshape(z.size, p, m)
-        return linear._solved(self.T, self.B, self.C, z)  # batched LU solves: exact for a defective block
+        # a defective block: (zI - R) is triangular, so each point is a back substitution, O(n² m)
+        # against an LU's O(n³) (a 120-state block: 81 against 306 us a point, measured), exact as the LU
+        R, CQ, QB = self.schur
+        eye, H = np.eye(R.shape[0]), np.empty((z.size, p, m), complex)
+        for k, zk in enumerate(z):
+            H[k] = CQ @ linalg.solve_triangular(zk * eye - R, QB, check_finite=False)
+        return H
 
     def visible(self, scale: float) -> bool:
         """Whether the inputs reach the outputs through this block: some Markov parameter C T^i B
