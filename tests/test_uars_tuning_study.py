@@ -84,11 +84,13 @@ def test_haloes_fine_track_loop_is_closed_through_the_surrogates(uars_plant):
     i = plant.parameters.scalar_index(tuning.FINE_TRACK_GAIN)
     step = 1e-4 * abs(op.p[i])
 
-    def at(delta: float) -> float:
+    def moved(delta: float) -> linear.OperatingPoint:
         p = op.p.copy()
         p[i] += delta
-        o = linear.OperatingPoint(op.t, op.x, op.zd, op.u, p, op.tick)
-        return ft.sampled_jitter(plant, o, tuning.SIGNAL, environment, weight, grid_modes=frozen).value
+        return linear.OperatingPoint(op.t, op.x, op.zd, op.u, p, op.tick)
+
+    def at(delta: float) -> float:
+        return ft.sampled_jitter(plant, moved(delta), tuning.SIGNAL, environment, weight, grid_modes=frozen).value
 
     fd = (at(step) - at(-step)) / (2 * step)
     assert value.derivative[0] != 0
@@ -98,10 +100,8 @@ def test_haloes_fine_track_loop_is_closed_through_the_surrogates(uars_plant):
     disk = ft.margin_sensitivities(plant, op, tuning.FINE_TRACK_LOOP, "disk_margin", [tuning.FINE_TRACK_GAIN], band)
 
     def disk_at(delta: float) -> float:
-        p = op.p.copy()
-        p[i] += delta
-        o = linear.OperatingPoint(op.t, op.x, op.zd, op.u, p, op.tick)
-        return margins.margins(plant, o, [tuning.FINE_TRACK_LOOP], band=band, together=False).loops[0].disk_margin
+        loops = margins.margins(plant, moved(delta), [tuning.FINE_TRACK_LOOP], band=band, together=False).loops
+        return loops[0].disk_margin
 
     assert disk.value == pytest.approx(command.disk_margin, rel=1e-9)
     # the envelope theorem at the refined maximiser; central differences with the maximum re-sought

@@ -436,12 +436,12 @@ def _cycloid_directions(A, V, omega, a, P1, factors) -> np.ndarray:
     n, D = A.shape[-1], len(omega)
     factors = cycloid_factors(A[0], omega) if factors is None else factors
     out = np.empty((len(A), D, 2, n))
-    out[0] = cycloid_integrals(A[0], V[0], omega, a, P1[0], factors)
-    for k in range(D):
+    for k in range(D):  # the values as cycloid_integrals gives them, each with its directions
         v, turn = V[0, k], np.exp(1j * omega[k] * a)
         if factors[k] is not None:
             Av = A[0] @ v
             K = scipy.linalg.lu_solve(factors[k], v + P1[0] @ Av - turn * v)
+            out[0, k, 0], out[0, k, 1] = K.imag, K.real
             for i in range(1, len(A)):
                 dv = V[i, k]
                 dy = dv + P1[i] @ Av + P1[0] @ (A[i] @ v + A[0] @ dv) - turn * dv
@@ -449,6 +449,8 @@ def _cycloid_directions(A, V, omega, a, P1, factors) -> np.ndarray:
                 out[i, k, 0], out[i, k, 1] = dK.imag, dK.real
             continue
         M = a * _cycloid_system(A[0], v, omega[k])
+        E = scipy.linalg.expm(M)
+        out[0, k, 0], out[0, k, 1] = E[:n, n + 1], E[:n, n]
         for i in range(1, len(A)):
             dM = np.zeros_like(M)
             dM[:n, :n], dM[:n, n] = a * A[i], a * V[i, k]
