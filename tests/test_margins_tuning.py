@@ -374,6 +374,8 @@ def test_csi_tune_takes_the_descriptions_environment_by_default(uars_plant, caps
     start = float(out.split("(sampled loop, environment) ")[1].split(" ->")[0])
     assert start == pytest.approx(want, rel=1e-5)  # printed to 6 significant digits
     assert "margins over the band 0.001 to 3.906 Hz" in out and "EXCLUDED" in out
+    # the fine sensor's quantisation noise is in the environment (at night it reaches no loop), and said so
+    assert "haloe_fine_sensor: unit gain, its quantisation white noise of variance q²/12 = 5.01e-10" in out
 
 
 def test_margin_gradients_inside_a_band_equal_central_differences(pd_plant):

@@ -19,19 +19,32 @@ evaluated at z = exp(jω dt) and below its Nyquist frequency only):
 with ω = 2π f and G_i the one-sided density. The integral is `jitter.rms_from_psd` (one-sided) of the
 product on the PSD's points merged with `linear.frequency_grid` of the model's modes inside the PSD's
 band (16 points per half-power bandwidth: the product is smooth between them).
+
+Quantisation noise. The linear surrogates (`csisynth.analysis.linear`) take a quantiser as unit gain; what
+that leaves out, as a pointing engineer models it, is white noise sampled at the block's period T
+(`QuantisationNoise`, `quantisation_noise`): a quantiser of step q rounds to the nearest multiple, its
+error, uniform in ±q/2, of variance q²/12 (input units²), white over the Nyquist band of its rate
+(one-sided density q²/12 x 2T up to 1/(2T)), added at its output; under the unit gain that is the same
+as at its reading (`sensed_update`'s perturbation), so the blocks that read it in the same tick see it
+too. A stepper's whole steps are not modelled so (README, the UARS tuning study: white at its rate, its
+error would be twice what the time domain shows on HALOE's elevation, whose pulses come at 1.6 a tick).
+It enters the sampled closed loop (`csisynth.analysis.frequency_tuning.sampled_jitter`) as further
+disturbance inputs, mutually uncorrelated and uncorrelated with the environment's.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cache
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
-from csisynth.analysis import jitter, linear
+from csisynth.analysis import jitter, linear, margins
 from csisynth.lazy import lazy_module
-from csisynth.runtime.plant import PlantError
+from csisynth.runtime.plant import Plant, PlantError
 
 control = lazy_module("control")  # python-control: scipy.signal and pyplot, 3 s of imports
 
@@ -99,16 +112,133 @@ class Line:
 
 
 @dataclass(frozen=True)
+class QuantisationNoise:
+    """The quantisation of one scalar channel of a sampled quantiser as white noise (module doc), a
+    disturbance input of the sampled loop named ``input`` (``<block>.quantisation[i]``): of ``variance``
+    q²/12 (input units²) at its output, ``channel`` the index of its reading in ``sensed_update``'s
+    perturbation (`BlockDescriptor.readings`, blocks in manifest order), ``period`` T (s), ``step`` the
+    parameter label of q."""
+
+    input: str
+    channel: int
+    variance: float
+    period: float
+    step: str
+
+    @property
+    def frequency(self) -> np.ndarray:
+        """The band of the density, Hz: 0 to the Nyquist frequency 1/(2T)."""
+        return np.array([0.0, 0.5 / self.period])
+
+    def __call__(self, frequency) -> np.ndarray:
+        """The one-sided density at ``frequency`` (Hz), input unit²/Hz: 2T q²/12 inside the band."""
+        f = np.asarray(frequency, float)
+        return np.where((f >= 0) & (f <= 0.5 / self.period), 2 * self.period * self.variance, 0.0)
+
+    def describe(self) -> str:
+        """In words, for the line the commands print about the linear surrogates."""
+        return f"unit gain, its quantisation white noise of variance q²/12 = {self.variance:.3g} in the environment"
+
+
+@dataclass(frozen=True)
 class Environment:
-    """Uncorrelated disturbance inputs: PSDs and harmonic lines (module doc)."""
+    """Uncorrelated disturbance inputs: PSDs and harmonic lines at plant inputs, and the quantisation noise
+    of sampled blocks (module doc)."""
 
     psds: tuple[PSD, ...] = ()
     lines: tuple[Line, ...] = field(default=())
+    quantisation: tuple[QuantisationNoise, ...] = ()
 
     @property
     def inputs(self) -> list[str]:
-        """The disturbance inputs, in order of first appearance."""
+        """The disturbance inputs at plant inputs (PSDs and lines), in order of first appearance."""
         return list(dict.fromkeys([p.input for p in self.psds] + [ln.input for ln in self.lines]))
+
+    def with_quantisation(self, plant: Plant, op) -> Environment:
+        """This environment with the quantisation noise of ``plant``'s quantisers (`quantisation_noise`; their
+        steps at the operating point ``op``) in place of any it had."""
+        return replace(self, quantisation=quantisation_noise(plant, op))
+
+
+def quantisation_noise(plant: Plant, op) -> tuple[QuantisationNoise, ...]:
+    """The quantisation noise (module doc) of every scalar channel of every sampled quantiser of ``plant``,
+    its step the parameter ``<block>.step`` at ``op`` (`csisynth.analysis.linear.OperatingPoint`)."""
+    out = []
+    reading = 0
+    for b in plant.blocks:
+        if b.kind == "quantiser" and b.ticks:
+            steps = plant.parameters.index(f"{b.name}.step")
+            for i in range(len(b.readings)):
+                k = steps if isinstance(steps, int) else steps.start + i * (steps.stop - steps.start > 1)
+                q = float(op.p[k])
+                label = _scalar_labels(plant)[k]
+                out.append(QuantisationNoise(f"{b.name}.quantisation[{i}]", reading + i, q * q / 12, b.period, label))
+        reading += len(b.readings)
+    return tuple(out)
+
+
+@cache
+def _scalar_labels(plant: Plant) -> tuple[str, ...]:
+    return tuple(plant.parameters.scalar_labels())
+
+
+@dataclass(frozen=True)
+class NoiseChannels:
+    """How quantisation noise n (one scalar per source) enters the sampled closed loop at an operating point
+    (single rate; `csisynth.analysis.linear.TickMaps`): the update's response to it, F = Fd[:, readings]
+    (``sensed_update``: the quantiser's held output and the blocks that read it in the same tick), so the
+    loop's state ξ = [x; zd] after the tick gains [Bdz F; F] n and an output y = Cx x + Dz zd+ gains Dz F n.
+    ``dF``: per parameter of the derivatives asked, dF along it; ``dlog_variance``: per parameter,
+    d ln(variance)/dp of each source (2/q along a quantiser's own step q)."""
+
+    sources: tuple[QuantisationNoise, ...]
+    F: np.ndarray
+    dF: tuple[np.ndarray, ...] = ()
+    dlog_variance: tuple[np.ndarray, ...] = ()
+
+    @property
+    def inputs(self) -> list[str]:
+        return [s.input for s in self.sources]
+
+    def gamma(self, Bdz: np.ndarray) -> np.ndarray:
+        """[Bdz F; F]: the columns of the loop's input matrix."""
+        return np.vstack([Bdz @ self.F, self.F])
+
+    def feedthrough(self, Dz: np.ndarray) -> np.ndarray:
+        """Dz F of the output rows ``Dz``."""
+        return Dz @ self.F
+
+    def d_gamma(self, k: int, Bdz: np.ndarray, dBdz: np.ndarray) -> np.ndarray:
+        """The derivative of `gamma` along parameter ``k`` of those asked, ``dBdz`` that of Bdz."""
+        return np.vstack([dBdz @ self.F + Bdz @ self.dF[k], self.dF[k]])
+
+    def d_feedthrough(self, k: int, Dz: np.ndarray, dDz: np.ndarray) -> np.ndarray:
+        """The derivative of `feedthrough` along parameter ``k`` of those asked."""
+        return dDz @ self.F + Dz @ self.dF[k]
+
+
+@cache
+def _reading_response(plant: Plant, readings: tuple[int, ...]) -> ca.Function:
+    """(t, tick, x, zd, u, p) -> Fd[:, readings] (`margins.SensedMaps`) and its Jacobian in p (its columns
+    stacked), from the graph ``sensed_update``."""
+    ts, ticks, xs, zs, us, ps = linear.sx_args(plant, "t", "tick")
+    fd = margins._sensed_jacobians(plant)(ts, ticks, xs, zs, us, ps)[0][:, list(readings)]
+    return ca.Function("reading_response", [ts, ticks, xs, zs, us, ps], [fd, ca.jacobian(ca.vec(fd), ps)])
+
+
+def noise_channels(plant: Plant, op, sources, parameters=()) -> NoiseChannels:
+    """The `NoiseChannels` of the quantisation noise ``sources`` at ``op`` (each variance that of its step
+    at ``op``), with the derivatives along the parameter labels ``parameters``."""
+    sources = tuple(replace(s, variance=float(op.p[plant.parameters.scalar_index(s.step)]) ** 2 / 12) for s in sources)
+    F = np.zeros((plant.discrete.size, len(sources)))
+    cols = [plant.parameters.scalar_index(lab) for lab in parameters]
+    dF = [np.zeros_like(F) for _ in cols]
+    if sources:
+        fn = _reading_response(plant, tuple(s.channel for s in sources))
+        F, jac = (np.array(m) for m in fn(op.t, op.tick, op.x, op.zd, op.u, op.p))
+        dF = [jac[:, col].reshape(F.shape, order="F") for col in cols]
+    dlog = [np.array([2 / math.sqrt(12 * s.variance) if s.step == lab else 0.0 for s in sources]) for lab in parameters]
+    return NoiseChannels(sources, F, tuple(dF), tuple(dlog))
 
 
 def from_description(spectra) -> Environment:

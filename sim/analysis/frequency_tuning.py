@@ -414,21 +414,33 @@ def _sampled_channels(plant: Plant, op: linear.OperatingPoint, inputs, output: s
     return maps, Phi, Gam, C, D
 
 
-def _spectrum_points(environment: env.Environment, inputs, lam: np.ndarray, h: float, weight: jitter.Weight):
+def _spectrum_points(
+    environment: env.Environment, inputs, lam: np.ndarray, h: float, weight: jitter.Weight, noise_modes=None
+):
     """Per input: (ω rad/s, quadrature weight) with σ² = Σ weight |H(e^{jωh})|²: the PSD's points merged
     with `linear.frequency_grid` of the loop's modes inside the band below the Nyquist frequency π/h, hat
-    weights times the density / 2π (one-sided, `environment` module doc); each line A²/2 W(ω) at its ω."""
+    weights times the density / 2π (one-sided, `environment` module doc; the quantisation noise's too, on
+    the grid of its channel's resonant modes ``noise_modes[input]``, `_resonant`); each line A²/2 W(ω) at
+    its ω."""
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.log(lam.astype(complex)) / h
     s = s[np.isfinite(s) & (np.abs(s) > 0)]
     nyquist = math.pi / h
     out = {i: ([], []) for i in inputs}
-    for psd in environment.psds:
+    for psd in (*environment.psds, *environment.quantisation):
         lo, hi = 2 * math.pi * psd.frequency[0], min(2 * math.pi * psd.frequency[-1], nyquist)
         if hi <= lo:
             continue
         table = 2 * math.pi * psd.frequency
-        grid = linear.frequency_grid(s) if s.size else np.zeros(0)
+        modes, per_bandwidth = s, 16
+        if noise_modes is not None and psd.input in noise_modes:
+            # refined at its channel's resonances only, 8 points a half-power bandwidth; log-spaced from 1e-7 of
+            # the Nyquist frequency (the modes slower than 1e-4 of it, the free motion and the momentum's
+            # precession, set no span): on UARS's fine sensor 1100 points, the RPE 3e-5 off 23284's
+            span = np.abs(s)[np.abs(s) >= 1e-4 * nyquist]
+            modes = np.concatenate([_continuous(noise_modes[psd.input], h), span if span.size else [nyquist]])
+            per_bandwidth = 8
+        grid = linear.frequency_grid(modes, per_bandwidth) if modes.size else np.zeros(0)
         omega = np.unique(
             np.concatenate([table[(table >= lo) & (table <= hi)], [lo, hi], grid[(grid > lo) & (grid < hi)]])
         )
@@ -446,6 +458,25 @@ def _spectrum_points(environment: env.Environment, inputs, lam: np.ndarray, h: f
         i: (np.concatenate(o) if o else np.zeros(0), np.concatenate(w) if w else np.zeros(0))
         for i, (o, w) in out.items()
     }
+
+
+def _continuous(lam: np.ndarray, h: float) -> np.ndarray:
+    """The continuous-time modes log(λ)/h of the transition's eigenvalues λ, those at the origin left out."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.log(lam.astype(complex)) / h
+    return s[np.isfinite(s) & (np.abs(s) > 0)]
+
+
+def _resonant(res: _Resolvent, b: np.ndarray, c: np.ndarray, lam: np.ndarray, share: float = 1e-3) -> np.ndarray:
+    """The modes of ``lam`` (the transition's eigenvalues, or those a grid is frozen at) nearest to the stable
+    modes λ_i of the channel c R(z) b that carry more than ``share`` of its H2 norm: |r_i|²/(1 - |λ_i|²)
+    against their sum, r_i its modal residues. A white input's grid refines these; the others (of residues
+    that small, and the modes on the unit circle, at ω ~ 0) lie on its log-spaced points (`_spectrum_points`)."""
+    ns = res.lam.size
+    r = ((c @ res.Q)[:ns] @ res.V) * (res.Vinv @ (res.Qinv @ b)[:ns])
+    power = np.abs(r) ** 2 / np.maximum(1 - np.abs(res.lam) ** 2, 1e-300)
+    kept = res.lam[power > share * power.sum()]
+    return np.unique(lam[[int(np.argmin(np.abs(lam - m))) for m in kept]]) if kept.size else np.zeros(0, complex)
 
 
 def sampled_jitter(
@@ -466,17 +497,23 @@ def sampled_jitter(
     ``grid_modes``: the transition's eigenvalues whose `linear.frequency_grid` to use (default: at ``op``;
     each evaluation re-chooses its grid, so σ(p) agrees with the gradient to the grid's quadrature error).
     The basis of a line-of-sight angle (`linear.output_rows`) is held at ``op`` in the derivative.
-    ``directions``: the Jacobians' derivatives along the parameters at ``op`` if known (internal)."""
+    ``directions``: the Jacobians' derivatives along the parameters at ``op`` if known (internal). The
+    environment's quantisation noise enters as further inputs (`environment.noise_channels`)."""
     _check_single_rate(plant)
     labels = tuple(parameters)
-    inputs = environment.inputs
-    if not inputs:
+    if not environment.inputs and not environment.quantisation:
         raise PlantError("the environment has no disturbance input")
-    maps, Phi, Gam, C, D = _sampled_channels(plant, op, inputs, output)
+    maps, Phi, Gam, C, D = _sampled_channels(plant, op, environment.inputs, output)
+    noise = env.noise_channels(plant, op, environment.quantisation, labels)
+    environment = replace(environment, quantisation=noise.sources)  # a quantiser's variance of its step at op
+    Gam, D = np.hstack([Gam, noise.gamma(maps.Bdz)]), np.concatenate([D, noise.feedthrough(maps.Dz)[0]])
+    inputs = [*environment.inputs, *noise.inputs]
     res = _Resolvent.of(Phi)
     lam = np.linalg.eigvals(Phi) if grid_modes is None else np.asarray(grid_modes)
-    points = _spectrum_points(environment, inputs, lam, plant.base_tick, weight)
+    resonant = {i: _resonant(res, Gam[:, k], C, lam) for k, i in enumerate(inputs) if i in noise.inputs}
+    points = _spectrum_points(environment, inputs, lam, plant.base_tick, weight, resonant)
     n, nx, nz, nu = Phi.shape[0], maps.Ad.shape[0], maps.Bdz.shape[1], len(inputs)
+    parts = np.zeros(nu)
     var = 0.0
     gPhi, gGam, gC, gD = (
         np.zeros((n, n), complex),
@@ -491,7 +528,8 @@ def sampled_jitter(
         z = np.exp(1j * omega * plant.base_tick)
         X, Y = res.right(z, Gam[:, i]), res.left(z, C)
         H = X @ C + D[i]
-        var += float(np.sum(w * np.abs(H) ** 2))
+        parts[i] = float(np.sum(w * np.abs(H) ** 2))
+        var += parts[i]
         alpha = 2 * w * np.conj(H)
         gPhi += Y.T @ (alpha[:, None] * X)
         gGam[:, i] = alpha @ Y
@@ -503,12 +541,13 @@ def sampled_jitter(
         return TermSensitivity(sigma, labels, out)
     rows = tuple(int(r) for r in np.flatnonzero(linear.output_rows(plant, op, [output])[1][0]))
     sel = linear.output_rows(plant, op, [output])[1][0][list(rows)]
-    in_cols = [plant.inputs.scalar_index(lab) for lab in linear.input_columns(plant, inputs)[0]]
+    in_cols = [plant.inputs.scalar_index(lab) for lab in linear.input_columns(plant, environment.inputs)[0]]
     dout = _output_derivatives(plant, rows)
     directions = directions or _jacobian_directions(plant, op, [plant.parameters.scalar_index(lab) for lab in labels])
     A, Bz = maps.A, maps.Bz
     Bu = np.array(linear._jacobian_fns(plant)[0](op.t, op.x, op.zd, op.u, op.p)[2])[:, in_cols]
     h = plant.base_tick
+    nu = len(in_cols)  # the plant inputs (the noise enters through the held outputs)
     M = np.zeros((nx + nz + nu, nx + nz + nu))
     M[:nx, :nx], M[:nx, nx : nx + nz], M[:nx, nx + nz :] = A, Bz, Bu
     Fx, Fz, Fu = maps.Fx[0], maps.Fz[0], maps.Fu[0]
@@ -528,10 +567,11 @@ def sampled_jitter(
             dAd, dBdz, dBdu = np.zeros((nx, nx)), np.zeros((nx, nz)), np.zeros((nx, nu))
         Bdz = maps.Bdz
         dPhi = np.block([[dAd + dBdz @ Fx + Bdz @ dFx, dBdz @ Fz + Bdz @ dFz], [dFx, dFz]])
-        dGam = np.vstack([dBdz @ Fu + Bdz @ dFu + dBdu, dFu])
+        dGam = np.hstack([np.vstack([dBdz @ Fu + Bdz @ dFu + dBdu, dFu]), noise.d_gamma(k, Bdz, dBdz)])
         dC = np.concatenate([dCx + dDz @ Fx + maps.Dz[0] @ dFx, dDz @ Fz + maps.Dz[0] @ dFz])
-        dD = dDz @ Fu + maps.Dz[0] @ dFu + dDu
+        dD = np.concatenate([dDz @ Fu + maps.Dz[0] @ dFu + dDu, noise.d_feedthrough(k, maps.Dz[0], dDz)])
         dvar = float(np.real(np.sum(dPhi * gPhi) + np.sum(dGam * gGam) + dC @ gC + dD @ gD))
+        dvar += float(parts[nu:] @ noise.dlog_variance[k])  # a quantiser's variance along its own step
         out[k] = dvar / (2 * sigma)
     return TermSensitivity(sigma, labels, out)
 

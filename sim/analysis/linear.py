@@ -18,7 +18,8 @@ node enters as the inputs ``<name>.force`` and ``<name>.torque`` (N, N m, body a
 Linear surrogates. Every Jacobian is of the system with its quantisers and rate-commanded steppers under
 their linear surrogates (the generated graphs ``linear_ode``, ``linear_outputs``, ``linear_update``;
 `csisynth.modelgen.blocks`): a quantiser is unit gain (its rounding has derivative zero, which would open
-every loop through it; the quantisation itself, white noise of variance q²/12, is not in the model), a
+every loop through it; the quantisation itself, white noise of variance q²/12, is a disturbance source of
+the frequency-domain environment, `csisynth.analysis.environment`, not of these matrices), a
 stepper commanded through its input drives its motor at the mean rate of its pulses, step_angle x the
 commanded pulse rate held over its period (its pulses reach the plant through their start times only, which
 have no derivative there), its pulse bookkeeping without dynamics. The time domain (simulation, trajectory
@@ -181,11 +182,13 @@ def output_rows(plant: Plant, op: OperatingPoint, labels) -> tuple[list[str], np
     return names, np.vstack(rows) if rows else np.zeros((0, ny))
 
 
-def surrogate_note(plant: Plant) -> str:
+def surrogate_note(plant: Plant, instead: dict[str, str] | None = None) -> str:
     """One line naming the blocks the linear model takes under their linear surrogates (module doc),
-    grouped by surrogate; ``""`` for a plant without any."""
+    grouped by surrogate; ``""`` for a plant without any. ``instead``: block -> what its surrogate is in this
+    analysis, where it differs from the manifest's words (a quantiser whose quantisation noise is in the
+    environment, `csisynth.analysis.environment`)."""
     groups: dict[str, list[str]] = {}
-    for block, what in plant.surrogates.items():
+    for block, what in (plant.surrogates | (instead or {})).items():
         groups.setdefault(what, []).append(block)
     if not groups:
         return ""

@@ -309,6 +309,7 @@ class FrequencyTuning:
     time_initial: float | None = None
     time_tuned: float | None = None
     start: np.ndarray | None = None  # the whole parameter vector at the start
+    quantisation: tuple[env.QuantisationNoise, ...] = ()  # the quantisers' noise in the objective
 
     @property
     def sets(self) -> list[str]:
@@ -356,7 +357,7 @@ class FrequencyTuning:
     def format(self, plant: Plant) -> str:
         t = self.tuning
         lines = [t.format().replace("objective", f"{self.metric} rms of {self.signal} (sampled loop, environment)", 1)]
-        if note := linear.surrogate_note(plant):
+        if note := linear.surrogate_note(plant, {q.input.partition(".")[0]: q.describe() for q in self.quantisation}):
             lines.append(note)
         if self.scenario is not None:
             lines.append(
@@ -429,6 +430,7 @@ def tune_frequency(
     band: tuple[float, float] | None = None,
     result: str | Path | Result | None = None,
     time: float | None = None,
+    quantisation: bool = True,
 ) -> FrequencyTuning:
     """Tune parameters (block gains, ...) to minimise a jitter metric of the sampled closed loop under a
     disturbance environment, subject to margin requirements: IPOPT on exact gradients
@@ -472,6 +474,9 @@ def tune_frequency(
     result, time : optional
         Linearise at the state of a simulation result at ``time`` s (`operating_point`), every operating
         point's overrides on top of it; default the nominal state.
+    quantisation : bool
+        Add the quantisers' quantisation noise (white, q²/12 at their rate: `environment` module doc) to
+        the environment (default); False leaves it out (any the environment had too).
 
     Returns
     -------
@@ -506,6 +511,7 @@ def tune_frequency(
     if not any(r.quantity == "spectral_radius" for r in reqs):
         # stay stable: the dominant mode in the loops at most halfway from the start to the unit circle
         reqs.append(ft.Requirement(start.loops[0].loop, "spectral_radius", (1.0 + max(radii)) / 2))
+    environment = environment.with_quantisation(plant, op) if quantisation else replace(environment, quantisation=())
     term = ft.EnvironmentTerm(signal, environment, weight)
     ft.sampled_jitter(plant, op, signal, environment, weight)  # names and the environment's inputs, checked once
     bounds = [(b.label, b.lower, b.upper) for b in parsed]
@@ -524,4 +530,4 @@ def tune_frequency(
             )
             for v in (result.initial, result.tuned)
         )
-    return FrequencyTuning(signal, metric, result, before, after, scenario, *times, op.p)
+    return FrequencyTuning(signal, metric, result, before, after, scenario, *times, op.p, environment.quantisation)

@@ -450,6 +450,13 @@ def _time_domain_commands(sub) -> None:
         help="--domain frequency: a harmonic disturbance line at a plant input, zero-to-peak (repeatable; "
         "without --psd and --line: the description's [[environment]] tables)",
     )
+    p.add_argument(
+        "--no-quantisation",
+        dest="quantisation",
+        action="store_false",
+        help="--domain frequency: leave the quantisers' quantisation noise (white, q²/12 at their rate, at their "
+        "outputs) out of the environment (default: in it)",
+    )
 
     p = add_command(
         sub,

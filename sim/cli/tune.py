@@ -37,6 +37,7 @@ def _frequency(args, plant) -> int:
         operating_points=[[kv for kv in at.split(",") if kv.strip()] for at in args.at],
         robust=args.robust,
         band=parse_band(args.band),
+        quantisation=args.quantisation,
     )
     print(result.format(plant))
     return 0
@@ -46,8 +47,8 @@ def cmd_tune(args) -> int:
     plant = models.generate(args.model, args.generated, log=say(args))
     if args.domain == "frequency":
         return _frequency(args, plant)
-    if args.require or args.psd or args.line or args.at or args.band:
-        raise UsageError("--require, --psd, --line, --at and --band need --domain frequency")
+    if args.require or args.psd or args.line or args.at or args.band or not args.quantisation:
+        raise UsageError("--require, --psd, --line, --at, --band and --no-quantisation need --domain frequency")
     result = metrics.tune(
         plant,
         args.scenario,
