@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy import integrate
 
 from csisynth.analysis import environment as env
 from csisynth.analysis import frequency_tuning as ft
@@ -131,3 +132,24 @@ def test_the_loop_s_quantisation_noise_is_the_time_domain_s(plant):
     # 6.25e-7 against 6.32e-7 rad, the RPE (2 s) 2.72e-7 against 2.75e-7, the standard error 0.7 %
     assert math.sqrt(np.mean(error**2)) == pytest.approx(ape, rel=4 * stderr + 0.02)
     assert jitter.report(t, error, 2.0).rpe_rms == pytest.approx(rpe, rel=4 * stderr + 0.02)
+
+
+def test_uars_fine_sun_sensor_is_the_one_quantisation_source(uars_plant):
+    """UARS has one sampled quantiser, HALOE's fine sun sensor (16 arcsec, 7.757e-5 rad, at 0.128 s): its
+    source has the variance q²/12 = 5.014e-10 rad² and the one-sided density 2T q²/12 up to 3.906 Hz, whose
+    integral is q²/12; a step set on the operating point is the one its variance takes."""
+    op = linear.OperatingPoint.nominal(uars_plant)
+    (source,) = env.quantisation_noise(uars_plant, op)
+    assert (source.input, source.step, source.period) == (
+        "haloe_fine_sensor.quantisation[0]",
+        "haloe_fine_sensor.step",
+        H,
+    )
+    assert source.variance == pytest.approx(7.757e-5**2 / 12, rel=1e-12)
+    f = np.linspace(0.0, 1 / (2 * H), 101)
+    assert integrate.trapezoid(source(f), f) == pytest.approx(source.variance, rel=1e-12)
+    assert source(np.array([1 / (2 * H) * 1.01]))[0] == 0.0
+    p = op.p.copy()
+    p[uars_plant.parameters.scalar_index("haloe_fine_sensor.step")] = 1e-4
+    channels = env.noise_channels(uars_plant, replace(op, p=p), (source,))
+    assert channels.sources[0].variance == pytest.approx(1e-8 / 12, rel=1e-12)
