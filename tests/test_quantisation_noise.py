@@ -153,3 +153,7 @@ def test_uars_fine_sun_sensor_is_the_one_quantisation_source(uars_plant):
     p[uars_plant.parameters.scalar_index("haloe_fine_sensor.step")] = 1e-4
     channels = env.noise_channels(uars_plant, replace(op, p=p), (source,))
     assert channels.sources[0].variance == pytest.approx(1e-8 / 12, rel=1e-12)
+    # a state-space model has no blocks for it to enter at: refused, not left out
+    sys = linear.sampled_closed_loop(uars_plant, op, ["bus.torque[0]"], ["bus.attitude[0]"])
+    with pytest.raises(env.SpectrumError, match="sampled loop"):
+        env.environment_jitter(sys, "bus.attitude[0]", env.Environment(quantisation=(source,)), jitter.Weight("ape"))

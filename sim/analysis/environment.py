@@ -355,7 +355,13 @@ def environment_jitter(
     sys: control.StateSpace, output: str, environment: Environment, weight: jitter.Weight
 ) -> EnvironmentJitter:
     """RMS of an error index of ``output`` of ``sys`` under ``environment`` (module doc): the root sum
-    of squares of each PSD's and each line's RMS."""
+    of squares of each PSD's and each line's RMS. Quantisation noise enters at blocks of the sampled loop,
+    which ``sys`` does not have: an environment with it is refused (`SpectrumError`; the sampled loop's
+    jitter, `csisynth.analysis.frequency_tuning.sampled_jitter`, takes it)."""
+    if environment.quantisation:
+        raise SpectrumError(
+            "quantisation noise enters at the sampled loop's blocks: use the sampled loop's jitter (sampled_jitter)"
+        )
     terms = [("psd", p.input, None, psd_rms(sys, p, output, weight)) for p in environment.psds]
     terms += [("line", ln.input, ln.frequency, line_rms(sys, ln, output, weight)) for ln in environment.lines]
     return EnvironmentJitter(output, weight, math.sqrt(sum(t[3] ** 2 for t in terms)), tuple(terms))
