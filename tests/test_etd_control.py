@@ -4,7 +4,6 @@ tick grid, the Jacobian made again where the state moved far from the start's.""
 from __future__ import annotations
 
 import logging
-from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -113,15 +112,6 @@ def test_phi_table_agrees_with_the_augmented_matrix_exponential():
         for k, got in enumerate(table.phi(j), start=1):
             ref = E[:n, k * n : (k + 1) * n] / a ** (k - 1)
             assert np.max(np.abs(got - ref)) <= 1e-11 * np.max(np.abs(ref)), (j, k)
-
-
-def test_auto_falls_back_for_an_analog_delay_and_says_why():
-    """An analog delay's interpolated output kinks inside every tick, where etd is not told:
-    auto takes CVODES Adams and names the block in one line."""
-    plant = SimpleNamespace(blocks=[SimpleNamespace(name="late", kind="analog_delay")], library=None)
-    settings, why = IntegratorSettings().resolve(plant)
-    assert settings.method == "adams"
-    assert "analog delay block late" in why and "\n" not in why
 
 
 def test_etd_splits_its_steps_where_the_state_crosses_a_saturation(compile_plant, monkeypatch, caplog):

@@ -307,6 +307,7 @@ def synthesise(craft: Spacecraft) -> System:
             float(b.settings["step_time"]) if b.kind == "stepper" else 0.0,
             read_labels[b.name] if b.name in perturbation else (),
             surrogates.get(b.name, ""),
+            float(b.settings["delay"]) if b.kind == "analog_delay" else 0.0,
         )
         for b in craft.blocks
     ]

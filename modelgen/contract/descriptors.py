@@ -39,6 +39,9 @@ class BlockDescriptor:
     step_time : float
         A ``stepper`` block's pulse length, s (the etd loop integrates its rate pulses in closed form
         between their edges); 0 otherwise.
+    delay : float
+        An ``analog_delay`` block's delay, s (its interpolated output breaks its slope a delay after
+        each base tick: the etd loop splits its steps there); 0 otherwise.
     readings : tuple of str
         A block with discrete states: the scalar labels of the signals it reads at its instants (every
         base tick if ``ticks`` is 0), in the order of its input vector: its slice of the perturbation and
@@ -56,6 +59,7 @@ class BlockDescriptor:
     step_time: float = 0.0
     readings: tuple[str, ...] = ()
     surrogate: str = ""
+    delay: float = 0.0
 
     @property
     def switch(self) -> str:

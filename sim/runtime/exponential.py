@@ -56,10 +56,17 @@ ETD2RK step and the history restarts after it, since the small rest (B(x) - B0) 
 jumps there. Edges that touch to round-off (back-to-back pulses at the highest rate) are
 read on the step's side, never in their ulp-wide gap or overlap.
 
-Breaks that the loop is not told of are carried through the history: an analog delay
-block's interpolated output (its buffer is held, so the history restarts at each update,
-but the slope breaks inside the tick stay; auto takes CVODES there); there the error is second
-order, as with ETD2RK alone. The crossings of the ode's switches on the state (saturations of
+An analog delay block's output is the linear interpolation at t - tau of its input recorded at
+every tick: its slope breaks where t - tau is a tick, at the same fraction of every tick, known
+before the steps like the pulse edges (:func:`csisynth.runtime.run.delay_kinks`). They are kinks
+of the plan (the step split there, the history restarted). Told nothing, the chords through them
+leave the error second order (measured on a delayed roll-rate damper, tests/test_etd_delays.py:
+the error divided by 1 to 13 where the step halves, by 8 with the splits). A kink goes to the
+nearest 1/64 of its step: exact where tau is a whole multiple of h / 64 (on 0.128-s ticks with
+four steps each, of half a millisecond), else moved by h / 128 at most, a second-order rest below
+the third-order error on that damper down to 1-ms steps (tau = 0.3003141 s: ratios 7.9 to 8.5);
+where the steps are otherwise exact (a lag driven by the delay alone) it is what remains, 1/20 to
+1/400 of the chords' error. The crossings of the ode's switches on the state (saturations of
 wheels and thrusters, limits) are located after each chunk and the chunk taken again with the
 step split there (:meth:`csisynth.runtime.run.Stepper._locate_switches`). The multistep steps extrapolate N
 from the last steps, so h must stay a small fraction of the periods N varies with: at one

@@ -397,7 +397,7 @@ class EtdSensitivity:
         for k0 in range(0, n_ticks, self.settings.chunk_ticks):  # the kink plans as the run's chunks take them
             n_chunk = min(self.settings.chunk_ticks, n_ticks - k0)
             # the drivers in closed form split the steps at their pulses' ends (edges), restarting nothing
-            kinks = runtime.pulse_kinks(plant, p, k0 * dt, (k0 + n_chunk) * dt, exclude=self._driver_index)
+            kinks = runtime.scheduled_kinks(plant, p, self._held, k0 * dt, (k0 + n_chunk) * dt, self._driver_index)
             self._chunk_runs(p, k0 * dt, (k0 + n_chunk) * dt)
             edges, located = np.r_[self._runs[1], self._runs[2]], []
             while True:  # again from the chunk's start with each crossing of a switch found as a kink (Stepper._chunk)

@@ -80,6 +80,31 @@ def pulse_kinks(plant: Plant, p, t_a: float, t_b: float, exclude=()) -> np.ndarr
     return np.sort(np.concatenate(out)) if out else np.zeros(0)
 
 
+def delay_kinks(plant: Plant, held, t_a: float, t_b: float) -> np.ndarray:
+    """The times in [t_a, t_b) (s) where the output of an analog delay block that the ode reads
+    (``held``: :func:`_held_by_ode`, its ``<block>.held`` samples) breaks its slope: the output is
+    the linear interpolation at t - tau of the input recorded at every base tick
+    (:class:`csisynth.modelgen.blocks.delay.AnalogDelay`), so its slope jumps where t - tau is a
+    tick, t = j base_tick + tau: inside every tick at the fraction tau / base_tick - floor of it
+    (on the tick's start for a delay of whole ticks). Known before the step, from the delays the
+    manifest records (``BlockDescriptor.delay``)."""
+    h, out = plant.base_tick, []
+    for b in plant.blocks:
+        if b.kind != "analog_delay" or not held[plant.discrete.index(f"{b.name}.held")].any():
+            continue
+        j = np.arange(math.ceil((t_a - b.delay) / h - 1e-9), math.ceil((t_b - b.delay) / h - 1e-9))
+        t = j * h + b.delay
+        out.append(t[(t >= t_a) & (t < t_b)])
+    return np.sort(np.concatenate(out)) if out else np.zeros(0)
+
+
+def scheduled_kinks(plant: Plant, p, held, t_a: float, t_b: float, exclude=()) -> np.ndarray:
+    """The times in [t_a, t_b) (s) where the forcing's rate breaks, known before the steps: the
+    kinematic stepper pulses' starts and ends (:func:`pulse_kinks`, but the drivers in ``exclude``)
+    and the analog delays' kinks (:func:`delay_kinks`; ``held``: the entries of zd the ode reads)."""
+    return np.sort(np.r_[pulse_kinks(plant, p, t_a, t_b, exclude), delay_kinks(plant, held, t_a, t_b)])
+
+
 def driver_responses(plant: Plant, x, zd, u, p) -> list[tuple[int, float, np.ndarray, np.ndarray]]:
     """The kinematic stepper drivers that drive the plant with p, for the etd loop: (index in
     ``plant.drivers``, omega = 2 pi / step_time (rad/s), the ode's response v (n_x,) to the
@@ -355,8 +380,8 @@ class IntegratorSettings:
     the exponential integrator of :mod:`csisynth.runtime.exponential` (the linear dynamics at
     the Jacobian exact, the stepper blocks' rate pulses and the kinematic drivers' cycloid
     pulses integrated in closed form, third order in the rest; for forcing that is smooth
-    between known breaks: the pulses' ends and edges, the updates, and the crossings of the
-    ode's switches on the state, located after each chunk and split at):
+    between known breaks: the pulses' ends and edges, the analog delays' kinks, the updates, and
+    the crossings of the ode's switches on the state, located after each chunk and split at):
     ``etd_steps_per_substep`` fixed steps per output substep (0: see :meth:`etd_steps`) with
     the run start's Jacobian, or with ``etd_error_control`` (and ``etd_steps_per_substep`` =
     0) its local error estimated at every ETD3 step and held to ``reltol`` / ``abstol`` as
@@ -379,20 +404,21 @@ class IntegratorSettings:
     def resolve(self, plant: Plant, differentiable: bool = False) -> tuple[IntegratorSettings, str | None]:
         """The settings a run takes, and for "auto" that falls back, the one-line reason.
 
-        "auto" takes etd unless the model has an analog delay, tolerances tighter than the
+        "auto" takes etd unless the manifest lacks an analog delay's delay (its kinks, where etd splits
+        its steps: :func:`delay_kinks`), tolerances tighter than the
         defaults are asked for without ``etd_error_control`` (etd's fixed steps do not honour
         them: CVODES does), derivatives are requested with ``etd_error_control`` (etd's
         derivatives, :mod:`csisynth.runtime.exponential_sensitivity`, are those of its fixed
         steps), or the library has no etd tick loop; then CVODES Adams."""
         if self.method != "auto":
             return self, None
-        delays = [b.name for b in plant.blocks if b.kind == "analog_delay"]
+        unknown = [b.name for b in plant.blocks if b.kind == "analog_delay" and not b.delay > 0]
         if differentiable and self.etd_error_control and not self.etd_steps_per_substep:
             why = "derivatives are requested and etd differentiates its fixed steps only (etd_error_control is on)"
-        elif delays:
+        elif unknown:
             why = (
-                f"the analog delay block {', '.join(delays)} interpolates its output with a kink inside each "
-                "tick, which etd is not told of"
+                f"the manifest does not record the delay of the analog delay block {', '.join(unknown)}, where "
+                "etd splits its steps (made by an older csisynth; regenerate)"
             )
         elif not self.etd_error_control and (self.reltol < DEFAULT_RELTOL or self.abstol < DEFAULT_ABSTOL):
             why = (
@@ -507,6 +533,7 @@ class Stepper:
         self.plant, self.settings = plant, settings
         self._etd_key: bytes | None = None  # the run start the etd step matrices were made for
         self._drivers: list = []  # etd: (index in plant.drivers, amplitude of each pulse of its cycle) per driver
+        self._held = np.zeros(plant.discrete.size, dtype=bool)  # etd: the entries of zd the ode reads
         self._switches, self._switch_said = SwitchCrossings(None), False  # etd: the ode's switches; said it gave up
         self._loops: dict[int, ca.Function] = {}
         if settings.method == "etd":
@@ -601,6 +628,7 @@ class Stepper:
             [(omega, v) for _, omega, v, _ in drivers],
         )
         self._drivers = [(i, amplitudes) for i, _, _, amplitudes in drivers]
+        self._held = held
         self._etd_key = key
         self._switches = SwitchCrossings(switches)
 
@@ -700,7 +728,7 @@ class Stepper:
         if self.settings.method == "etd":
             plant, dt = self.plant, self.plant.base_tick
             # the drivers in closed form split the steps at their pulses' ends themselves (their runs)
-            kinks = pulse_kinks(plant, p, k0 * dt, (k0 + n) * dt, exclude=[i for i, _ in self._drivers])
+            kinks = scheduled_kinks(plant, p, self._held, k0 * dt, (k0 + n) * dt, exclude=[i for i, _ in self._drivers])
             pulses = driver_pulses(plant, p, k0 * dt, (k0 + n) * dt)
             runs = [
                 np.column_stack([np.full(len(j), k), t, t + plant.drivers[i].step_time, amplitudes[j]])
