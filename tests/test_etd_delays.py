@@ -6,19 +6,23 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
 from test_blocks import AMP, ANGLE, H, W, _craft
+from test_integrators import _etd_library, _forced, _modes
 
 from csisynth.analysis import trajectory_sensitivity as sens
 from csisynth.modelgen.description.spec import Block
-from csisynth.runtime import run
+from csisynth.runtime import exponential, run
 from csisynth.runtime.run import IntegratorSettings, Stepper
 
 # (2 + 85/256) base ticks: the kinks at 85/256 of every tick lie inside a step, on its 1/64 grid
 # (exactly split), for every 4 .. 128 steps a tick (4: the default, at 21/64 of the second step)
 DELAY = (2 + 85 / 256) * H  # 0.2985 s
+# its kinks at 27/64 of every tick: with four steps a tick in the same step as DELAY's (at 21/64 and 44/64 of it)
+SECOND_DELAY = (2 + 27 / 64) * H  # 0.31 s
 LAG = 0.4  # s, the first-order lag's time constant
 DURATION = 12.8  # s, 100 ticks
 DAMPING = -200.0  # N m s/rad: the delayed roll-rate damper's gain (a sensor's transport lag in the loop)
@@ -28,21 +32,30 @@ CHAIN = [
     # the same lag driven by the delayed swing plus the swing itself: a smooth forcing besides the kinks
     Block("mix", "gain", 0.0, ("late.output", "swing.angle"), (), {"gain": [[1.0, 1.0]]}),
     Block("lag_mix", "lead_lag", 0.0, ("mix.output",), (), {"gain": 1.0, "lead": 0.0, "lag": LAG}),
+    # the lag driven by two delays whose kinks share a step
+    Block("later", "analog_delay", 0.0, ANGLE, (), {"delay": SECOND_DELAY}),
+    Block("both", "gain", 0.0, ("late.output", "later.output"), (), {"gain": [[1.0, 1.0]]}),
+    Block("lag_both", "lead_lag", 0.0, ("both.output",), (), {"gain": 1.0, "lead": 0.0, "lag": LAG}),
 ]
 
 
 OFF_GRID = 0.3003141  # s: its kinks at 0.3462 of every tick, moved to the nearest 1/64 of their step
 
 
-def _damper(with_arm: bool, delay: float = DELAY):
-    return _craft(
-        "delayed_damper" if with_arm else "delayed_damper_rigid",
-        [
-            Block("sensor", "analog_delay", 0.0, ("bus.rate[0]",), (), {"delay": delay}),
-            Block("damp", "gain", 0.0, ("sensor.output",), ("bus.torque[0]",), {"gain": DAMPING}),
-        ],
-        with_arm=with_arm,
-    )
+def _damper(with_arm: bool, delay: float = DELAY, pitch: bool = False):
+    """A roll-rate damper reading the rate through an analog delay of ``delay``; with ``pitch`` a second
+    one on the pitch axis through SECOND_DELAY, whose kinks share a step with the first's."""
+    blocks = [
+        Block("sensor", "analog_delay", 0.0, ("bus.rate[0]",), (), {"delay": delay}),
+        Block("damp", "gain", 0.0, ("sensor.output",), ("bus.torque[0]",), {"gain": DAMPING}),
+    ]
+    if pitch:
+        blocks += [
+            Block("pitch_sensor", "analog_delay", 0.0, ("bus.rate[1]",), (), {"delay": SECOND_DELAY}),
+            Block("pitch_damp", "gain", 0.0, ("pitch_sensor.output",), ("bus.torque[1]",), {"gain": DAMPING}),
+        ]
+    name = "delayed_damper" + ("" if with_arm else "_rigid") + ("_pitch" if pitch else "")
+    return _craft(name, blocks, with_arm=with_arm)
 
 
 X0 = {"bus.rate": [0.01, 0.0, 0.002]}
@@ -58,16 +71,17 @@ def _blind(monkeypatch):
     monkeypatch.setattr(run, "delay_kinks", lambda *args: np.zeros(0))
 
 
-def _lag_closed_form(duration: float, smooth: bool) -> float:
-    """The lead_lag state s at ``duration`` (s' = -s / LAG + v, its output s / LAG): v the delayed swing
-    AMP sin(W t) as the block forms it, linear between the samples at the ticks (zero before t = 0) read
-    at t - DELAY, plus, if ``smooth``, AMP sin(W t). On each piece between a tick and a kink v is
-    a + b t (+ AMP sin(W t)): s from one matrix exponential of the system with [1, t, sin, cos]."""
+def _lag_closed_form(duration: float, delays=(DELAY,), smooth: bool = False) -> float:
+    """The lead_lag state s at ``duration`` (s' = -s / LAG + v, its output s / LAG): v the sum over
+    ``delays`` of the delayed swing AMP sin(W t) as the block forms it, linear between the samples at
+    the ticks (zero before t = 0) read at t - delay, plus, if ``smooth``, AMP sin(W t). On each piece
+    between a tick and a kink v is a + b t (+ AMP sin(W t)): s from one matrix exponential of the
+    system with [1, t, sin, cos]."""
     n = round(duration / H)
     ticks = np.arange(-3, n + 2) * H
     samples = np.where(ticks >= 0, AMP * np.sin(W * ticks), 0.0)
-    delayed = lambda t: np.interp(t - DELAY, ticks, samples)  # noqa: E731
-    breaks = np.unique(np.r_[np.arange(n + 1) * H, np.arange(-2, n + 2) * H + DELAY])
+    delayed = lambda t: sum(np.interp(t - d, ticks, samples) for d in delays)  # noqa: E731
+    breaks = np.unique(np.r_[np.arange(n + 1) * H, *(np.arange(-2, n + 2) * H + d for d in delays)])
     breaks = breaks[(breaks >= 0) & (breaks <= duration)]
     s = 0.0
     for t0, t1 in zip(breaks[:-1], breaks[1:]):
@@ -80,39 +94,94 @@ def _lag_closed_form(duration: float, smooth: bool) -> float:
 
 
 def test_delay_kinks_fall_a_delay_after_every_tick(chain):
-    """The delayed output is linear between the instants where t - DELAY is a tick: there it kinks,
-    inside every tick at 85/256 of it; a delay whose output the ode does not read puts none."""
+    """A delayed output is linear between the instants where t - delay is a tick: there it kinks,
+    inside every tick (at 85/256 and 27/64 of it for the two delays); a delay whose output the ode
+    does not read puts none."""
     held = np.ones(chain.discrete.size, dtype=bool)
-    kinks = run.delay_kinks(chain, held, 1.0, 2.0)
-    expected = np.arange(0, 20) * H + DELAY
-    np.testing.assert_allclose(kinks, expected[(expected >= 1.0) & (expected < 2.0)], rtol=0, atol=1e-15)
+    ticks = np.arange(0, 20) * H
+
+    def within(t):
+        return np.sort(t[(t >= 1.0) & (t < 2.0)])
+
+    both = within(np.r_[ticks + DELAY, ticks + SECOND_DELAY])
+    np.testing.assert_allclose(run.delay_kinks(chain, held, 1.0, 2.0), both, rtol=0, atol=1e-15)
     held[chain.discrete.index("late.held")] = False
-    assert run.delay_kinks(chain, held, 1.0, 2.0).size == 0
+    np.testing.assert_allclose(run.delay_kinks(chain, held, 1.0, 2.0), within(ticks + SECOND_DELAY), rtol=0, atol=1e-15)
 
 
 def test_etd_integrates_a_delayed_sine_through_a_lag_as_its_closed_form(chain, monkeypatch):
     """A delayed sine through a first-order lag: the delayed output is linear in t between its kinks,
     so the default (auto: etd, no fallback) integrates the lag exactly once told of them, every piece's
-    forcing linear (measured 1.4e-17 off the closed form, of a state of 0.076), and with the smooth sine
-    added its error control holds reltol 1e-9 (measured 7.9e-10 off at the end, of 0.17); CVODES at 1e-12
-    agrees with the closed form to its own error (measured 1.2e-12). Told nothing, the multistep chords
-    through the kinks leave the lag 1.5e-5 off."""
+    forcing linear (measured 0 and 2.8e-17 off the closed form, of states of 0.08 and 0.15), also where
+    two delays' kinks share every fourth step (lag_both; split at the first alone, 1.5e-5 off); with the
+    smooth sine added, its error control holds reltol 1e-9 (measured 1.0e-9 off at the end, of 0.17).
+    CVODES at 1e-12 agrees with the closed form to its own error (measured 1.9e-12). Told nothing,
+    the multistep chords through the kinks leave the lag 1.5e-5 off."""
     plant = chain
-    lag, lag_mix = (plant.states.index(f"{b}.state").start for b in ("lag", "lag_mix"))
-    exact, exact_mix = _lag_closed_form(DURATION, False), _lag_closed_form(DURATION, True)
-    cvodes = Stepper(plant, IntegratorSettings(method="adams", reltol=1e-12, abstol=1e-14)).run(DURATION)
-    assert abs(cvodes.x_final[lag] - exact) < 1e-10 and abs(cvodes.x_final[lag_mix] - exact_mix) < 1e-10
+    lag, lag_mix, lag_both = (plant.states.index(f"{b}.state").start for b in ("lag", "lag_mix", "lag_both"))
+    exact = _lag_closed_form(DURATION)
+    exact_mix = _lag_closed_form(DURATION, smooth=True)
+    exact_both = _lag_closed_form(DURATION, (DELAY, SECOND_DELAY))
+    cvodes = Stepper(plant, IntegratorSettings(method="adams", reltol=1e-12, abstol=1e-14)).run(DURATION).x_final
+    np.testing.assert_allclose(cvodes[[lag, lag_mix, lag_both]], [exact, exact_mix, exact_both], rtol=0, atol=1e-10)
     stepper = Stepper(plant)
     assert stepper.settings.method == "etd" and stepper.note is None
-    got = stepper.run(DURATION).x_final[lag]
-    assert abs(got - exact) < 1e-13, got - exact  # round-off of 400 steps' products on a state of 0.08
+    got = stepper.run(DURATION).x_final
+    # round-off of 400 steps' products on states of 0.1
+    np.testing.assert_allclose(got[[lag, lag_both]], [exact, exact_both], rtol=0, atol=1e-13)
     controlled = IntegratorSettings(method="etd", etd_error_control=True, reltol=1e-9, abstol=1e-11)
     got_mix = Stepper(plant, controlled).run(DURATION).x_final[lag_mix]
     # a local tolerance of 1.7e-10 (reltol of the state) a step: the global error some tens of it at most
     assert abs(got_mix - exact_mix) < 5e-9, got_mix - exact_mix
+    monkeypatch.setattr(exponential, "MOST_SPLITS", 1)
+    first = Stepper(plant).run(DURATION).x_final[lag_both]
+    assert abs(first - exact_both) > 1e-6, first - exact_both
+    monkeypatch.undo()
     _blind(monkeypatch)
     blind = Stepper(plant).run(DURATION).x_final[lag]
     assert abs(blind - exact) > 1e-6, blind - exact
+
+
+def test_etd_splits_a_step_at_each_of_several_kinks_in_it(tmp_path):
+    """A forcing linear in t whose slope breaks three times inside one step (at 3/8, 11/16 and 29/32 of
+    it): integrated exactly when the kinks are told (every piece linear in t, each an ETD2RK step), and
+    the plan entry packs them in order; split at the first alone, as before several kinks in a step
+    were packed, the rest of the step's chord misses the others."""
+    A = _modes(12.0, 0.3)
+    c = [np.array([0.0, 40.0, 0.0, 5.0]), np.array([0.0, -25.0, 0.0, 8.0]), np.array([0.0, 10.0, 0.0, -20.0])]
+    h, n = 0.032, 60
+    kinks = [(20 + f) * h for f in (3 / 8, 11 / 16, 29 / 32)]
+    x0 = np.array([1e-3, 0.0, 0.0, 0.02])
+
+    def g(t, x, zd):
+        return sum(ca.DM(ck) * ca.fmax(t - tk, 0) for ck, tk in zip(c, kinks))
+
+    plan = exponential.kink_plan(kinks, 0.0, h, n)
+    assert exponential.split_pieces(plan[20]).tolist() == [24, 20, 14, 6]
+    library = _etd_library(A, g, tmp_path)  # one for both runs (each compile takes seconds)
+
+    def solve(told):  # n steps of h (one per tick) in the compiled tick loop, told the kinks ``told``
+        loop = exponential.TickLoop(library, (4, 0, 0, 0, 4), h)
+        loop.set_step(A, np.zeros(0, dtype=bool), 1, 1)
+        x_end, _, x_log, _ = loop.run(x0, [], 0, n, [], [], loop.new_history(), told)
+        return np.vstack([x_log, x_end])
+
+    told, first = solve(kinks), solve(kinks[:1])
+
+    def exact_at(t):  # piece by piece: the forcing level + slope (t - t_from) from the last kink passed
+        x, level, slope, t_from = x0, np.zeros(4), np.zeros(4), 0.0
+        for ck, tk in zip(c, kinks):
+            if tk >= t:
+                break
+            x = _forced(A, x, tk - t_from, constant=level, slope=slope)
+            level, slope, t_from = level + slope * (tk - t_from), slope + ck, tk
+        return _forced(A, x, t - t_from, constant=level, slope=slope)
+
+    exact = [exact_at(k * h) for k in range(n + 1)]
+    exact = np.array(exact)
+    scale = np.max(np.abs(exact))
+    np.testing.assert_allclose(told, exact, rtol=0, atol=1e-10 * scale)  # round-off of the O(1) products
+    assert np.max(np.abs(first - exact)) > 1e-6 * scale
 
 
 def test_etd_matches_cvodes_through_a_delayed_rate_damper(compile_plant, monkeypatch):
@@ -171,12 +240,14 @@ def test_etd_is_third_order_with_an_analog_delay(compile_plant, monkeypatch, del
 
 
 def test_etd_derivatives_through_a_delayed_damper_take_the_splits(compile_plant):
-    """The sensitivity loop (auto: etd's fixed steps differentiated) splits at the delay's kinks as the
-    default run does: its value column is that run to round-off (measured 4.8e-16 of the rate), and its
-    derivatives along the damper's gain and the bus inertia equal central differences of that run
-    (measured 4.6e-9 and 6.7e-9 of the largest; steps of 1e-4 of the parameters)."""
-    plant = compile_plant(_damper(with_arm=True))
-    x0 = plant.states.vector(X0)
+    """The sensitivity loop (auto: etd's fixed steps differentiated) splits at the delays' kinks as the
+    default run does, two in one step included (the roll and pitch dampers): its value column is that
+    run to round-off (measured 6.9e-16 of the rate; 4e-6 with the sensitivity loop's steps split at
+    the first kink of a step alone), and its derivatives along the damper's gain and the bus inertia
+    equal central differences of that run (measured 4.6e-9 and 6.7e-9 of the largest; steps of 1e-4 of
+    the parameters)."""
+    plant = compile_plant(_damper(with_arm=True, pitch=True))
+    x0 = plant.states.vector({"bus.rate": [0.01, 0.005, 0.002]})
     zd0, u, p = plant.discrete.nominal(), plant.inputs.nominal(), plant.parameters.nominal()
     stepper, duration, params = Stepper(plant), 4.0, ["damp.gain", "bus.inertia_xx"]
     row = sens.signal_row(plant, "bus.rate[0]", x0, zd0, u, p)

@@ -306,10 +306,11 @@ def test_etd_tick_loop_refuses_a_library_of_other_sizes(tmp_path):
 
 def test_kink_plan_marks_the_steps_with_a_kink():
     Q, h = KINK_RESOLUTION, 0.032
-    # at a step start (to round-off), inside step 3 at 3/8, two in step 5 (the first wins),
+    # at a step start (to round-off), inside step 3 at 3/8, two in step 5 (packed in order, split at both),
     # one just before the chunk and one after it
     plan = kink_plan([2 * h * (1 + 1e-12), (3 + 3 / 8) * h, (5 + 0.5) * h, (5 + 0.25) * h, -0.01, 8 * h], 0.0, h, 8)
-    assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4, -1, -1]
+    assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4 + Q // 2 * Q, -1, -1]
+    assert exponential.split_pieces(plan[5]).tolist() == [Q // 4, Q // 4, Q // 2]
     assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
 
 

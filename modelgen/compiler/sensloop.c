@@ -34,9 +34,9 @@ int ode_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
 int fwd1_ode(const double **, double **, casadi_int *, double *, int) __attribute__((weak));
 int fwd1_ode_work(casadi_int *, casadi_int *, casadi_int *, casadi_int *) __attribute__((weak));
 
-/* the version of this interface (csisynth_etd_sensitivity_tick), 0 without fwd1_ode; the Python side takes
- * only its own */
-int csisynth_etd_sensitivity_version(void) { return fwd1_ode && fwd1_ode_work ? 1 : 0; }
+/* the version of this interface (csisynth_etd_sensitivity_tick), 0 without fwd1_ode, 2 with several kinks in a
+ * step's plan entry; the Python side takes only its own */
+int csisynth_etd_sensitivity_version(void) { return fwd1_ode && fwd1_ode_work ? 2 : 0; }
 
 /* What stays fixed over a run (set by the caller once, the runs of the drivers once per chunk). */
 typedef struct {
@@ -285,7 +285,8 @@ static void *workspace(sens_work *W) {
 }
 
 /* One tick from t_k on the columns: its update made by the caller (zd and Szt the held values after it),
- * `plan` its substeps x steps entries (-1 smooth, 0 a kink at a step's start, j > 0 at j / Q of it), X the
+ * `plan` its substeps x steps entries (-1 smooth, 0 a kink at a step's start, > 0 kinks inside it at j_1 < j_2 < ..
+ * Q-ths of it, packed as j_1 + j_2 Q + ..: csisynth.runtime.exponential.kink_plan), X the
  * columns (left at the tick's end), history = 4 sets of columns X1, X2, F1, F2, *level the steps in it on
  * the same smooth piece (0 .. 3; the caller sets 0 where the update changed a held input); x_log gets the
  * columns at each output sample's start (substeps sets). Returns 0, -1 out of memory, 1 a failure of the
@@ -322,19 +323,23 @@ int csisynth_etd_sensitivity_tick(const sens_model *M, const live_pulses *L, dou
             double t = tk + (sub * M->steps + j) * h;
             double t_f = edge_at(&W, t, edge_width(t, h)) ? t + 2 * edge_width(t, h) : t;
             if ((status = f_cols(&W, t_f, X, F0))) break; /* on the step's side of a pulse edge at t */
-            if (split > 0) { /* a kink inside: two ETD2RK steps, the history restarts */
-                const double h1 = h * split / Q;
-                int run = pulse_cols(&W, t, h1, split, I);
-                if ((status = rk_cols(&W, M->fractions + (size_t)split * 3 * stacked, t, h1, X, F0, a, F1,
-                                      run ? I : NULL)))
-                    break;
-                t += h1;
-                t_f = edge_at(&W, t, edge_width(t, h)) ? t + 2 * edge_width(t, h) : t;
-                if ((status = f_cols(&W, t_f, X, F0))) break;
-                run = pulse_cols(&W, t, h - h1, Q - split, I);
-                if ((status = rk_cols(&W, M->fractions + (size_t)(Q - split) * 3 * stacked, t, h - h1, X, F0, a, F1,
-                                      run ? I : NULL)))
-                    break;
+            if (split > 0) { /* kinks inside: ETD2RK steps from kink to kink (as tickloop.c), the history restarts */
+                const double t_step = t;
+                for (int from = 0, code = split; from < Q && !status; code /= Q) {
+                    const int to = code ? code % Q : Q;
+                    const double hp = (to == Q ? h : h * to / Q) - h * from / Q;
+                    if (from > 0) {
+                        t_f = edge_at(&W, t, edge_width(t, h)) ? t + 2 * edge_width(t, h) : t;
+                        if ((status = f_cols(&W, t_f, X, F0))) break;
+                    }
+                    const int run = pulse_cols(&W, t, hp, to - from, I);
+                    if ((status = rk_cols(&W, M->fractions + (size_t)(to - from) * 3 * stacked, t, hp, X, F0, a, F1,
+                                          run ? I : NULL)))
+                        break;
+                    from = to;
+                    t = t_step + h * from / Q;
+                }
+                if (status) break;
                 *level = 0;
                 continue;
             }

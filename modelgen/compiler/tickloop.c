@@ -17,9 +17,10 @@
  *   ETD2RK:            a = x + P1 f0;  x <- x + R f0 + P2 f(t + h, a)
  * each as far as the history is on the same smooth piece of the forcing: ETD2RK for the first
  * step of a run, the step after an update changed a held input that the ode reads, and the
- * steps at a break in the forcing's rate (plan[step] = 0: at its start; plan[step] = j > 0:
- * at j/Q of the step, which is then split into ETD2RK steps of j h / Q and (Q - j) h / Q,
- * and the next step is ETD2RK again); ETD2 for the step after a whole ETD2RK step. The
+ * steps at a break in the forcing's rate (plan[step] = 0: at its start; plan[step] > 0: at
+ * j_1 < j_2 < .. of Q-ths of the step, packed as j_1 + j_2 Q + j_3 Q^2 + .., which is then split
+ * into ETD2RK steps of j_1 h / Q, (j_2 - j_1) h / Q, .., (Q - j_last) h / Q, and the next step is
+ * ETD2RK again); ETD2 for the step after a whole ETD2RK step. The
  * history passes from chunk to chunk, so the steps do not depend on the chunks. The matrices
  * (n_x x n_x, column-major) come from csisynth.runtime.exponential.PhiTable; those of the split steps from
  * fractions[j] (P1, R, P2 of j h / Q).
@@ -74,8 +75,9 @@ const casadi_int *outputs_sparsity_out(casadi_int);
 casadi_int outputs_n_out(void);
 
 /* the version of the loop's interface (csisynth_etd_controlled): 2 with the stepper pulses, 3 with the error
- * control, 4 with the kinematic drivers' cycloids in closed form; the Python side takes only its own */
-int csisynth_etd_version(void) { return 4; }
+ * control, 4 with the kinematic drivers' cycloids in closed form, 5 with several kinks in a step's plan entry;
+ * the Python side takes only its own */
+int csisynth_etd_version(void) { return 5; }
 
 /* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
  * them against the manifest's tables */
@@ -454,24 +456,26 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                 } else if (forced(&P)) {
                     pulse_smooth(&P, nx, zd, t, f0);
                 }
-                if (split > 0) {
-                    const double h1 = h * split / q;
-                    const int run1 = forced(&P) ? pulse_integral(&P, nx, zd, t, h1, split, I) : 0;
-                    if (rk_step(fractions + (size_t)split * 3 * nn, nx, t, h1, x, f0, v1, v2, pa, &ws, calls, &P, zd,
-                                run1 ? I : NULL)) { status = 1 + i; break; }
-                    t += h1;
-                    double t_in = t;
-                    if (P.S && pulse_edge_at(&P, zd, t, edge_width(t, h))) t_in += 2 * edge_width(t, h);
-                    const double *mid_arg[5] = {&t_in, x, NULL, pa, NULL};
-                    ++calls[1];
-                    if (call(ode, &ws, mid_arg, 5, f0, NULL)) { status = 1 + i; break; }
-                    if (forced(&P)) pulse_smooth(&P, nx, zd, t_in, f0);
-                    const int run2 = forced(&P) ? pulse_integral(&P, nx, zd, t, h - h1, q - split, I) : 0;
-                    if (rk_step(fractions + (size_t)(q - split) * 3 * nn, nx, t, h - h1, x, f0, v1, v2, pa, &ws, calls,
-                                &P, zd, run2 ? I : NULL)) {
-                        status = 1 + i;
-                        break;
+                if (split > 0) { /* ETD2RK steps from kink to kink (split_pieces), the history restarts */
+                    const double t_step = t;
+                    for (int from = 0, code = split; from < q && !status; code /= q) {
+                        const int to = code ? code % q : q;
+                        const double hp = (to == q ? h : h * to / q) - h * from / q;
+                        if (from > 0) { /* f0 at the piece's start, on its side of a pulse edge there */
+                            double t_in = t;
+                            if (P.S && pulse_edge_at(&P, zd, t, edge_width(t, h))) t_in += 2 * edge_width(t, h);
+                            const double *mid_arg[5] = {&t_in, x, NULL, pa, NULL};
+                            ++calls[1];
+                            if (call(ode, &ws, mid_arg, 5, f0, NULL)) { status = 1 + i; break; }
+                            if (forced(&P)) pulse_smooth(&P, nx, zd, t_in, f0);
+                        }
+                        const int run = forced(&P) ? pulse_integral(&P, nx, zd, t, hp, to - from, I) : 0;
+                        if (rk_step(fractions + (size_t)(to - from) * 3 * nn, nx, t, hp, x, f0, v1, v2, pa, &ws, calls,
+                                    &P, zd, run ? I : NULL)) { status = 1 + i; break; }
+                        from = to;
+                        t = t_step + h * from / q;
                     }
+                    if (status) break;
                     level = 0;
                     continue;
                 }

@@ -25,12 +25,13 @@ to some 80 Hz on UARS) are integrated exactly whatever h; the error is third ord
 N varies over the steps (the rigid body's nonlinear terms, the drift of A along the run,
 the kinematic drivers' forcing), as long as N is smooth over the step and its history. So
 the history restarts (ETD2RK, then ETD2) at the first step of a run, after an update that
-changed a held input the ode reads, and at the *kinks* of the forcing. A step with a kink
-inside is split there (to 1/KINK_RESOLUTION of the step) into two ETD2RK steps, and the step
-after is ETD2RK again. Without that, the chord through a kink leaves every pulse a small error
-in the momentum it exchanges, which adds up into the rigid body's drift (measured on mls-scan
-with ETD2RK alone: 3.8 % of the roll drift at 32-ms steps, none left with the kinks on step
-boundaries).
+changed a held input the ode reads, and at the *kinks* of the forcing. A step with kinks
+inside is split at each (to 1/KINK_RESOLUTION of the step, up to MOST_SPLITS of them: two
+analog delays' kinks, a pulse's end and a switch's crossing may share a step) into ETD2RK steps
+from kink to kink, and the step after is ETD2RK again. Without that, the chord through a kink
+leaves every pulse a small error in the momentum it exchanges, which adds up into the rigid
+body's drift (measured on mls-scan with ETD2RK alone: 3.8 % of the roll drift at 32-ms steps,
+none left with the kinks on step boundaries).
 
 The kinematic drivers' cycloid pulses (the MLS scan) are taken in closed form: a pulse's
 acceleration is a_j sin(omega (t - start_j)), omega = 2 pi / step_time, and the ode is affine in
@@ -292,21 +293,25 @@ class PulseTable:
         return w @ self.table[s, i]
 
 
-KINK_RESOLUTION = 64  # a step with a kink inside is split at the nearest 64th of it
+KINK_RESOLUTION = 64  # a step with kinks inside is split at the nearest 64th of it to each
 RESTART_SUBSTEPS = (4, 8, 16)  # SUBSTEPS .. MOST_SUBSTEPS of tickloop.c: under error control a restart is four
 # ETD2RK steps checked by one, or eight or sixteen each checked by the last
 
 
+MOST_SPLITS = 5  # kinks a step is split at, at most (the earliest, if more): a plan entry packs them, 64^5 = 2^30
+
+
 def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
-    """One entry per step of h from t0 (s): -1 for a smooth step, 0 for a kink at its start,
-    j > 0 for a kink at j / KINK_RESOLUTION of it (the first if several). ``edges``: breaks of a
-    forcing the loop integrates in closed form (the kinematic drivers' pulses), which need a split
-    where they fall inside a step but no restart where they fall on a step's start."""
+    """One entry per step of h from t0 (s): -1 for a smooth step, 0 for a kink at its start, > 0
+    for kinks inside it at j_1 < j_2 < .. (up to MOST_SPLITS) KINK_RESOLUTION-ths of it (each at
+    the nearest), packed as j_1 + j_2 Q + j_3 Q^2 + .. (Q = KINK_RESOLUTION; one kink: j_1; the
+    loop steps from kink to kink, :func:`split_pieces`). ``edges``: breaks of a forcing the loop
+    integrates in closed form (the kinematic drivers' pulses), which need a split where they fall
+    inside a step but no restart where they fall on a step's start."""
     q = KINK_RESOLUTION
     times = np.concatenate([np.asarray(kinks, dtype=float), np.asarray(edges, dtype=float)])
-    order = np.argsort(times, kind="stable")
-    r = (times[order] - t0) / h
-    closed = (np.arange(times.size) >= len(kinks))[order]
+    r = (times - t0) / h
+    closed = np.arange(times.size) >= len(kinks)
     i = np.floor(r).astype(np.int64)
     j = np.rint((r - i) * q).astype(np.int64)
     i[j == q] += 1
@@ -314,13 +319,32 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
     keep = (i >= 0) & (i < n_steps) & ~(closed & (j == 0))
     plan = np.full(n_steps, -1, dtype=np.intc)
     plan[i[keep & (j == 0)]] = 0
-    inside = keep & (j > 0)
-    steps, first = np.unique(i[inside], return_index=True)  # the kinks are sorted: first = earliest
-    plan[steps] = j[inside][first]
+    inside = np.unique(np.column_stack([i, j])[keep & (j > 0)], axis=0)  # (step, position), sorted, once each
+    steps, first = np.unique(inside[:, 0], return_index=True)
+    rank = np.arange(len(inside)) - np.repeat(first, np.diff(np.r_[first, len(inside)]))  # its order in the step
+    packed = np.zeros(n_steps, dtype=np.int64)
+    np.add.at(packed, inside[rank < MOST_SPLITS, 0], inside[rank < MOST_SPLITS, 1] * q ** rank[rank < MOST_SPLITS])
+    plan[steps] = packed[steps]
     return plan
 
 
-TICK_LOOP_VERSION = 4  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
+def split_pieces(entry: int) -> np.ndarray:
+    """The lengths (KINK_RESOLUTION-ths of the step) of the ETD2RK steps a plan entry > 0 of
+    :func:`kink_plan` splits its step into, in order."""
+    q, cuts = KINK_RESOLUTION, [0]
+    while entry:
+        cuts.append(entry % q)
+        entry //= q
+    return np.diff([*cuts, q])
+
+
+def split_lengths(plan: np.ndarray) -> np.ndarray:
+    """Every length (KINK_RESOLUTION-ths of the step) of the pieces of a plan's split steps, sorted."""
+    pieces = [split_pieces(int(e)) for e in np.unique(plan[plan > 0])]
+    return np.unique(np.concatenate(pieces)) if pieces else np.zeros(0, dtype=np.int64)
+
+
+TICK_LOOP_VERSION = 5  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
 
 
 def has_tick_loop(library: Path) -> bool:
@@ -504,9 +528,8 @@ class StepMatrices:
             self._have_forcing[j] = True
 
     def ensure_fractions(self, plan: np.ndarray) -> None:
-        """The matrices of the split steps of a plan (both parts of each)."""
-        split = np.unique(plan[plan > 0])
-        self.ensure_substeps(np.union1d(split, KINK_RESOLUTION - split))
+        """The matrices of the split steps of a plan (every piece of each: :func:`split_lengths`)."""
+        self.ensure_substeps(split_lengths(plan))
 
     def ensure_substeps(self, fractions) -> None:
         """The matrices of the steps j h / KINK_RESOLUTION for j in ``fractions``."""

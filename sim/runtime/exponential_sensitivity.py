@@ -71,6 +71,7 @@ from csisynth.runtime.exponential import (
     cycloid_factors,
     cycloid_integrals,
     kink_plan,
+    split_lengths,
 )
 from csisynth.runtime.plant import Plant, PlantError
 
@@ -125,7 +126,7 @@ class _Functions:
         out[3][:, 0], out[4][:, 0], out[7][:] = u, p, dp
 
 
-SENSITIVITY_LOOP_VERSION = 1  # csisynth_etd_sensitivity_version() of modelgen/compiler/sensloop.c
+SENSITIVITY_LOOP_VERSION = 2  # csisynth_etd_sensitivity_version() of modelgen/compiler/sensloop.c
 
 
 def _fields(kind, names: str) -> list[tuple]:
@@ -228,9 +229,7 @@ class EtdSensitivity:
     def _ensure_splits(self, plan: np.ndarray) -> None:
         """The matrices and cycloid integrals of the split steps of a plan (both parts of each) in the
         loop's arrays: the values', then the derivatives' (:meth:`_derivatives`)."""
-        Q = KINK_RESOLUTION
-        split = np.unique(plan[plan > 0])
-        for j in np.union1d(split, Q - split):
+        for j in split_lengths(plan):
             if self._have_split[j]:
                 continue
             self._mats.ensure_substeps([j])
