@@ -61,7 +61,7 @@ An analog delay block's output is the linear interpolation at t - tau of its inp
 every tick: its slope breaks where t - tau is a tick, at the same fraction of every tick, known
 before the steps like the pulse edges (:func:`csisynth.runtime.run.delay_kinks`). They are kinks
 of the plan (the step split there, the history restarted). Told nothing, the chords through them
-leave the error second order (measured on a delayed roll-rate damper, tests/test_etd_delays.py:
+leave the error second order (measured on a delayed roll-rate damper, tests/test_etd_breaks.py:
 the error divided by 1 to 13 where the step halves, by 8 with the splits). A kink goes to the
 nearest 1/64 of its step: exact where tau is a whole multiple of h / 64 (on 0.128-s ticks with
 four steps each, of half a millisecond), else moved by h / 128 at most, a second-order rest below
@@ -319,12 +319,12 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
     keep = (i >= 0) & (i < n_steps) & ~(closed & (j == 0))
     plan = np.full(n_steps, -1, dtype=np.intc)
     plan[i[keep & (j == 0)]] = 0
-    inside = np.unique(np.column_stack([i, j])[keep & (j > 0)], axis=0)  # (step, position), sorted, once each
-    steps, first = np.unique(inside[:, 0], return_index=True)
-    rank = np.arange(len(inside)) - np.repeat(first, np.diff(np.r_[first, len(inside)]))  # its order in the step
-    packed = np.zeros(n_steps, dtype=np.int64)
-    np.add.at(packed, inside[rank < MOST_SPLITS, 0], inside[rank < MOST_SPLITS, 1] * q ** rank[rank < MOST_SPLITS])
-    plan[steps] = packed[steps]
+    inside = np.unique(i[keep & (j > 0)] * q + j[keep & (j > 0)])  # step q + position, sorted, once each
+    if inside.size:
+        steps, first = np.unique(inside // q, return_index=True)
+        rank = np.arange(inside.size) - np.repeat(first, np.diff(np.r_[first, inside.size]))  # its order in the step
+        digits = np.where(rank < MOST_SPLITS, inside % q * q ** np.minimum(rank, MOST_SPLITS), 0)
+        plan[steps] = np.add.reduceat(digits, first)
     return plan
 
 

@@ -1,9 +1,11 @@
-"""etd with an analog delay block: the slope breaks of its interpolated output (a delay after every
-base tick, run.delay_kinks) split the steps as the pulses' edges do, against a closed form, CVODES
-and the observed order of convergence."""
+"""Every break told to etd: the slope breaks of an analog delay's interpolated output (a delay after
+every base tick, run.delay_kinks) split the steps as the pulses' edges do, several in one step at
+each, and a wheel's and a thruster's saturation onsets are located and split at; against closed
+forms, CVODES and the observed order of convergence."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import casadi as ca
@@ -14,7 +16,7 @@ from test_blocks import AMP, ANGLE, H, W, _craft
 from test_integrators import _etd_library, _forced, _modes
 
 from csisynth.analysis import trajectory_sensitivity as sens
-from csisynth.modelgen.description.spec import Block
+from csisynth.modelgen.description.spec import Block, Thruster, Wheel
 from csisynth.runtime import exponential, run
 from csisynth.runtime.run import IntegratorSettings, Stepper
 
@@ -275,3 +277,54 @@ def test_auto_falls_back_where_the_manifest_lacks_a_delay_and_says_why():
     settings, why = IntegratorSettings().resolve(plant)
     assert settings.method == "adams"
     assert "analog delay block late" in why and "regenerate" in why and "\n" not in why
+
+
+def test_etd_splits_at_a_wheels_and_a_thrusters_saturation_onset(compile_plant, monkeypatch):
+    """A reaction wheel (roll) and a thruster (pitch, at 1 m from the centre) damping the bus rates
+    against constant disturbance torques larger than they can take (1 N m against 0.5 N m; 1.5 N m
+    against 1 N): their commands, continuous in the rates, saturate after 2.77 s and 1.37 s (the
+    ode's min and max, state_switches). etd locates both onsets between two output samples, where
+    CVODES at 1e-13 crosses the limits (measured within 1.1e-5 s), and splits its steps there: the roll
+    and pitch rates 5.1e-10 and 1.4e-8 rad/s off CVODES's (of 0.0095 and 0.0065), against 7.6e-8 and
+    3.5e-7 with the chords through the onsets."""
+    blocks = [
+        Block("wheel_damp", "gain", 0.0, ("bus.rate[0]",), ("rw.torque",), {"gain": 100.0}),
+        Block("jet_damp", "gain", 0.0, ("bus.rate[1]",), ("jet.thrust",), {"gain": 400.0}),
+    ]
+    craft = replace(
+        _craft("saturating_actuators", blocks, with_arm=False),
+        wheels=(Wheel("rw", (1.0, 0.0, 0.0), 0.08, max_torque=0.5),),
+        thrusters=(Thruster("jet", "bus", "top", (-1.0, 0.0, 0.0), max_force=1.0),),
+    )
+    plant = compile_plant(craft)
+    u = plant.inputs.vector({"bus.torque": [1.0, 1.5, 0.0]})
+    duration, m = 6.4, 4
+    ref = Stepper(plant, IntegratorSettings(method="adams", reltol=1e-13, abstol=1e-15, log_substeps=m))
+    ref = ref.run(duration, u=u)
+    rates = ref.signal("bus.rate")[:, :2]
+    onsets = []
+    for rate, limit in ((rates[:, 0], 0.5 / 100.0), (rates[:, 1], 1.0 / 400.0)):
+        r = int(np.flatnonzero(rate > limit)[0])
+        onsets.append(np.interp(limit, rate[r - 1 : r + 1], ref.time[r - 1 : r + 1]))
+    found = []
+    locate = Stepper._locate_switches
+
+    def spy(self, *args):
+        t = locate(self, *args)
+        found.append(t)
+        return t
+
+    monkeypatch.setattr(Stepper, "_locate_switches", spy)
+    stepper = Stepper(plant, IntegratorSettings(log_substeps=m))
+    assert stepper.settings.method == "etd"
+    split = np.max(np.abs(stepper.run(duration, u=u).signal("bus.rate")[:, :2] - rates), axis=0)
+    located = sorted(t for t in found if t is not None)
+    # found on the samples of the chunk's first pass, whose rates are some 1e-7 rad/s off, moving at
+    # 1e-3 rad/s^2: some 1e-4 s at most from CVODES's crossing
+    np.testing.assert_allclose(located, sorted(onsets), rtol=0, atol=1e-4)
+    monkeypatch.setattr(Stepper, "_locate_switches", lambda *args: None)
+    chords = np.max(
+        np.abs(Stepper(plant, IntegratorSettings(log_substeps=m)).run(duration, u=u).signal("bus.rate")[:, :2] - rates),
+        axis=0,
+    )
+    assert np.all(split < 5e-8) and np.all(chords > 10 * split), (split, chords)
