@@ -98,7 +98,7 @@ def _lag_closed_form(duration: float, delays=(DELAY,), smooth: bool = False) -> 
 def test_delay_kinks_fall_a_delay_after_every_tick(chain):
     """A delayed output is linear between the instants where t - delay is a tick: there it kinks,
     inside every tick (at 85/256 and 27/64 of it for the two delays); a delay whose output the ode
-    does not read puts none."""
+    does not read puts none. Its held samples are those an update shifts without breaking the output."""
     held = np.ones(chain.discrete.size, dtype=bool)
     ticks = np.arange(0, 20) * H
 
@@ -109,12 +109,16 @@ def test_delay_kinks_fall_a_delay_after_every_tick(chain):
     np.testing.assert_allclose(run.delay_kinks(chain, held, 1.0, 2.0), both, rtol=0, atol=1e-15)
     held[chain.discrete.index("late.held")] = False
     np.testing.assert_allclose(run.delay_kinks(chain, held, 1.0, 2.0), within(ticks + SECOND_DELAY), rtol=0, atol=1e-15)
+    # the samples an update shifts, whose change restarts no history: the two delays' held samples alone
+    samples = np.zeros(chain.discrete.size, dtype=bool)
+    samples[chain.discrete.index("late.held")] = samples[chain.discrete.index("later.held")] = True
+    np.testing.assert_array_equal(run.delay_samples(chain), samples)
 
 
 def test_etd_integrates_a_delayed_sine_through_a_lag_as_its_closed_form(chain, monkeypatch):
     """A delayed sine through a first-order lag: the delayed output is linear in t between its kinks,
     so the default (auto: etd, no fallback) integrates the lag exactly once told of them, every piece's
-    forcing linear (measured 0 and 2.8e-17 off the closed form, of states of 0.08 and 0.15), also where
+    forcing linear (measured 1.4e-17 and 2.8e-17 off the closed form, of states of 0.08 and 0.15), also where
     two delays' kinks share every fourth step (lag_both; split at the first alone, 1.5e-5 off); with the
     smooth sine added, its error control holds reltol 1e-9 (measured 1.0e-9 off at the end, of 0.17).
     CVODES at 1e-12 agrees with the closed form to its own error (measured 1.9e-12). Told nothing,
@@ -218,25 +222,26 @@ def _errors(plant, x0, rate, steps):
 @pytest.mark.parametrize("delay", [DELAY, OFF_GRID])
 def test_etd_is_third_order_with_an_analog_delay(compile_plant, monkeypatch, delay):
     """The delayed damper with the arm swinging (a smooth forcing of the bus besides the damper's
-    kinks): with the steps split at the kinks, halving the step divides the error by eight from 8
-    steps a tick on (measured 8.02, 7.94, 8.15, 7.81 for 8 .. 128, the error 1.7e-7 .. 4.2e-11 rad/s
-    against CVODES at 1e-14, 7e-13 from CVODES at 1e-13); the chords through the kinks are second order,
-    erratically as the kinks move within the steps (measured ratios 4.98, 2.91, 12.9, 1.02 for 8 .. 128:
-    a fitted order of 2.04, and 38 times the split steps' error at 128). Under 8 steps a tick (4, the
-    default, 4.7e-7 off) most steps are the restarts' second-order ETD2RK and ETD2. Off the 1/64 grid
-    (OFF_GRID) the kinks' placement leaves a second-order rest below the third-order error here
-    (measured ratios 7.87, 8.47, 7.85, 7.93; told nothing 0.83, 3.58, 11.0, 2.76, order 1.83, 24 times the
-    split steps' error at 128)."""
+    kinks): with the steps split at the kinks, halving the step divides the error by eight (measured
+    7.97 from the default 4 steps a tick to 8, then 7.98, 7.86, 8.28, 7.64 for 8 .. 128, the error
+    6.6e-7 .. 2.1e-11 rad/s against CVODES at 1e-14, 7e-13 from CVODES at 1e-13); the chords through
+    the kinks are second order, erratically as the kinks move within the steps (measured ratios 4.96,
+    2.89, 12.9, 1.01 for 8 .. 128: a fitted order of 2.03, and 77 times the split steps' error at 128).
+    Off the 1/64 grid (OFF_GRID) the kinks' placement leaves a second-order rest, below the third-order
+    error down to 2-ms steps (measured ratios 8.38, 7.81, 8.85, 7.76 for 4 .. 64, then 5.71 to 128; told
+    nothing 0.61, 3.54, 11.0, 2.78, order 1.74, 37 times the split steps' error at 128). An update
+    restarts no history for the delay's new samples (run.delay_samples; restarted, the ratio from 4 to
+    8 steps a tick was 2.8 and the error at 8 twice as large)."""
     plant = compile_plant(_damper(with_arm=True, delay=delay))
     x0 = plant.states.vector(X0)
     rate = Stepper(plant, IntegratorSettings(method="adams", reltol=1e-14, abstol=1e-16)).run(DURATION, x0=x0)
     rate = rate.signal("bus.rate")[:, 0]
-    steps = np.array([8, 16, 32, 64, 128])
+    steps = np.array([4, 8, 16, 32, 64, 128])
     split = _errors(plant, x0, rate, steps)
-    ratios = split[:-1] / split[1:]
+    ratios = split[:-2] / split[1:-1]  # 4 .. 64: at 128 the off-grid placement's rest shows
     assert np.all((ratios > 6.5) & (ratios < 9.5)), (split, ratios)
     _blind(monkeypatch)
-    blind = _errors(plant, x0, rate, steps)
+    steps, blind = steps[1:], _errors(plant, x0, rate, steps[1:])
     order = -np.polyfit(np.log2(steps), np.log2(blind), 1)[0]
     assert order < 2.5 and blind[-1] > 10 * split[-1], (blind, order)
 

@@ -60,7 +60,9 @@ read on the step's side, never in their ulp-wide gap or overlap.
 An analog delay block's output is the linear interpolation at t - tau of its input recorded at
 every tick: its slope breaks where t - tau is a tick, at the same fraction of every tick, known
 before the steps like the pulse edges (:func:`csisynth.runtime.run.delay_kinks`). They are kinks
-of the plan (the step split there, the history restarted). Told nothing, the chords through them
+of the plan (the step split there, the history restarted); an update's new samples restart
+nothing (:func:`csisynth.runtime.run.delay_samples`: the output and its slope go on through the
+tick). Told nothing, the chords through them
 leave the error second order (measured on a delayed roll-rate damper, tests/test_etd_breaks.py:
 the error divided by 1 to 13 where the step halves, by 8 with the splits). A kink goes to the
 nearest 1/64 of its step: exact where tau is a whole multiple of h / 64 (on 0.128-s ticks with

@@ -262,6 +262,7 @@ class EtdSensitivity:
         n = self._n = plant.states.size
         nf = len(self._cols)
         self._held, switches = runtime.ode_structure(plant, u, p)  # the run's own rule and switches
+        self._restarting = self._held & ~runtime.delay_samples(plant)  # held inputs whose change restarts (the run's)
         self._crossings = runtime.SwitchCrossings(switches)
         self._m, self._steps = s.log_substeps, s.etd_steps(plant)
         self._h = plant.base_tick / (self._m * self._steps)
@@ -444,7 +445,7 @@ class EtdSensitivity:
             up[0][0, 0], up[1][0, 0], up[2][:, 0], up[3][:, 0], up[6][:], up[7][:] = tk, tick, X[0], zd, X[1:].T, Szt.T
             fn.update()
             z_new, Szt = fn.update.res[0][:, 0].copy(), np.ascontiguousarray(fn.update.res[1].T)
-            if np.any(self._held & (z_new != zd)):
+            if np.any(self._restarting & (z_new != zd)):
                 level.value = 0
             zd = zd_log[i] = z_new
             self._hold(zd)

@@ -98,6 +98,18 @@ def delay_kinks(plant: Plant, held, t_a: float, t_b: float) -> np.ndarray:
     return np.sort(np.concatenate(out)) if out else np.zeros(0)
 
 
+def delay_samples(plant: Plant) -> np.ndarray:
+    """Which entries of zd hold the analog delays' interpolation samples (``<block>.held`` of the delays
+    the manifest records): an update changes them without breaking the delayed output, whose value and
+    slope at the tick stay those of the interpolation through the same samples, so they restart no
+    multistep history (the kinks inside the ticks are split at instead: :func:`delay_kinks`)."""
+    out = np.zeros(plant.discrete.size, dtype=bool)
+    for b in plant.blocks:
+        if b.kind == "analog_delay" and b.delay > 0:
+            out[plant.discrete.index(f"{b.name}.held")] = True
+    return out
+
+
 def scheduled_kinks(plant: Plant, p, held, t_a: float, t_b: float, exclude=()) -> np.ndarray:
     """The times in [t_a, t_b) (s) where the forcing's rate breaks, known before the steps: the
     kinematic stepper pulses' starts and ends (:func:`pulse_kinks`, but the drivers in ``exclude``)
@@ -620,7 +632,7 @@ class Stepper:
         drivers = driver_responses(plant, x, zd, u, p)
         self._etd.set_step(
             plant.state_jacobian(0.0, x, zd, u, p),
-            held,
+            held & ~delay_samples(plant),
             s.log_substeps,
             s.etd_steps(plant),
             stepper_pulses(plant, x, zd, u, p),
