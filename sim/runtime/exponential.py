@@ -62,16 +62,20 @@ every tick: its slope breaks where t - tau is a tick, at the same fraction of ev
 before the steps like the pulse edges (:func:`csisynth.runtime.run.delay_kinks`). They are kinks
 of the plan (the step split there, the history restarted); an update's new samples restart
 nothing (:func:`csisynth.runtime.run.delay_samples`: the output and its slope go on through the
-tick). Told nothing, the chords through them
-leave the error second order (measured on a delayed roll-rate damper, tests/test_etd_breaks.py:
-the error divided by 1 to 13 where the step halves, by 8 with the splits). A kink goes to the
-nearest 1/64 of its step: exact where tau is a whole multiple of h / 64 (on 0.128-s ticks with
-four steps each, of half a millisecond), else moved by h / 128 at most, a second-order rest below
-the third-order error on that damper down to 1-ms steps (tau = 0.3003141 s: ratios 7.9 to 8.5);
-where the steps are otherwise exact (a lag driven by the delay alone) it is what remains, 1/20 to
-1/400 of the chords' error. The crossings of the ode's switches on the state (saturations of
-wheels and thrusters, limits) are located after each chunk and the chunk taken again with the
-step split there (:meth:`csisynth.runtime.run.Stepper._locate_switches`). The multistep steps extrapolate N
+tick). Told nothing, the chords through them leave the error second order (measured on a
+delayed roll-rate damper, tests/test_etd_breaks.py: the error divided by 0.6 to 13 where the step
+halves, by 7.6 to 8.3 with the splits, from the default four steps a tick to 128). A kink goes to
+the nearest 1/64 of its step: exact where tau is a whole multiple of h / 64 (on 0.128-s ticks
+with four steps each, of half a millisecond), else moved by h / 128 at most, a second-order rest
+below the third-order error on that damper down to 2-ms steps (tau = 0.3003141 s: ratios 7.8 to
+8.9, then 5.7 to 1-ms steps); where the steps are otherwise exact (a lag driven by the delay
+alone) it is what remains, 1/20 to 1/400 of the chords' error. Each split restarts the history,
+which costs where the rest is large and the delayed forcing small (a flexible observatory with a
+weak delayed rate damper: twice the error of the same run without the splits).
+
+The crossings of the ode's switches on the state (saturations of wheels and thrusters, limits)
+are located after each chunk and the chunk taken again with the step split there
+(:meth:`csisynth.runtime.run.Stepper._locate_switches`). The multistep steps extrapolate N
 from the last steps, so h must stay a small fraction of the periods N varies with: at one
 step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
 32 ms UARS's within 0.2 %. With fixed steps there is no error control and no

@@ -227,7 +227,7 @@ class EtdSensitivity:
 
     # ---- the step matrices ----------------------------------------------------------------
     def _ensure_splits(self, plan: np.ndarray) -> None:
-        """The matrices and cycloid integrals of the split steps of a plan (both parts of each) in the
+        """The matrices and cycloid integrals of the split steps of a plan (every piece of each) in the
         loop's arrays: the values', then the derivatives' (:meth:`_derivatives`)."""
         for j in split_lengths(plan):
             if self._have_split[j]:
