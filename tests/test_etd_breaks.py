@@ -5,6 +5,7 @@ forms, CVODES and the observed order of convergence."""
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -16,6 +17,7 @@ from test_blocks import AMP, ANGLE, H, W, _craft
 from test_integrators import _etd_library, _forced, _modes
 
 from csisynth.analysis import trajectory_sensitivity as sens
+from csisynth.modelgen.description import spec
 from csisynth.modelgen.description.spec import Block, Thruster, Wheel
 from csisynth.runtime import exponential, run
 from csisynth.runtime.run import IntegratorSettings, Stepper
@@ -44,9 +46,10 @@ CHAIN = [
 OFF_GRID = 0.3003141  # s: its kinks at 0.3462 of every tick, moved to the nearest 1/64 of their step
 
 
-def _damper(with_arm: bool, delay: float = DELAY, pitch: bool = False):
-    """A roll-rate damper reading the rate through an analog delay of ``delay``; with ``pitch`` a second
-    one on the pitch axis through SECOND_DELAY, whose kinks share a step with the first's."""
+def _damper(delay: float = DELAY, pitch: bool = False):
+    """A roll-rate damper reading the rate through an analog delay of ``delay`` on the bus with the
+    swinging arm; with ``pitch`` a second one on the pitch axis through SECOND_DELAY, whose kinks
+    share a step with the first's."""
     blocks = [
         Block("sensor", "analog_delay", 0.0, ("bus.rate[0]",), (), {"delay": delay}),
         Block("damp", "gain", 0.0, ("sensor.output",), ("bus.torque[0]",), {"gain": DAMPING}),
@@ -56,11 +59,36 @@ def _damper(with_arm: bool, delay: float = DELAY, pitch: bool = False):
             Block("pitch_sensor", "analog_delay", 0.0, ("bus.rate[1]",), (), {"delay": SECOND_DELAY}),
             Block("pitch_damp", "gain", 0.0, ("pitch_sensor.output",), ("bus.torque[1]",), {"gain": DAMPING}),
         ]
-    name = "delayed_damper" + ("" if with_arm else "_rigid") + ("_pitch" if pitch else "")
-    return _craft(name, blocks, with_arm=with_arm)
+    return _craft("delayed_damper_pitch" if pitch else "delayed_damper", blocks)
 
 
 X0 = {"bus.rate": [0.01, 0.0, 0.002]}
+# _damper's roll loop on a rigid bus (no arm), as a user describes it
+RIGID_DAMPER = f"""
+[spacecraft]
+name = "delayed_damper_rigid"
+base_tick = {H}
+
+[bus]
+mass = 1000.0
+center_of_mass = [0.0, 0.0, 0.0]
+inertia = [[400.0, 0.0, 0.0], [0.0, 500.0, 0.0], [0.0, 0.0, 600.0]]
+
+[[block]]
+name = "sensor"
+kind = "analog_delay"
+period = 0.0
+inputs = ["bus.rate[0]"]
+delay = {DELAY}
+
+[[block]]
+name = "damp"
+kind = "gain"
+period = 0.0
+inputs = ["sensor.output"]
+drives = ["bus.torque[0]"]
+gain = {DAMPING}
+"""
 
 
 @pytest.fixture(scope="module")
@@ -190,12 +218,14 @@ def test_etd_splits_a_step_at_each_of_several_kinks_in_it(tmp_path):
     assert np.max(np.abs(first - exact)) > 1e-6 * scale
 
 
-def test_etd_matches_cvodes_through_a_delayed_rate_damper(compile_plant, monkeypatch):
-    """A roll-rate damper that reads the rate through a transport lag (analog delay in the loop): on a
-    rigid bus its torque is linear in t between the kinks, so etd's default steps, split there, follow
-    CVODES at reltol 1e-14 to below CVODES's own error (measured 1.1e-13 rad/s of a rate of 0.01; CVODES
-    at 1e-12 against 1e-14: 4.6e-12); told nothing, 1.1e-6 off."""
-    plant = compile_plant(_damper(with_arm=False))
+def test_etd_matches_cvodes_through_a_delayed_rate_damper(compile_plant, monkeypatch, tmp_path):
+    """A roll-rate damper that reads the rate through a transport lag (analog delay in the loop; the
+    model described as a user's TOML file): on a rigid bus its torque is linear in t between the
+    kinks, so etd's default steps, split there, follow CVODES at reltol 1e-14 to below CVODES's own
+    error (measured 1.1e-13 rad/s of a rate of 0.01; CVODES at 1e-12 against 1e-14: 4.6e-12); told
+    nothing, 1.1e-6 off."""
+    plant = compile_plant(spec.parse(tomllib.loads(RIGID_DAMPER), source="damper.toml", base=tmp_path))
+    assert plant.blocks[0].delay == DELAY  # recorded in the manifest, read back
     x0 = plant.states.vector(X0)
     ref = Stepper(plant, IntegratorSettings(method="adams", reltol=1e-14, abstol=1e-16)).run(DURATION, x0=x0)
     rate = ref.signal("bus.rate")[:, 0]
@@ -232,7 +262,7 @@ def test_etd_is_third_order_with_an_analog_delay(compile_plant, monkeypatch, del
     nothing 0.61, 3.54, 11.0, 2.78, order 1.74, 37 times the split steps' error at 128). An update
     restarts no history for the delay's new samples (run.delay_samples; restarted, the ratio from 4 to
     8 steps a tick was 2.8 and the error at 8 twice as large)."""
-    plant = compile_plant(_damper(with_arm=True, delay=delay))
+    plant = compile_plant(_damper(delay))
     x0 = plant.states.vector(X0)
     rate = Stepper(plant, IntegratorSettings(method="adams", reltol=1e-14, abstol=1e-16)).run(DURATION, x0=x0)
     rate = rate.signal("bus.rate")[:, 0]
@@ -253,7 +283,7 @@ def test_etd_derivatives_through_a_delayed_damper_take_the_splits(compile_plant)
     the first kink of a step alone), and its derivatives along the damper's gain and the bus inertia
     equal central differences of that run (measured 4.6e-9 and 6.7e-9 of the largest; steps of 1e-4 of
     the parameters)."""
-    plant = compile_plant(_damper(with_arm=True, pitch=True))
+    plant = compile_plant(_damper(pitch=True))
     x0 = plant.states.vector({"bus.rate": [0.01, 0.005, 0.002]})
     zd0, u, p = plant.discrete.nominal(), plant.inputs.nominal(), plant.parameters.nominal()
     stepper, duration, params = Stepper(plant), 4.0, ["damp.gain", "bus.inertia_xx"]
