@@ -25,12 +25,13 @@ to some 80 Hz on UARS) are integrated exactly whatever h; the error is third ord
 N varies over the steps (the rigid body's nonlinear terms, the drift of A along the run,
 the kinematic drivers' forcing), as long as N is smooth over the step and its history. So
 the history restarts (ETD2RK, then ETD2) at the first step of a run, after an update that
-changed a held input the ode reads, and at the *kinks* of the forcing. A step with a kink
-inside is split there (to 1/KINK_RESOLUTION of the step) into two ETD2RK steps, and the step
-after is ETD2RK again. Without that, the chord through a kink leaves every pulse a small error
-in the momentum it exchanges, which adds up into the rigid body's drift (measured on mls-scan
-with ETD2RK alone: 3.8 % of the roll drift at 32-ms steps, none left with the kinks on step
-boundaries).
+changed a held input the ode reads, and at the *kinks* of the forcing. A step with kinks
+inside is split at each (to 1/KINK_RESOLUTION of the step, up to MOST_SPLITS of them: two
+analog delays' kinks, a pulse's end and a switch's crossing may share a step) into ETD2RK steps
+from kink to kink, and the step after is ETD2RK again. Without that, the chord through a kink
+leaves every pulse a small error in the momentum it exchanges, which adds up into the rigid
+body's drift (measured on mls-scan with ETD2RK alone: 3.8 % of the roll drift at 32-ms steps,
+none left with the kinks on step boundaries).
 
 The kinematic drivers' cycloid pulses (the MLS scan) are taken in closed form: a pulse's
 acceleration is a_j sin(omega (t - start_j)), omega = 2 pi / step_time, and the ode is affine in
@@ -56,12 +57,25 @@ ETD2RK step and the history restarts after it, since the small rest (B(x) - B0) 
 jumps there. Edges that touch to round-off (back-to-back pulses at the highest rate) are
 read on the step's side, never in their ulp-wide gap or overlap.
 
-Breaks that the loop is not told of are carried through the history: an analog delay
-block's interpolated output (its buffer is held, so the history restarts at each update,
-but the slope breaks inside the tick stay; auto takes CVODES there); there the error is second
-order, as with ETD2RK alone. The crossings of the ode's switches on the state (saturations of
-wheels and thrusters, limits) are located after each chunk and the chunk taken again with the
-step split there (:meth:`csisynth.runtime.run.Stepper._locate_switches`). The multistep steps extrapolate N
+An analog delay block's output is the linear interpolation at t - tau of its input recorded at
+every tick: its slope breaks where t - tau is a tick, at the same fraction of every tick, known
+before the steps like the pulse edges (:func:`csisynth.runtime.run.delay_kinks`). They are kinks
+of the plan (the step split there, the history restarted); an update's new samples restart
+nothing (:func:`csisynth.runtime.run.delay_samples`: the output and its slope go on through the
+tick). Told nothing, the chords through them leave the error second order (measured on a
+delayed roll-rate damper, tests/test_etd_breaks.py: the error divided by 0.6 to 13 where the step
+halves, by 7.6 to 8.3 with the splits, from the default four steps a tick to 128). A kink goes to
+the nearest 1/64 of its step: exact where tau is a whole multiple of h / 64 (on 0.128-s ticks
+with four steps each, of half a millisecond), else moved by h / 128 at most, a second-order rest
+below the third-order error on that damper down to 2-ms steps (tau = 0.3003141 s: ratios 7.8 to
+8.9, then 5.7 to 1-ms steps); where the steps are otherwise exact (a lag driven by the delay
+alone) it is what remains, 1/20 to 1/400 of the chords' error. Each split restarts the history,
+which costs where the rest is large and the delayed forcing small (a flexible observatory with a
+weak delayed rate damper: twice the error of the same run without the splits).
+
+The crossings of the ode's switches on the state (saturations of wheels and thrusters, limits)
+are located after each chunk and the chunk taken again with the step split there
+(:meth:`csisynth.runtime.run.Stepper._locate_switches`). The multistep steps extrapolate N
 from the last steps, so h must stay a small fraction of the periods N varies with: at one
 step per 0.128-s tick a 2.9-Hz boom's motion came out 33 % off (ETD2RK alone: 12 %), at
 32 ms UARS's within 0.2 %. With fixed steps there is no error control and no
@@ -285,21 +299,25 @@ class PulseTable:
         return w @ self.table[s, i]
 
 
-KINK_RESOLUTION = 64  # a step with a kink inside is split at the nearest 64th of it
+KINK_RESOLUTION = 64  # a step with kinks inside is split at the nearest 64th of it to each
 RESTART_SUBSTEPS = (4, 8, 16)  # SUBSTEPS .. MOST_SUBSTEPS of tickloop.c: under error control a restart is four
 # ETD2RK steps checked by one, or eight or sixteen each checked by the last
 
 
+MOST_SPLITS = 5  # kinks a step is split at, at most (the earliest, if more): a plan entry packs them, 64^5 = 2^30
+
+
 def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
-    """One entry per step of h from t0 (s): -1 for a smooth step, 0 for a kink at its start,
-    j > 0 for a kink at j / KINK_RESOLUTION of it (the first if several). ``edges``: breaks of a
-    forcing the loop integrates in closed form (the kinematic drivers' pulses), which need a split
-    where they fall inside a step but no restart where they fall on a step's start."""
+    """One entry per step of h from t0 (s): -1 for a smooth step, 0 for a kink at its start, > 0
+    for kinks inside it at j_1 < j_2 < .. (up to MOST_SPLITS) KINK_RESOLUTION-ths of it (each at
+    the nearest), packed as j_1 + j_2 Q + j_3 Q^2 + .. (Q = KINK_RESOLUTION; one kink: j_1; the
+    loop steps from kink to kink, :func:`split_pieces`). ``edges``: breaks of a forcing the loop
+    integrates in closed form (the kinematic drivers' pulses), which need a split where they fall
+    inside a step but no restart where they fall on a step's start."""
     q = KINK_RESOLUTION
     times = np.concatenate([np.asarray(kinks, dtype=float), np.asarray(edges, dtype=float)])
-    order = np.argsort(times, kind="stable")
-    r = (times[order] - t0) / h
-    closed = (np.arange(times.size) >= len(kinks))[order]
+    r = (times - t0) / h
+    closed = np.arange(times.size) >= len(kinks)
     i = np.floor(r).astype(np.int64)
     j = np.rint((r - i) * q).astype(np.int64)
     i[j == q] += 1
@@ -307,13 +325,32 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
     keep = (i >= 0) & (i < n_steps) & ~(closed & (j == 0))
     plan = np.full(n_steps, -1, dtype=np.intc)
     plan[i[keep & (j == 0)]] = 0
-    inside = keep & (j > 0)
-    steps, first = np.unique(i[inside], return_index=True)  # the kinks are sorted: first = earliest
-    plan[steps] = j[inside][first]
+    inside = np.unique(i[keep & (j > 0)] * q + j[keep & (j > 0)])  # step q + position, sorted, once each
+    if inside.size:
+        steps, first = np.unique(inside // q, return_index=True)
+        rank = np.arange(inside.size) - np.repeat(first, np.diff(np.r_[first, inside.size]))  # its order in the step
+        digits = np.where(rank < MOST_SPLITS, inside % q * q ** np.minimum(rank, MOST_SPLITS), 0)
+        plan[steps] = np.add.reduceat(digits, first)
     return plan
 
 
-TICK_LOOP_VERSION = 4  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
+def split_pieces(entry: int) -> np.ndarray:
+    """The lengths (KINK_RESOLUTION-ths of the step) of the ETD2RK steps a plan entry > 0 of
+    :func:`kink_plan` splits its step into, in order."""
+    q, cuts = KINK_RESOLUTION, [0]
+    while entry:
+        cuts.append(entry % q)
+        entry //= q
+    return np.diff([*cuts, q])
+
+
+def split_lengths(plan: np.ndarray) -> np.ndarray:
+    """Every length (KINK_RESOLUTION-ths of the step) of the pieces of a plan's split steps, sorted."""
+    pieces = [split_pieces(int(e)) for e in np.unique(plan[plan > 0])]
+    return np.unique(np.concatenate(pieces)) if pieces else np.zeros(0, dtype=np.int64)
+
+
+TICK_LOOP_VERSION = 5  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
 
 
 def has_tick_loop(library: Path) -> bool:
@@ -497,9 +534,8 @@ class StepMatrices:
             self._have_forcing[j] = True
 
     def ensure_fractions(self, plan: np.ndarray) -> None:
-        """The matrices of the split steps of a plan (both parts of each)."""
-        split = np.unique(plan[plan > 0])
-        self.ensure_substeps(np.union1d(split, KINK_RESOLUTION - split))
+        """The matrices of the split steps of a plan (every piece of each: :func:`split_lengths`)."""
+        self.ensure_substeps(split_lengths(plan))
 
     def ensure_substeps(self, fractions) -> None:
         """The matrices of the steps j h / KINK_RESOLUTION for j in ``fractions``."""
