@@ -229,3 +229,37 @@ def test_etd_control_keeps_its_history_across_a_controller_update(compile_plant)
     err = np.max(np.abs(got.signal("bus.rate")[:, 0] - ref.signal("bus.rate")[:, 0]))
     assert err < 1e-9, err
     assert stepper.rhs_calls < 2 * stepper.etd_stats["steps"], (stepper.rhs_calls, stepper.etd_stats)
+
+
+def test_etd_control_keeps_its_history_across_a_change_of_step(tmp_path):
+    """A damped 3-Hz oscillator forced by 1 + t + t^2 / 2: ETD3 integrates a forcing quadratic in time
+    exactly (the linear part is the Jacobian), so once the run start's ETD2RK restart has decayed
+    (damping 0.7: by e^-13 a second) the steps are exact to round-off. The control's changes of step
+    (doubled: every other step of the history; halved: the cubic through N at the history's steps,
+    exact for a quadratic) keep that: 4e-17 off the reference after a doubling and a halving twice
+    (measured), where restarting the history at each change leaves the ETD2RK restarts' 3.6e-6."""
+    w, damping = 2 * np.pi * 3.0, 0.7
+    A = np.array([[0.0, 1.0], [-(w**2), -2 * damping * w]])
+    h, x0 = 0.1, np.array([0.01, 0.0])
+    library = _etd_library(A, lambda t, x, zd: ca.vertcat(0, 1 + t + t**2 / 2), tmp_path)
+    plan = ((4, 10), (8, 2), (4, 10), (2, 2))  # (steps per tick, ticks): doubled, halved, doubled
+    duration = h * sum(ticks for _, ticks in plan)
+    ref = solve_ivp(
+        lambda t, x: A @ x + [0.0, 1 + t + t**2 / 2], (0, duration), x0, method="DOP853", rtol=1e-13, atol=1e-15
+    ).y[:, -1]
+    errors = {}
+    for restart in (False, True):
+        loop = exponential.TickLoop(library, (2, 0, 0, 0, 2), h)
+        control = exponential.ErrorControl(1e3, 1e3, lambda t, x, zd: A, fewest=1, most=64)  # the steps as planned
+        loop.set_step(A, np.zeros(0, dtype=bool), 1, 4, control=control)
+        history, x, k = loop.new_history(), x0, 0
+        for steps, ticks in plan:
+            loop._use(steps)
+            if restart:
+                history[0] = 0
+            x, *_ = loop.run(x, np.zeros(0), k, ticks, [], [], history)
+            k += ticks
+        errors[restart] = np.max(np.abs(x - ref))
+    scale = np.max(np.abs(ref))
+    assert errors[False] < 1e-13 * scale, errors  # round-off of some 100 steps
+    assert errors[True] > 1e-5 * scale, errors

@@ -46,12 +46,15 @@
  * G3 (N_n - 3 N_n-1 + 3 N_n-2 - N_n-3), G3 = P4 + P3 + P2 / 3 (P4 = h phi_4(h A)), N = f - A x:
  *   est = G3 D3f - (G3 A) D3x      (D3f = f0 - 3 f1 + 3 f2 - f3, D3x the same of x, x1, x2, x3)
  * and measured as CVODES does, in the weighted RMS norm with weights 1 / (reltol |x_i| + abstol) at the
- * step's start. The restarts of a smooth piece (ETD2RK, ETD2) are taken as SUBSTEPS ETD2RK steps checked by
- * step doubling instead (rk_checked). At an update that changes a held input, the history is kept and its f
- * take the jump f(t_k, x, zd_new) - f(t_k, x, zd_old) (the restart otherwise). If it exceeds 1 in tick i, the loop stops with x, zd and the history as they were at
- * the start of tick i (before its update), so that the caller can re-linearise or shorten the step
- * and go on from there; err_log[i] holds each tick's largest estimate. The steps split at a kink or a
- * pulse edge (ETD2RK) carry no estimate.
+ * step's start. A restart of a smooth piece is two ETD2RK steps of n_r substeps each (rk_substeps), whose
+ * error the first ETD3 step after them estimates, RESTART_SHARE G2 D2N / n_r^2 with G2 = P3 + P2 / 2 (ETD3 - ETD2
+ * there); where it exceeds 1 the tick is taken again with 2 n_r (stop[1] = 1: the caller changes nothing), and
+ * n_r halves where it stays well below. At an update that changes a held input, the history is kept and its f
+ * take the jump f(t_k, x, zd_new) - f(t_k, x, zd_old) (the restart otherwise). The history holds HISTORY steps,
+ * so that a change of step keeps it (history_convert). If an estimate exceeds 1 in tick i, the loop stops with
+ * x, zd and the history as they were at the start of tick i (before its update), so that the caller can
+ * re-linearise or shorten the step and go on from there; err_log[i] holds each tick's largest estimate. The
+ * steps split at a kink or taken across a pulse edge (ETD2RK) carry no estimate.
  */
 #include <float.h>
 #include <math.h>
@@ -74,8 +77,8 @@ const casadi_int *outputs_sparsity_out(casadi_int);
 casadi_int outputs_n_out(void);
 
 /* the version of the loop's interface (csisynth_etd_controlled): 2 with the stepper pulses, 3 with the error
- * control, 4 with the kinematic drivers' cycloids in closed form; the Python side takes only its own */
-int csisynth_etd_version(void) { return 4; }
+ * control, 4 with the kinematic drivers' cycloids in closed form, 5 with the six-step history and restart substeps; the Python side takes only its own */
+int csisynth_etd_version(void) { return 5; }
 
 /* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
  * them against the manifest's tables */
@@ -306,55 +309,90 @@ static int rk_step(const double *M, int nx, double t, double h, double *x, const
     return 0;
 }
 
-/* Under error control, the restarts of the history (ETD2RK and ETD2 steps of a smooth piece) are taken as
- * SUBSTEPS ETD2RK steps of h / SUBSTEPS (matrices fractions[q / SUBSTEPS]) and checked by step doubling: one
- * ETD2RK step of h (M) beside them, est = (x_h - x_sub) / (SUBSTEPS^2 - 1) (ETD2RK's error over the step goes
- * as the substep squared). Where that exceeds 1 the substeps are halved again, down to h / MOST_SUBSTEPS, each
- * checked against the last (est = (x_last - x_sub) / 3): a hard restart (a thruster's onset, a stepper pulse's
- * edge) takes finer substeps without shortening every step of the next ticks. x <- x_sub; returns 1 if a
- * generated function failed; *err the last estimate's norm. */
-enum { SUBSTEPS = 4, MOST_SUBSTEPS = 16 };
-
-static int rk_checked(const double *M, const double *fractions, int q, int nx, double t, double h, double *x,
-                      const double *f0, double *a, double *f1, double *pa, workspace *ws, long *calls,
-                      const pulses *P, const double *zd, double *I, double *x_h, double *fs, const double *x_start,
-                      double reltol, double abstol, double *err) {
-    const size_t nn = (size_t)nx * nx;
-    memcpy(x_h, x, nx * sizeof(double));
-    const int run = forced(P) ? pulse_integral(P, nx, zd, t, h, q, I) : 0;
-    if (rk_step(M, nx, t, h, x_h, f0, a, f1, pa, ws, calls, P, zd, run ? I : NULL)) return 1;
-    for (int n_s = SUBSTEPS, last = 1;; last = n_s, n_s *= 2) {
-        const int jq = q / n_s;
-        const double hs = h / n_s, *Ms = fractions + (size_t)jq * 3 * nn;
-        memcpy(x, x_start, nx * sizeof(double));
-        for (int i = 0; i < n_s; ++i) {
-            double ts = t + i * hs;
-            if (i == 0) {
-                memcpy(fs, f0, nx * sizeof(double));
-            } else {
-                const double *arg[5] = {&ts, x, NULL, pa, NULL};
-                ++calls[1];
-                if (call(ode, ws, arg, 5, fs, NULL)) return 1;
-                if (forced(P)) pulse_smooth(P, nx, zd, ts, fs);
-            }
-            const int run_s = forced(P) ? pulse_integral(P, nx, zd, ts, hs, jq, I) : 0;
-            if (rk_step(Ms, nx, ts, hs, x, fs, a, f1, pa, ws, calls, P, zd, run_s ? I : NULL)) return 1;
+/* Under error control, an ETD2RK step of h from t as n_r ETD2RK substeps of h / n_r (matrices fractions[q / n_r], M
+ * for n_r = 1): the steps of a restart of the history, n_r set by their error (etd_loop). f0: f at t (smooth part);
+ * a, f1, fs, I: room for n_x each. Returns 1 if a generated function failed. */
+static int rk_substeps(const double *M, const double *fractions, int q, int n_r, int nx, double t, double h, double *x,
+                       const double *f0, double *a, double *f1, double *fs, double *pa, workspace *ws, long *calls,
+                       const pulses *P, const double *zd, double *I) {
+    const int jq = q / n_r;
+    const double hs = h / n_r, *Ms = n_r == 1 ? M : fractions + (size_t)jq * 3 * nx * nx;
+    for (int i = 0; i < n_r; ++i) {
+        const double ts = t + i * hs;
+        if (i > 0) { /* f on the substep's side of an edge at its start */
+            double t_in = ts;
+            if (P->S && pulse_edge_at(P, zd, ts, edge_width(ts, h))) t_in += 2 * edge_width(ts, h);
+            const double *arg[5] = {&t_in, x, NULL, pa, NULL};
+            ++calls[1];
+            if (call(ode, ws, arg, 5, fs, NULL)) return 1;
+            if (forced(P)) pulse_smooth(P, nx, zd, t_in, fs);
         }
-        const double ratio = (double)n_s / last;
-        double sum = 0.0;
-        for (int e = 0; e < nx; ++e) {
-            const double r = (x_h[e] - x[e]) / (ratio * ratio - 1) / (reltol * fabs(x_start[e]) + abstol);
-            sum += r * r;
-        }
-        *err = sqrt(sum / nx);
-        if (*err <= 1.0 || 2 * n_s > MOST_SUBSTEPS || q % (2 * n_s)) return 0;
-        memcpy(x_h, x, nx * sizeof(double));
+        const int run = forced(P) ? pulse_integral(P, nx, zd, ts, hs, jq, I) : 0;
+        if (rk_step(Ms, nx, ts, hs, x, i ? fs : f0, a, f1, pa, ws, calls, P, zd, run ? I : NULL)) return 1;
     }
+    return 0;
+}
+
+/* the restarts' substeps under error control: at most MOST_RESTART_SUBSTEPS; their error, estimated after them as
+ * RESTART_SHARE G2 D2N / n_r^2 (two ETD2RK steps of n_r substeps err by 2 h^3 N'' / (12 n_r^2) where N is smooth,
+ * the ETD2 step that G2 D2N estimates by 5 h^3 N'' / 12), halves them where a quarter of it stays below
+ * RESTART_FEWER */
+enum { MOST_RESTART_SUBSTEPS = 16 };
+static const double RESTART_SHARE = 0.4, RESTART_FEWER = 0.1;
+
+enum { HISTORY = 6, FIXED_HISTORY = 3 }; /* the steps the history holds under error control, with fixed steps */
+
+/* Under error control, the history of steps h_old made one of steps h (a change of step): for h = m h_old its
+ * every m-th step; for h = h_old / 2 (and three steps in it or more) six steps, of N = f - A x at 0, -h_old, ..,
+ * -3 h_old (N_0 from f0 at the state x) and its cubic interpolation at the midpoints, each as the state x with
+ * f = N + A x. A: the Jacobian (column-major); work: 5 n_x. Returns the steps in the new history (0: none). */
+static int history_convert(int nx, const double *A, double h_old, double h, int level, double **hx, double **hf,
+                           const double *x, const double *f0, double *work) {
+    const double ratio = h / h_old;
+    const int m = (int)lround(ratio);
+    if (m >= 1 && fabs(ratio - m) < 1e-9 * m) {
+        double *tx[HISTORY], *tf[HISTORY];
+        int used[HISTORY] = {0}, n_new = level / m, k = 0;
+        for (int j = 0; j < n_new; ++j) tx[j] = hx[(j + 1) * m - 1], tf[j] = hf[(j + 1) * m - 1], used[(j + 1) * m - 1] = 1;
+        for (int j = 0; j < HISTORY; ++j)
+            if (!used[j]) tx[n_new + k] = hx[j], tf[n_new + k] = hf[j], ++k;
+        memcpy(hx, tx, sizeof tx);
+        memcpy(hf, tf, sizeof tf);
+        return n_new;
+    }
+    if (fabs(ratio - 0.5) > 1e-9 || level < 3) return 0;
+    double *N = work, *Ax = work + 4 * nx;
+    for (int k = 0; k < 4; ++k) {
+        const double *xk = k ? hx[k - 1] : x, *fk = k ? hf[k - 1] : f0;
+        memset(Ax, 0, nx * sizeof(double));
+        add_matvec(nx, A, xk, Ax);
+        for (int e = 0; e < nx; ++e) N[k * nx + e] = fk[e] - Ax[e];
+    }
+    memset(Ax, 0, nx * sizeof(double));
+    add_matvec(nx, A, x, Ax);
+    /* Lagrange weights of the nodes 0, 1, 2, 3 (in steps h_old back) at 0.5, 1.5, 2.5 */
+    static const double W[3][4] = {{0.3125, 0.9375, -0.3125, 0.0625},
+                                   {-0.0625, 0.5625, 0.5625, -0.0625},
+                                   {0.0625, -0.3125, 0.9375, 0.3125}};
+    for (int j = 0; j < HISTORY; ++j) { /* step j + 1 back in h = (j + 1) / 2 back in h_old */
+        double *out = hf[j];
+        if (j % 2) {
+            const double *Nk = N + (size_t)((j + 1) / 2) * nx;
+            for (int e = 0; e < nx; ++e) out[e] = Nk[e] + Ax[e];
+        } else {
+            const double *w = W[j / 2];
+            for (int e = 0; e < nx; ++e)
+                out[e] = w[0] * N[e] + w[1] * N[nx + e] + w[2] * N[2 * nx + e] + w[3] * N[3 * nx + e] + Ax[e];
+        }
+        memcpy(hx[j], x, nx * sizeof(double));
+    }
+    return HISTORY;
 }
 
 /* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd, history), which it leaves at the end of the
- * last tick (undefined after a failure); history = (steps in it, x1, x2, x3, f1, f2, f3): 1 + 6 n_x
- * values, zero at a run's start. `full` holds P1, R, P2, P3 of the step h; `held` flags the
+ * last tick (undefined after a failure); history = (steps in it, negative while a restart's error is not
+ * estimated yet; the step h of its steps; the restarts' substeps n_r; x1 .. x6; f1 .. f6): 3 + 12 n_x values, zero
+ * at a run's start (fixed steps use three of the six). `full` holds P1, R, P2, P3 of the step h; `held` flags the
  * entries of zd that the ode reads; `plan` has one entry per step (-1: smooth), `q` = Q;
  * `calls` counts the calls of outputs and ode (added to).
  * Writes, per tick, the held discrete state to zd_log (n_ticks x n_zd, row-major) and per
@@ -374,41 +412,59 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
     const size_t nn = (size_t)nx * nx;
     const double h = base_tick / (substeps * steps);
     const double *P1 = full, *P2 = full + 2 * nn, *P3 = full + 3 * nn, *G3 = full + 4 * nn, *G3A = full + 5 * nn;
-    const int control = tol && tol[0] > 0.0;
+    const double *A = full + 6 * nn, *G2 = full + 7 * nn, *G2A = full + 8 * nn;
+    const int control = tol && tol[0] > 0.0, depth = control ? HISTORY : FIXED_HISTORY;
     const double reltol = control ? tol[0] : 0.0, abstol = control ? tol[1] : 0.0;
     workspace ws = {0};
     const int D = driver_ints ? driver_ints[0] : 0, n_runs = driver_ints ? driver_ints[1] : 0;
     const pulses P = {pulse_ints[0], pulse_ints[1], pulse_ints[2], pulse_ints, pulse_d, pulse_B, pulse_table, pulse_hq,
                       D, n_runs, driver_ints ? driver_ints + 2 : NULL, runs, runs ? runs + n_runs : NULL,
                       runs ? runs + 2 * n_runs : NULL, driver_omega, driver_v, driver_forcing};
-    double *buf = malloc((size_t)(22 * nx + 3 * nz + np + nu + 1) * sizeof(double));
+    const int n_pa = np + nz + nu, n_hist = 2 * HISTORY;
+    double *buf = malloc((size_t)((26 + 3 * HISTORY) * nx + 3 * nz + 2 * n_pa + 1) * sizeof(double));
     int status = (workspace_alloc(&ws) || !buf) ? -1 : 0;
-    double *f0 = buf, *v1 = f0 + nx, *v2 = v1 + nx, *v3 = v2 + nx;
-    double *x1 = v3 + nx, *x2 = x1 + nx, *x3 = x2 + nx, *f1 = x3 + nx, *f2 = f1 + nx, *f3 = f2 + nx;
-    double *x_start = f3 + nx;
-    double *I = x_start + nx, *pa = I + nx, *znew = pa + np + nz + nu;
-    double *est = znew + nz, *x_h = est + nx, *fs = x_h + nx, *saved = fs + nx; /* saved: x, x1 .. f3, zd */
-    double **hist[6] = {&x1, &x2, &x3, &f1, &f2, &f3};
-    if (stop) *stop = -1;
-    int level = 0; /* steps in the history on the same smooth piece as the next step (0 .. 3) */
+    double *f0 = buf, *v1 = f0 + nx, *v2 = v1 + nx, *v3 = v2 + nx, *hx[HISTORY], *hf[HISTORY];
+    for (int k = 0; k < HISTORY; ++k) hx[k] = v3 + (1 + k) * nx, hf[k] = v3 + (1 + HISTORY + k) * nx;
+    double *x_start = v3 + (1 + n_hist) * nx;
+    double *I = x_start + nx, *pa = I + nx, *znew = pa + n_pa;
+    double *est = znew + nz, *fs = est + nx, *work = fs + nx, *saved = work + 5 * nx; /* saved: x, the history, zd */
+    if (stop) stop[0] = -1, stop[1] = 0;
+    int level = 0; /* steps in the history on the same smooth piece as the next step (0 .. depth) */
+    double h_hist = h; /* the step of the history's steps */
+    int n_r = 1, restart_nr = 1; /* under control: the restarts' substeps, now and in the last restart */
+    int restart_pending = 0; /* under control: a restart whose error the step at level 2 estimates */
     if (!status) {
         memcpy(pa, p, np * sizeof(double));
         memcpy(pa + np, zd, nz * sizeof(double));
         memcpy(pa + np + nz, u, nu * sizeof(double));
         level = (int)history[0];
-        for (int k = 0; k < 6; ++k) memcpy(*hist[k], history + 1 + k * nx, nx * sizeof(double));
+        restart_pending = level < 0; /* a restart not estimated yet: its level stored negative */
+        level = abs(level);
+        h_hist = history[1];
+        n_r = history[2] >= 1 ? (int)history[2] : 1;
+        restart_nr = n_r;
+        for (int k = 0; k < HISTORY; ++k) {
+            memcpy(hx[k], history + 3 + k * nx, nx * sizeof(double));
+            memcpy(hf[k], history + 3 + (HISTORY + k) * nx, nx * sizeof(double));
+        }
+        if (level > 0 && !control && fabs(h_hist - h) > 1e-9 * h) level = 0; /* steps of another length */
     }
     for (int i = 0; i < n_ticks && !status; ++i) {
         const double tick = (double)(k0 + i), tk = tick * base_tick;
         const double *up_arg[6] = {&tk, &tick, x, zd, u, p};
         const int level_saved = level;
+        int restart_here = 0, pending_saved = restart_pending; /* a restart began in this tick (so that taking the tick again takes it again) */
+        const double h_hist_saved = h_hist;
         if (control) {
             memcpy(saved, x, nx * sizeof(double));
-            for (int k = 0; k < 6; ++k) memcpy(saved + (k + 1) * nx, *hist[k], nx * sizeof(double));
-            memcpy(saved + 7 * nx, zd, nz * sizeof(double));
+            for (int k = 0; k < HISTORY; ++k) {
+                memcpy(saved + (1 + k) * nx, hx[k], nx * sizeof(double));
+                memcpy(saved + (1 + HISTORY + k) * nx, hf[k], nx * sizeof(double));
+            }
+            memcpy(saved + (1 + n_hist) * nx, zd, nz * sizeof(double));
             err_log[i] = 0.0;
         }
-        int rejected = 0;
+        int rejected = 0, local_retry = 0;
         if (call(update, &ws, up_arg, 6, znew, NULL)) { status = 1 + i; break; }
         int changed = 0;
         for (int e = 0; e < nz; ++e)
@@ -421,10 +477,8 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
             memcpy(pa + np, znew, nz * sizeof(double));
             if (call(ode, &ws, arg, 5, v2, NULL)) { status = 1 + i; break; }
             if (forced(&P)) pulse_smooth(&P, nx, znew, tk, v2);
-            for (int e = 0; e < nx; ++e) {
-                const double jump = v2[e] - v1[e];
-                f1[e] += jump, f2[e] += jump, f3[e] += jump;
-            }
+            for (int k = 0; k < level; ++k)
+                for (int e = 0; e < nx; ++e) hf[k][e] += v2[e] - v1[e];
         } else if (changed) {
             level = 0;
         }
@@ -454,6 +508,9 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                 } else if (forced(&P)) {
                     pulse_smooth(&P, nx, zd, t, f0);
                 }
+                if (control && level > 0 && fabs(h_hist - h) > 1e-9 * h) /* the step changed: the history follows */
+                    level = history_convert(nx, A, h_hist, h, level, hx, hf, x, f0, work);
+                h_hist = h;
                 if (split > 0) {
                     const double h1 = h * split / q;
                     const int run1 = forced(&P) ? pulse_integral(&P, nx, zd, t, h1, split, I) : 0;
@@ -477,12 +534,19 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                 }
                 const int running = forced(&P) ? pulse_integral(&P, nx, zd, t, h, q, I) : 0;
                 if (running == 1) { /* an edge in the step: ETD2RK across it, the history restarts */
-                    if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, I)) { status = 1 + i; break; }
+                    if (control ? rk_substeps(full, fractions, q, n_r, nx, t, h, x, f0, v1, v2, fs, pa, &ws, calls, &P,
+                                              zd, I)
+                                : rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, I)) {
+                        status = 1 + i;
+                        break;
+                    }
                     level = 0;
                     continue;
                 }
                 if (split == 0) level = 0;
                 memcpy(x_start, x, nx * sizeof(double));
+                const double *x1 = hx[0], *x2 = hx[1], *x3 = hx[2], *f1 = hf[0], *f2 = hf[1], *f3 = hf[2];
+                const int multistep = level >= 2 || (level == 1 && !control);
                 if (level >= 2) {
                     for (int e = 0; e < nx; ++e) {
                         const double d = x[e] - x1[e], D = d - (x1[e] - x2[e]);
@@ -493,32 +557,41 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                         x[e] += d + D;
                     }
                     add_matvec3(nx, P1, v1, P2, v2, P3, v3, x);
-                    if (control && level == 3) { /* ETD4 - ETD3 = G3 (D3f - A D3x), in the weighted RMS norm */
-                        for (int e = 0; e < nx; ++e) {
-                            v1[e] = f0[e] - 3.0 * (f1[e] - f2[e]) - f3[e];
-                            v2[e] = -(x_start[e] - 3.0 * (x1[e] - x2[e]) - x3[e]);
+                    if (control && (level >= 3 || restart_pending)) { /* the local error estimate (weighted RMS) */
+                        if (level >= 3) { /* ETD4 - ETD3 = G3 (D3f - A D3x) */
+                            for (int e = 0; e < nx; ++e) {
+                                v1[e] = f0[e] - 3.0 * (f1[e] - f2[e]) - f3[e];
+                                v2[e] = -(x_start[e] - 3.0 * (x1[e] - x2[e]) - x3[e]);
+                            }
+                        } else { /* after a restart's ETD2RK and ETD2 steps: ETD3 - ETD2 = G2 (D2f - A D2x), theirs */
+                            for (int e = 0; e < nx; ++e) {
+                                v1[e] = f0[e] - 2.0 * f1[e] + f2[e];
+                                v2[e] = -(x_start[e] - 2.0 * x1[e] + x2[e]);
+                            }
                         }
                         memset(est, 0, nx * sizeof(double));
-                        add_matvec2(nx, G3, v1, G3A, v2, est);
+                        add_matvec2(nx, level >= 3 ? G3 : G2, v1, level >= 3 ? G3A : G2A, v2, est);
                         double sum = 0.0;
                         for (int e = 0; e < nx; ++e) {
                             const double r = est[e] / (reltol * fabs(x_start[e]) + abstol);
                             sum += r * r;
                         }
-                        const double err = sqrt(sum / nx);
+                        double err = sqrt(sum / nx);
+                        if (level == 2) { /* the restart's error: fewer substeps next time, or more */
+                            restart_pending = 0;
+                            err *= RESTART_SHARE / ((double)restart_nr * restart_nr);
+                            if (!(err <= 1.0) && restart_nr < MOST_RESTART_SUBSTEPS) {
+                                n_r = 2 * restart_nr;
+                                if (restart_here) local_retry = 1;
+                                else err = 1.0; /* the restart began in the tick before: taken as it was */
+                            } else if (4.0 * err < RESTART_FEWER && restart_nr > 1) {
+                                n_r = restart_nr / 2;
+                            }
+                        }
                         if (err > err_log[i]) err_log[i] = err;
                         if (!(err <= 1.0)) { rejected = 1; break; }
                     }
-                } else if (control) { /* a restart: checked by step doubling */
-                    double err;
-                    if (rk_checked(full, fractions, q, nx, t, h, x, f0, v1, v2, pa, &ws,
-                                   calls, &P, zd, I, x_h, fs, x_start, reltol, abstol, &err)) {
-                        status = 1 + i;
-                        break;
-                    }
-                    if (err > err_log[i]) err_log[i] = err;
-                    if (!(err <= 1.0)) { rejected = 1; break; }
-                } else if (level == 1) {
+                } else if (level == 1 && !control) {
                     for (int e = 0; e < nx; ++e) {
                         const double d = x[e] - x1[e];
                         v1[e] = f0[e] - d / h;
@@ -526,43 +599,65 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                         x[e] += d;
                     }
                     add_matvec2(nx, P1, v1, P2, v2, x);
+                } else if (control) { /* a restart's two steps: ETD2RK in n_r substeps each */
+                    if (level == 0) restart_here = 1, restart_nr = n_r, restart_pending = 1;
+                    if (rk_substeps(full, fractions, q, restart_nr, nx, t, h, x, f0, v1, v2, fs, pa, &ws, calls, &P, zd,
+                                    I)) {
+                        status = 1 + i;
+                        break;
+                    }
                 } else if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, running ? I : NULL)) {
                     status = 1 + i;
                     break;
                 }
-                if (running && level > 0 && !(control && level < 2)) /* the multistep steps add the pulses */
+                if (running && multistep) /* the multistep steps add the pulses */
                     for (int e = 0; e < nx; ++e) x[e] += I[e];
-                double *oldest = x3; /* shift the history: x3, f3 <- x2, f2 <- x1, f1 <- x_start, f0 */
-                x3 = x2, x2 = x1, x1 = x_start, x_start = oldest;
-                oldest = f3;
-                f3 = f2, f2 = f1, f1 = oldest;
-                memcpy(f1, f0, nx * sizeof(double));
-                level = level < 3 ? level + 1 : 3;
+                double *oldest = hx[HISTORY - 1]; /* shift the history: x_start, f0 the newest */
+                for (int k = HISTORY - 1; k > 0; --k) hx[k] = hx[k - 1];
+                hx[0] = x_start, x_start = oldest;
+                oldest = hf[HISTORY - 1];
+                for (int k = HISTORY - 1; k > 0; --k) hf[k] = hf[k - 1];
+                hf[0] = oldest;
+                memcpy(hf[0], f0, nx * sizeof(double));
+                level = level < depth ? level + 1 : depth;
             }
             if (rejected) break;
         }
         if (rejected) { /* back to the start of tick i, before its update */
             memcpy(x, saved, nx * sizeof(double));
-            for (int k = 0; k < 6; ++k) memcpy(*hist[k], saved + (k + 1) * nx, nx * sizeof(double));
-            memcpy(zd, saved + 7 * nx, nz * sizeof(double));
+            for (int k = 0; k < HISTORY; ++k) {
+                memcpy(hx[k], saved + (1 + k) * nx, nx * sizeof(double));
+                memcpy(hf[k], saved + (1 + HISTORY + k) * nx, nx * sizeof(double));
+            }
+            memcpy(zd, saved + (1 + n_hist) * nx, nz * sizeof(double));
             level = level_saved;
-            *stop = i;
+            h_hist = h_hist_saved;
+            restart_nr = n_r;
+            restart_pending = pending_saved;
+            stop[0] = i;
+            stop[1] = local_retry;
             break;
         }
     }
     if (!status) {
-        history[0] = level;
-        for (int k = 0; k < 6; ++k) memcpy(history + 1 + k * nx, *hist[k], nx * sizeof(double));
+        history[0] = restart_pending ? -level : level;
+        history[1] = h_hist;
+        history[2] = n_r;
+        for (int k = 0; k < HISTORY; ++k) {
+            memcpy(history + 3 + k * nx, hx[k], nx * sizeof(double));
+            memcpy(history + 3 + (HISTORY + k) * nx, hf[k], nx * sizeof(double));
+        }
     }
     workspace_free(&ws);
     free(buf);
     return status;
 }
 
-/* The tick loop with error control (see the top) and history = (steps in it, x1, x2, x3, f1, f2, f3), 1 + 6 n_x
- * values: `full` also holds G3 and G3 A after P1, R, P2, P3; tol = (reltol,
- * abstol); err_log (n_ticks) gets each tick's largest error estimate; *stop the tick at whose start the loop
- * stopped because an estimate exceeded 1 (-1: it ran all n_ticks). tol[0] = 0: fixed steps, no control.
+/* The tick loop with error control (see the top) and the history of etd_loop, 3 + 12 n_x values: `full` also
+ * holds G3, G3 A, A, G2 and G2 A after P1, R, P2, P3; tol = (reltol,
+ * abstol); err_log (n_ticks) gets each tick's largest error estimate; stop[0] the tick at whose start the loop
+ * stopped because an estimate exceeded 1 (-1: it ran all n_ticks), stop[1] 1 if the loop takes that tick again
+ * with more restart substeps itself (the caller then changes nothing). tol[0] = 0: fixed steps, no control.
  * The kinematic drivers: driver_ints = (D, n_runs, then the driver of each run), driver_omega (D), driver_v
  * (D x n_x), driver_forcing ((q + 1) x D x 2 x n_x: S, C of the step lengths j h / q), runs = (starts, ends,
  * amplitudes), n_runs each. */

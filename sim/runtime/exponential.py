@@ -73,29 +73,44 @@ dispersion of a modal frequency changes A), so they are computed per run.
 Error control (:class:`ErrorControl`, ``integrator.etd_error_control``): each ETD3 step's local
 error is estimated by the next term of the exponential Adams method, ETD4 - ETD3 =
 G3 (N_n - 3 N_n-1 + 3 N_n-2 - N_n-3), G3 = P4 + P3 + P2 / 3 (it matches the local error of a
-step from the exact history to two digits on a pendulum's swing), and the restarts of a smooth
-piece (ETD2RK, ETD2) are taken as four ETD2RK substeps checked by step doubling (and where
-that fails, eight and then sixteen, each checked against the last, before the step is halved);
-both in CVODES's weighted RMS norm at reltol / abstol. Where an update changes a held input, the
-history is not restarted but takes the jump of the smooth rest there, f(t_k, x, zd_new) -
-f(t_k, x, zd_old), added to its f (exact where the ode is affine in the held input with a
-coefficient that does not vary over the last three steps; the estimate sees the rest). A tick
+step from the exact history to two digits on a pendulum's swing), in CVODES's weighted RMS norm
+at reltol / abstol. A restart of a smooth piece takes two ETD2RK steps, each as n_r substeps
+(1 to 16), and their error is estimated after them, at the first ETD3 step, by what ETD3 adds to
+ETD2 there, G2 (N_n - 2 N_n-1 + N_n-2), G2 = P3 + P2 / 2, times 0.4 / n_r^2 (two ETD2RK steps of
+n_r substeps err by h^3 N'' / (6 n_r^2) where the ETD2 step that G2 estimates errs by
+5 h^3 N'' / 12): where that exceeds 1 the tick is taken again with twice the substeps (a restart
+that began in the tick before is kept, its estimate doubling the substeps of the next), and where
+a quarter of it stays below 0.1 the next restarts take half as many. So a hard restart (a
+thruster's onset, a stepper pulse's edge) takes fine substeps without shortening every step of
+the next ticks, and an easy one costs what the fixed steps' restart costs. Where an update changes
+a held input, the history is not restarted but takes the jump of the smooth rest there,
+f(t_k, x, zd_new) - f(t_k, x, zd_old), added to its f (exact where the ode is affine in the held
+input with a coefficient that does not vary over the history's steps; the estimate sees the
+rest). The history holds six steps, so that a change of step keeps it: a doubled step takes its
+every other step, a halved one N = f - A x at its steps and the cubic through them at the
+midpoints (each as the state with f = N + A x; the steps in f alone hold for any A). A tick
 that fails is taken again from its start: with the Jacobian there if its drift from the one in
 use explains a quarter of the tolerance or more (G3 (A_new - A) D3x, the steps in f alone hold
 for any A, so the history stays valid), or, for a failed restart (too short a history to
 tell), if the Jacobian is 64 ticks old; else with half the step (a new Jacobian costs its step
 matrices, on UARS some 1000 steps' worth; a halved step for 32 ticks some 100). At every 32nd
 tick the step doubles when every estimate since stayed below 0.3, once more for each factor 16
-below. The steps split at a kink or a pulse edge carry no estimate. The step matrices of one
-Jacobian come from one :class:`PhiTable` for all the step lengths of the tick grid, so the
-control's changes of step cost products, not a matrix exponential. Measured on 700 s of
-mls-scan against CVODES at 1e-10: reltol 1e-6 took the fixed steps' 21 876 (32 ms) with one
-re-linearisation, 3e-8 off in the quaternion; 1e-8 took 30 560 steps, 20 re-linearisations,
-3e-9 off, some four times the fixed steps' wall. Where the history restarts often (the stepper
-blocks' pulse edges in haloe-sunrise, a thruster's onset in orbit-adjust) the checked ETD2RK
-restarts and the history lost at each change of step cost ten times and more (haloe-sunrise
-3.1 s of CPU against 0.35 s with the fixed steps, orbit-adjust 2.0 s against 0.08 s,
-all-payloads 34 s against 0.68 s): the control is not the default.
+below. The steps split at a kink or taken across a stepper pulse's edge carry no estimate. The
+step matrices of one Jacobian come from one :class:`PhiTable` for all the step lengths of the
+tick grid, so the control's changes of step cost products, not a matrix exponential.
+
+Measured on 700 s of mls-scan against CVODES at 1e-10 (`make bench`, row E): reltol 1e-6 takes
+the fixed steps' 21 876 (32 ms) with one re-linearisation, 3e-8 off in the quaternion; 1e-8
+some 31 000 steps, 20 re-linearisations, 3e-9 off, some three times the fixed steps' CPU. Where
+the history restarts often (the stepper blocks' pulse edges in haloe-sunrise and all-payloads,
+a thruster's onset in orbit-adjust) and where the rest varies fast (the burn's onset and end
+in orbit-adjust) the control costs more than the fixed steps (see the README), so it is not
+the default. The stepper blocks' edges are restarts, not carried into the history like an
+update's jump: the rest there, (B(x) - B0) r(t), is not small on UARS (HALOE's gimbal moves
+0.6 rad: the response of the instrument module's modes changes by up to five times B0's entry
+there) and varies with the state over the history's steps, so a carried jump leaves the
+history's stiff components off by more than the tolerance whatever the step (measured: the
+control then shortened haloe-sunrise's steps a hundredfold at reltol 1e-6).
 
 The steps run in compiled code: the tick loop of modelgen/compiler/tickloop.c, linked into every
 generated library, called here once per chunk of ticks (:class:`TickLoop`).
@@ -245,8 +260,8 @@ class PulseTable:
 
 
 KINK_RESOLUTION = 64  # a step with a kink inside is split at the nearest 64th of it
-RESTART_SUBSTEPS = (4, 8, 16)  # SUBSTEPS .. MOST_SUBSTEPS of tickloop.c: under error control a restart is four
-# ETD2RK steps checked by one, or eight or sixteen each checked by the last
+# under error control a restart's steps take up to 2^RESTART_HALVINGS substeps (MOST_RESTART_SUBSTEPS of tickloop.c)
+RESTART_HALVINGS = 4
 
 
 def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
@@ -272,7 +287,14 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
     return plan
 
 
-TICK_LOOP_VERSION = 4  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
+TICK_LOOP_VERSION = 5  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
+HISTORY_STEPS = 6  # HISTORY of tickloop.c: the steps of x and f the multistep history holds
+
+
+def history_size(nx: int) -> int:
+    """The length of the loop's history array (its steps, their length, the restarts' substeps, then x and f of
+    HISTORY_STEPS steps)."""
+    return 3 + 2 * HISTORY_STEPS * nx
 
 
 def has_tick_loop(library: Path) -> bool:
@@ -388,8 +410,8 @@ class StepMatrices:
         P1, P2, P3, *P4 = table.phi(scale * KINK_RESOLUTION)
         R = P1 - P2 - P2 @ A @ P1
         if P4:  # the error estimate's (a table of order 4)
-            G3 = P4[0] + P3 + P2 / 3
-            self.full = np.ascontiguousarray(np.stack([P1, R, P2, P3, G3, G3 @ A]).transpose(0, 2, 1))
+            G3, G2 = P4[0] + P3 + P2 / 3, P3 + P2 / 2
+            self.full = np.ascontiguousarray(np.stack([P1, R, P2, P3, G3, G3 @ A, A, G2, G2 @ A]).transpose(0, 2, 1))
         else:
             self.full = np.ascontiguousarray(np.stack([P1, R, P2, P3]).transpose(0, 2, 1))
         n = A.shape[0]
@@ -532,7 +554,7 @@ class TickLoop:
         self._linearised_at = 0  # the tick whose start the Jacobian is of
         self._worst = 0.0  # the largest estimate since the last try of a longer step
         self.stats = {"steps": 0, "rejected": 0, "relinearised": 0, "shorter": 0, "longer": 0}
-        return np.zeros(1 + 6 * self.sizes[0])
+        return np.zeros(history_size(self.sizes[0]))
 
     def control_state(self) -> tuple:
         """The error control's state (its Jacobian, step, statistics), for :meth:`restore_control`:
@@ -568,8 +590,8 @@ class TickLoop:
         u, p = np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(p, dtype=float)
         if (x.size, zd.size, u.size, p.size) != (nx, nz, nu, n_p):
             raise ValueError(f"sizes of x, zd, u, p {(x.size, zd.size, u.size, p.size)}, expected {(nx, nz, nu, n_p)}")
-        if history.shape != (1 + 6 * nx,) or history.dtype != np.float64:
-            raise ValueError(f"history must be a float64 array of {1 + 6 * nx} (TickLoop.new_history)")
+        if history.shape != (history_size(nx),) or history.dtype != np.float64:
+            raise ValueError(f"history must be a float64 array of {history_size(nx)} (TickLoop.new_history)")
         x_log, zd_log = np.empty((n * m, nx)), np.empty((n, nz))
         if y_log is None:
             y_log = np.empty((n * m, ny))
@@ -577,7 +599,7 @@ class TickLoop:
             raise ValueError(f"y_log must be a C-contiguous float64 array of shape {(n * m, ny)}")
         c = self.control
         tol = np.array([c.reltol, c.abstol] if c else [0.0, 0.0])
-        err, stop = np.zeros(n), np.zeros(1, dtype=ctypes.c_long)
+        err, stop = np.zeros(n), np.zeros(2, dtype=ctypes.c_long)
         kinks = np.asarray(kinks, dtype=float)
         runs = np.zeros((0, 4)) if runs is None else np.asarray(runs, dtype=float).reshape(-1, 4)
         D = 0 if self._drivers is None else len(self._drivers[1])
@@ -598,8 +620,10 @@ class TickLoop:
             i += done
             self.stats["steps"] += done * m * self.steps
             if done < length:  # the estimate exceeded the tolerance in tick k0 + i
-                if self._reject(k0 + i, x, zd, history):
-                    history[0] = 0  # the history's steps are of the other length
+                if stop[1]:  # a restart's error: the loop takes the tick again with more substeps
+                    self.stats["rejected"] += 1
+                else:
+                    self._reject(k0 + i, x, zd, history)  # a new step: the loop makes the history's steps its own
                 continue
             if c:
                 self._worst = max(self._worst, float(np.max(err[i - done : i], initial=0.0)))
@@ -607,7 +631,6 @@ class TickLoop:
                     if self._worst < GROW_BELOW and self.steps > c.fewest and self.steps % 2 == 0:
                         self._use(self._longer(self._worst))
                         self.stats["longer"] += 1
-                        history[0] = 0  # the history's steps are of the other length
                     self._worst = 0.0
         return x, zd_log, x_log, y_log
 
@@ -632,8 +655,8 @@ class TickLoop:
         h = mats.h
         plan = kink_plan(kinks, k * self.base_tick, h, length * m * steps, self._edges)
         mats.ensure_fractions(plan)
-        if self.control:  # the checked restarts' substeps
-            mats.ensure_substeps([KINK_RESOLUTION // n for n in RESTART_SUBSTEPS])
+        if self.control:  # the restarts' substeps
+            mats.ensure_substeps(KINK_RESOLUTION // 2 ** np.arange(1, RESTART_HALVINGS + 1))
         S = 0 if self._B is None else len(self._B)
         q, mm = (mats.pulses.q, mats.pulses.m) if S else (0, 0)
         pulse_ints = np.array([S, q, mm, *self._pulse_slots], dtype=np.intc)
@@ -660,9 +683,10 @@ class TickLoop:
         c = self.control
         self.stats["rejected"] += 1
         young = k - self._linearised_at < JACOBIAN_AGE
-        if self._linearised_at != k and (history[0] >= 3 or not young or self.steps >= c.most):
+        level = abs(history[0])  # negative: a restart whose error is not estimated yet
+        if self._linearised_at != k and (level >= 3 or not young or self.steps >= c.most):
             A = np.asarray(c.jacobian(k * self.base_tick, x, zd), dtype=float)
-            if self.steps >= c.most or history[0] < 3 or self._drift(A, x, history) >= DRIFT_SHARE:
+            if self.steps >= c.most or level < 3 or self._drift(A, x, history) >= DRIFT_SHARE:
                 self._A = A
                 self._phi, self._sets = None, {}
                 self._use(self.steps)
@@ -689,7 +713,7 @@ class TickLoop:
         whose ETD2RK error is that of its second order: a shorter step lowers it by 8 at a fraction
         of a new Jacobian's cost)."""
         nx, c = x.size, self.control
-        x1, x2, x3 = (history[1 + i * nx : 1 + (i + 1) * nx] for i in range(3))
+        x1, x2, x3 = (history[3 + i * nx : 3 + (i + 1) * nx] for i in range(3))
         G3 = self._sets[self.steps].full[4].T  # stored column-major
         est = G3 @ ((A - self._A) @ (x - 3 * (x1 - x2) - x3))
         return float(np.sqrt(np.mean((est / (c.reltol * np.abs(x) + c.abstol)) ** 2)))
