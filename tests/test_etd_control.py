@@ -216,7 +216,7 @@ def test_etd_control_keeps_its_history_across_a_controller_update(compile_plant)
     history as the jump of the rest instead of restarting it. At reltol 1e-9 the roll rate stays
     within 1e-9 rad/s of CVODES at 1e-12 (measured 9e-11) with about one right-hand side a step and
     two a tick (measured 978 for 632 steps over 156 ticks); restarting at every update, the
-    checked restarts would take some 20 more a tick."""
+    restart's two ETD2RK steps would take two more a tick at the least."""
     pid = Block("pi", "pid", 0.128, ("bus.attitude[0]",), ("bus.torque[0]",), {"kp": -4.0, "ki": -0.2})
     plant = compile_plant(_craft("pi_roll", [pid], with_arm=False))
     x0 = plant.states.vector({"bus.rate": [0.01, 0.0, 0.0]})
@@ -231,18 +231,18 @@ def test_etd_control_keeps_its_history_across_a_controller_update(compile_plant)
     assert stepper.rhs_calls < 2 * stepper.etd_stats["steps"], (stepper.rhs_calls, stepper.etd_stats)
 
 
-def test_etd_control_keeps_its_history_across_a_change_of_step(tmp_path):
+def test_etd_control_keeps_its_history_across_a_longer_step(tmp_path):
     """A damped 3-Hz oscillator forced by 1 + t + t^2 / 2: ETD3 integrates a forcing quadratic in time
     exactly (the linear part is the Jacobian), so once the run start's ETD2RK restart has decayed
-    (damping 0.7: by e^-13 a second) the steps are exact to round-off. The control's changes of step
-    (doubled: every other step of the history; halved: the cubic through N at the history's steps,
-    exact for a quadratic) keep that: 4e-17 off the reference after a doubling and a halving twice
-    (measured), where restarting the history at each change leaves the ETD2RK restarts' 3.6e-6."""
+    (damping 0.7: by e^-13 a second) the steps are exact to round-off. The control's longer steps
+    (each doubling takes every other step of the six-step history) keep that: measured 4e-17 off
+    the reference after three doublings, where restarting the history at each leaves the ETD2RK
+    restarts' 1e-6 (relative: 1e-4)."""
     w, damping = 2 * np.pi * 3.0, 0.7
     A = np.array([[0.0, 1.0], [-(w**2), -2 * damping * w]])
     h, x0 = 0.1, np.array([0.01, 0.0])
     library = _etd_library(A, lambda t, x, zd: ca.vertcat(0, 1 + t + t**2 / 2), tmp_path)
-    plan = ((4, 10), (8, 2), (4, 10), (2, 2))  # (steps per tick, ticks): doubled, halved, doubled
+    plan = ((8, 10), (4, 2), (2, 2), (1, 2))  # (steps per tick, ticks): three doublings of the step
     duration = h * sum(ticks for _, ticks in plan)
     ref = solve_ivp(
         lambda t, x: A @ x + [0.0, 1 + t + t**2 / 2], (0, duration), x0, method="DOP853", rtol=1e-13, atol=1e-15
@@ -251,7 +251,7 @@ def test_etd_control_keeps_its_history_across_a_change_of_step(tmp_path):
     for restart in (False, True):
         loop = exponential.TickLoop(library, (2, 0, 0, 0, 2), h)
         control = exponential.ErrorControl(1e3, 1e3, lambda t, x, zd: A, fewest=1, most=64)  # the steps as planned
-        loop.set_step(A, np.zeros(0, dtype=bool), 1, 4, control=control)
+        loop.set_step(A, np.zeros(0, dtype=bool), 1, 8, control=control)
         history, x, k = loop.new_history(), x0, 0
         for steps, ticks in plan:
             loop._use(steps)
@@ -262,4 +262,4 @@ def test_etd_control_keeps_its_history_across_a_change_of_step(tmp_path):
         errors[restart] = np.max(np.abs(x - ref))
     scale = np.max(np.abs(ref))
     assert errors[False] < 1e-13 * scale, errors  # round-off of some 100 steps
-    assert errors[True] > 1e-5 * scale, errors
+    assert errors[True] > 1e-6 * scale, errors

@@ -51,7 +51,7 @@
  * there); where it exceeds 1 the tick is taken again with 2 n_r (stop[1] = 1: the caller changes nothing), and
  * n_r halves where it stays well below. At an update that changes a held input, the history is kept and its f
  * take the jump f(t_k, x, zd_new) - f(t_k, x, zd_old) (the restart otherwise). The history holds HISTORY steps,
- * so that a change of step keeps it (history_convert). If an estimate exceeds 1 in tick i, the loop stops with
+ * so that a longer step keeps it (history_convert). If an estimate exceeds 1 in tick i, the loop stops with
  * x, zd and the history as they were at the start of tick i (before its update), so that the caller can
  * re-linearise or shorten the step and go on from there; err_log[i] holds each tick's largest estimate. The
  * steps split at a kink or taken across a pulse edge (ETD2RK) carry no estimate.
@@ -342,51 +342,21 @@ static const double RESTART_SHARE = 0.4, RESTART_FEWER = 0.1;
 
 enum { HISTORY = 6, FIXED_HISTORY = 3 }; /* the steps the history holds under error control, with fixed steps */
 
-/* Under error control, the history of steps h_old made one of steps h (a change of step): for h = m h_old its
- * every m-th step; for h = h_old / 2 (and three steps in it or more) six steps, of N = f - A x at 0, -h_old, ..,
- * -3 h_old (N_0 from f0 at the state x) and its cubic interpolation at the midpoints, each as the state x with
- * f = N + A x. A: the Jacobian (column-major); work: 5 n_x. Returns the steps in the new history (0: none). */
-static int history_convert(int nx, const double *A, double h_old, double h, int level, double **hx, double **hf,
-                           const double *x, const double *f0, double *work) {
+/* Under error control, the history of steps h_old made one of steps h = m h_old (a longer step): its every m-th
+ * step. Returns the steps in the new history (0 for a shorter step: where the step had to be halved, N is not
+ * resolved at h_old, so that no interpolation of the history's N can be trusted; the history restarts). */
+static int history_convert(double h_old, double h, int level, double **hx, double **hf) {
     const double ratio = h / h_old;
     const int m = (int)lround(ratio);
-    if (m >= 1 && fabs(ratio - m) < 1e-9 * m) {
-        double *tx[HISTORY], *tf[HISTORY];
-        int used[HISTORY] = {0}, n_new = level / m, k = 0;
-        for (int j = 0; j < n_new; ++j) tx[j] = hx[(j + 1) * m - 1], tf[j] = hf[(j + 1) * m - 1], used[(j + 1) * m - 1] = 1;
-        for (int j = 0; j < HISTORY; ++j)
-            if (!used[j]) tx[n_new + k] = hx[j], tf[n_new + k] = hf[j], ++k;
-        memcpy(hx, tx, sizeof tx);
-        memcpy(hf, tf, sizeof tf);
-        return n_new;
-    }
-    if (fabs(ratio - 0.5) > 1e-9 || level < 3) return 0;
-    double *N = work, *Ax = work + 4 * nx;
-    for (int k = 0; k < 4; ++k) {
-        const double *xk = k ? hx[k - 1] : x, *fk = k ? hf[k - 1] : f0;
-        memset(Ax, 0, nx * sizeof(double));
-        add_matvec(nx, A, xk, Ax);
-        for (int e = 0; e < nx; ++e) N[k * nx + e] = fk[e] - Ax[e];
-    }
-    memset(Ax, 0, nx * sizeof(double));
-    add_matvec(nx, A, x, Ax);
-    /* Lagrange weights of the nodes 0, 1, 2, 3 (in steps h_old back) at 0.5, 1.5, 2.5 */
-    static const double W[3][4] = {{0.3125, 0.9375, -0.3125, 0.0625},
-                                   {-0.0625, 0.5625, 0.5625, -0.0625},
-                                   {0.0625, -0.3125, 0.9375, 0.3125}};
-    for (int j = 0; j < HISTORY; ++j) { /* step j + 1 back in h = (j + 1) / 2 back in h_old */
-        double *out = hf[j];
-        if (j % 2) {
-            const double *Nk = N + (size_t)((j + 1) / 2) * nx;
-            for (int e = 0; e < nx; ++e) out[e] = Nk[e] + Ax[e];
-        } else {
-            const double *w = W[j / 2];
-            for (int e = 0; e < nx; ++e)
-                out[e] = w[0] * N[e] + w[1] * N[nx + e] + w[2] * N[2 * nx + e] + w[3] * N[3 * nx + e] + Ax[e];
-        }
-        memcpy(hx[j], x, nx * sizeof(double));
-    }
-    return HISTORY;
+    if (m < 1 || fabs(ratio - m) > 1e-9 * m) return 0;
+    double *tx[HISTORY], *tf[HISTORY];
+    int used[HISTORY] = {0}, n_new = level / m, k = 0;
+    for (int j = 0; j < n_new; ++j) tx[j] = hx[(j + 1) * m - 1], tf[j] = hf[(j + 1) * m - 1], used[(j + 1) * m - 1] = 1;
+    for (int j = 0; j < HISTORY; ++j)
+        if (!used[j]) tx[n_new + k] = hx[j], tf[n_new + k] = hf[j], ++k;
+    memcpy(hx, tx, sizeof tx);
+    memcpy(hf, tf, sizeof tf);
+    return n_new;
 }
 
 /* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd, history), which it leaves at the end of the
@@ -412,7 +382,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
     const size_t nn = (size_t)nx * nx;
     const double h = base_tick / (substeps * steps);
     const double *P1 = full, *P2 = full + 2 * nn, *P3 = full + 3 * nn, *G3 = full + 4 * nn, *G3A = full + 5 * nn;
-    const double *A = full + 6 * nn, *G2 = full + 7 * nn, *G2A = full + 8 * nn;
+    const double *G2 = full + 6 * nn, *G2A = full + 7 * nn;
     const int control = tol && tol[0] > 0.0, depth = control ? HISTORY : FIXED_HISTORY;
     const double reltol = control ? tol[0] : 0.0, abstol = control ? tol[1] : 0.0;
     workspace ws = {0};
@@ -427,7 +397,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
     for (int k = 0; k < HISTORY; ++k) hx[k] = v3 + (1 + k) * nx, hf[k] = v3 + (1 + HISTORY + k) * nx;
     double *x_start = v3 + (1 + n_hist) * nx;
     double *I = x_start + nx, *pa = I + nx, *znew = pa + n_pa;
-    double *est = znew + nz, *fs = est + nx, *work = fs + nx, *saved = work + 5 * nx; /* saved: x, the history, zd */
+    double *est = znew + nz, *fs = est + nx, *saved = fs + nx; /* saved: x, the history, zd */
     if (stop) stop[0] = -1, stop[1] = 0;
     int level = 0; /* steps in the history on the same smooth piece as the next step (0 .. depth) */
     double h_hist = h; /* the step of the history's steps */
@@ -509,7 +479,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                     pulse_smooth(&P, nx, zd, t, f0);
                 }
                 if (control && level > 0 && fabs(h_hist - h) > 1e-9 * h) /* the step changed: the history follows */
-                    level = history_convert(nx, A, h_hist, h, level, hx, hf, x, f0, work);
+                    level = history_convert(h_hist, h, level, hx, hf);
                 h_hist = h;
                 if (split > 0) {
                     const double h1 = h * split / q;
@@ -654,7 +624,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
 }
 
 /* The tick loop with error control (see the top) and the history of etd_loop, 3 + 12 n_x values: `full` also
- * holds G3, G3 A, A, G2 and G2 A after P1, R, P2, P3; tol = (reltol,
+ * holds G3, G3 A, G2 and G2 A after P1, R, P2, P3; tol = (reltol,
  * abstol); err_log (n_ticks) gets each tick's largest error estimate; stop[0] the tick at whose start the loop
  * stopped because an estimate exceeded 1 (-1: it ran all n_ticks), stop[1] 1 if the loop takes that tick again
  * with more restart substeps itself (the caller then changes nothing). tol[0] = 0: fixed steps, no control.

@@ -86,9 +86,10 @@ the next ticks, and an easy one costs what the fixed steps' restart costs. Where
 a held input, the history is not restarted but takes the jump of the smooth rest there,
 f(t_k, x, zd_new) - f(t_k, x, zd_old), added to its f (exact where the ode is affine in the held
 input with a coefficient that does not vary over the history's steps; the estimate sees the
-rest). The history holds six steps, so that a change of step keeps it: a doubled step takes its
-every other step, a halved one N = f - A x at its steps and the cubic through them at the
-midpoints (each as the state with f = N + A x; the steps in f alone hold for any A). A tick
+rest). The history holds six steps, so that a longer step keeps it: a doubled step takes its
+every other step (a halved step restarts it: the step is halved where N is not resolved at the
+longer one, so that no interpolation of its N there can be trusted; measured on orbit-adjust at
+reltol 1e-8, the cubic through the history's N at the midpoints took twice the steps). A tick
 that fails is taken again from its start: with the Jacobian there if its drift from the one in
 use explains a quarter of the tolerance or more (G3 (A_new - A) D3x, the steps in f alone hold
 for any A, so the history stays valid), or, for a failed restart (too short a history to
@@ -398,9 +399,10 @@ def cycloid_integrals(
 
 class StepMatrices:
     """The step matrices of one step h = ``scale`` KINK_RESOLUTION table.unit, as the tick loop
-    reads them: ``full`` (P1, R, P2, P3, and from a table of order 4 G3, G3 A; G3 = P4 + P3 + P2 / 3,
-    the estimate's), column-major; the split steps' (P1, R, P2 of j h / KINK_RESOLUTION), made when a plan needs
-    them; the pulse table for the responses B ((S, n_x) or None); the kinematic drivers' cycloid
+    reads them: ``full`` (P1, R, P2, P3, and from a table of order 4 G3, G3 A, G2, G2 A; G3 = P4 + P3 +
+    P2 / 3 and G2 = P3 + P2 / 2, the estimates'), column-major; the split steps' (P1, R, P2 of
+    j h / KINK_RESOLUTION), made when a plan needs them; the pulse table for the responses B ((S, n_x)
+    or None); the kinematic drivers' cycloid
     integrals (:func:`cycloid_integrals`) for the responses V ((D, n_x)) and frequencies omega of the
     step lengths j h / KINK_RESOLUTION, j = 1 .. KINK_RESOLUTION, made when a plan needs them."""
 
@@ -411,7 +413,7 @@ class StepMatrices:
         R = P1 - P2 - P2 @ A @ P1
         if P4:  # the error estimate's (a table of order 4)
             G3, G2 = P4[0] + P3 + P2 / 3, P3 + P2 / 2
-            self.full = np.ascontiguousarray(np.stack([P1, R, P2, P3, G3, G3 @ A, A, G2, G2 @ A]).transpose(0, 2, 1))
+            self.full = np.ascontiguousarray(np.stack([P1, R, P2, P3, G3, G3 @ A, G2, G2 @ A]).transpose(0, 2, 1))
         else:
             self.full = np.ascontiguousarray(np.stack([P1, R, P2, P3]).transpose(0, 2, 1))
         n = A.shape[0]
