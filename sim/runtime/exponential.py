@@ -88,8 +88,8 @@ f(t_k, x, zd_new) - f(t_k, x, zd_old), added to its f (exact where the ode is af
 input with a coefficient that does not vary over the history's steps; the estimate sees the
 rest). The history holds six steps, so that a longer step keeps it: a doubled step takes its
 every other step (a halved step restarts it: the step is halved where N is not resolved at the
-longer one, so that no interpolation of its N there can be trusted; measured on orbit-adjust at
-reltol 1e-8, the cubic through the history's N at the midpoints took twice the steps). A tick
+longer one, so that no interpolation of its N there can be trusted; on orbit-adjust at reltol
+1e-8 the cubic through the history's N at the midpoints took 135 508 steps, the restart 128 468). A tick
 that fails is taken again from its start: with the Jacobian there if its drift from the one in
 use explains a quarter of the tolerance or more (G3 (A_new - A) D3x, the steps in f alone hold
 for any A, so the history stays valid), or, for a failed restart (too short a history to
