@@ -610,7 +610,7 @@ class TickLoop:
         driver_ints = np.ascontiguousarray(np.r_[D, len(runs), runs[:, 0]].astype(np.intc))
         run_times = np.ascontiguousarray(np.r_[runs[:, 1], runs[:, 2], runs[:, 3], 0.0])
         self._edges = np.r_[runs[:, 1], runs[:, 2]]
-        i = 0
+        i, retried, retries = 0, -1, 0
         while i < n:
             k = k0 + i
             length = n - i
@@ -622,9 +622,11 @@ class TickLoop:
             i += done
             self.stats["steps"] += done * m * self.steps
             if done < length:  # the estimate exceeded the tolerance in tick k0 + i
-                if stop[1]:  # a restart's error: the loop takes the tick again with more substeps
-                    self.stats["rejected"] += 1
-                else:
+                retries = retries + 1 if k0 + i == retried else 1
+                retried = k0 + i
+                if stop[1] and retries <= RESTART_HALVINGS:  # a restart's error: the loop takes the tick again
+                    self.stats["rejected"] += 1  # with more substeps
+                else:  # (two restarts in a tick can trade the substeps back and forth: then as any failure)
                     self._reject(k0 + i, x, zd, history)  # a new step: the loop makes the history's steps its own
                 continue
             if c:
