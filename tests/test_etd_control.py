@@ -296,3 +296,32 @@ def test_etd_control_keeps_its_history_across_a_longer_step(tmp_path):
     scale = np.max(np.abs(ref))
     assert errors[False] < 1e-13 * scale, errors  # round-off of some 100 steps
     assert errors[True] > 1e-6 * scale, errors
+
+
+def test_etd_control_takes_a_tick_with_two_restarts_again_once(tmp_path):
+    """Two restarts of the history in one tick: at its start (no forcing yet: the restart's estimate is zero,
+    which lets the restarts take fewer substeps) and at a kink where the forcing 10 (t - t2)^2 starts (its
+    ETD2RK error over 1e-6 with one substep, below with two). The tick is taken again once, with two substeps;
+    the fewer substeps the first restart allows come from the next tick on, so that the first restart cannot
+    halve them again inside the tick (it did: the tick was then taken again for ever). ETD3 integrates the
+    quadratic exactly, so the error left is the restart's: within the tolerance (measured 5.7e-7)."""
+    w, damping, c = 2 * np.pi, 0.7, 10.0
+    A = np.array([[0.0, 1.0], [-(w**2), -2 * damping * w]])
+    h, t2 = 0.01, 0.03  # eight steps a tick; the kink on the fourth step's start
+    library = _etd_library(A, lambda t, x, zd: ca.vertcat(0, c * ca.fmax(t - t2, 0) ** 2), tmp_path)
+    loop = exponential.TickLoop(library, (2, 0, 0, 0, 2), 8 * h)
+    loop.set_step(A, np.zeros(0, dtype=bool), 1, 8, control=exponential.ErrorControl(1e-6, 1e-6, lambda *_: A, 8, 8))
+    history = loop.new_history()
+    x, *_ = loop.run(np.zeros(2), np.zeros(0), 0, 1, [], [], history, kinks=[t2])
+    assert loop.stats["rejected"] == 1, loop.stats  # taken again once, by the loop itself
+    assert history[2] == 1, history[:3]  # the restarts of the next tick take one substep again
+    ref = solve_ivp(
+        lambda t, y: A @ y + [0.0, c * max(t - t2, 0.0) ** 2],
+        (0, 8 * h),
+        [0.0, 0.0],
+        "DOP853",
+        rtol=1e-13,
+        atol=1e-16,
+        max_step=1e-3,
+    ).y[:, -1]
+    assert np.max(np.abs(x - ref)) < 1e-6, (x, ref)

@@ -49,7 +49,9 @@
  * step's start. A restart of a smooth piece is two ETD2RK steps of n_r substeps each (rk_substeps), whose
  * error the first ETD3 step after them estimates, RESTART_SHARE G2 D2N / n_r^2 with G2 = P3 + P2 / 2 (ETD3 - ETD2
  * there); where it exceeds 1 the tick is taken again with 2 n_r (stop[1] = 1: the caller changes nothing), and
- * n_r halves where it stays well below. At an update that changes a held input, the history is kept and its f
+ * n_r halves from the next tick on where it stays well below (never within a tick: two restarts in one tick would
+ * otherwise trade n_r back and forth, the tick taken again for ever; so a tick is taken again at most four times). A
+ * step across a stepper pulse's edge is one ETD2RK step, as with fixed steps (the restart after it is estimated). At an update that changes a held input, the history is kept and its f
  * take the jump f(t_k, x, zd_new) - f(t_k, x, zd_old) (the restart otherwise). The history holds HISTORY steps,
  * so that a longer step keeps it (history_convert). If an estimate exceeds 1 in tick i, the loop stops with
  * x, zd and the history as they were at the start of tick i (before its update), so that the caller can
@@ -435,6 +437,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
             err_log[i] = 0.0;
         }
         int rejected = 0, local_retry = 0;
+        int more = 0, fewer = 0; /* under control: a restart in this tick asked for more substeps, or allowed fewer */
         if (call(update, &ws, up_arg, 6, znew, NULL)) { status = 1 + i; break; }
         int changed = 0;
         for (int e = 0; e < nz; ++e)
@@ -504,12 +507,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                 }
                 const int running = forced(&P) ? pulse_integral(&P, nx, zd, t, h, q, I) : 0;
                 if (running == 1) { /* an edge in the step: ETD2RK across it, the history restarts */
-                    if (control ? rk_substeps(full, fractions, q, n_r, nx, t, h, x, f0, v1, v2, fs, pa, &ws, calls, &P,
-                                              zd, I)
-                                : rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, I)) {
-                        status = 1 + i;
-                        break;
-                    }
+                    if (rk_step(full, nx, t, h, x, f0, v1, v2, pa, &ws, calls, &P, zd, I)) { status = 1 + i; break; }
                     level = 0;
                     continue;
                 }
@@ -551,11 +549,11 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                             restart_pending = 0;
                             err *= RESTART_SHARE / ((double)restart_nr * restart_nr);
                             if (!(err <= 1.0) && restart_nr < MOST_RESTART_SUBSTEPS) {
-                                n_r = 2 * restart_nr;
+                                n_r = 2 * restart_nr, more = 1;
                                 if (restart_here) local_retry = 1;
                                 else err = 1.0; /* the restart began in the tick before: taken as it was */
                             } else if (4.0 * err < RESTART_FEWER && restart_nr > 1) {
-                                n_r = restart_nr / 2;
+                                fewer = 1; /* from the next tick on, so that n_r never falls within a tick */
                             }
                         }
                         if (err > err_log[i]) err_log[i] = err;
@@ -608,6 +606,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
             stop[1] = local_retry;
             break;
         }
+        if (fewer && !more) n_r /= 2;
     }
     if (!status) {
         history[0] = restart_pending ? -level : level;

@@ -80,8 +80,11 @@ ETD2 there, G2 (N_n - 2 N_n-1 + N_n-2), G2 = P3 + P2 / 2, times 0.4 / n_r^2 (two
 n_r substeps err by h^3 N'' / (6 n_r^2) where the ETD2 step that G2 estimates errs by
 5 h^3 N'' / 12): where that exceeds 1 the tick is taken again with twice the substeps (a restart
 that began in the tick before is kept, its estimate doubling the substeps of the next), and where
-a quarter of it stays below 0.1 the next restarts take half as many. So a hard restart (a
-thruster's onset, a stepper pulse's edge) takes fine substeps without shortening every step of
+a quarter of it stays below 0.1 the restarts from the next tick on take half as many (never within
+a tick, which two restarts would otherwise trade back and forth for ever). A step across a stepper
+pulse's edge is one ETD2RK step, as with fixed steps (with the restarts' substeps: sad-steady at
+reltol 1e-8 took 250 081 right-hand sides, with one step 145 795). So a hard restart (a
+thruster's onset) takes fine substeps without shortening every step of
 the next ticks, and an easy one costs what the fixed steps' restart costs. Where an update changes
 a held input, the history is not restarted but takes the jump of the smooth rest there,
 f(t_k, x, zd_new) - f(t_k, x, zd_old), added to its f (exact where the ode is affine in the held
@@ -92,9 +95,12 @@ longer one, so that no interpolation of its N there can be trusted; on orbit-adj
 1e-8 the cubic through the history's N at the midpoints took 135 508 steps, the restart 128 468). A tick
 that fails is taken again from its start: with the Jacobian there if its drift from the one in
 use explains a quarter of the tolerance or more (G3 (A_new - A) D3x, the steps in f alone hold
-for any A, so the history stays valid), or, for a failed restart (too short a history to
-tell), if the Jacobian is 64 ticks old; else with half the step (a new Jacobian costs its step
-matrices, on UARS some 1000 steps' worth; a halved step for 32 ticks some 100). At every 32nd
+for any A, so the history stays valid; the history's D3x taken to the step in use as h^3 where
+its steps are of another length), or, for a failed restart (too short a history to tell), if the
+Jacobian is 64 ticks old, or where a halved step would add more steps until the next try of a
+longer one (32 ticks) than a new Jacobian costs (its step matrices, on UARS some 1000 steps'
+worth); else with half the step (on orbit-adjust at reltol 1e-8, 128 468 steps halving where the
+Jacobian was due, 45 108 with these two rules). At every 32nd
 tick the step doubles when every estimate since stayed below 0.3, once more for each factor 16
 below. The steps split at a kink or taken across a stepper pulse's edge carry no estimate. The
 step matrices of one Jacobian come from one :class:`PhiTable` for all the step lengths of the
@@ -372,6 +378,7 @@ HALVINGS = 3  # the table of a Jacobian under error control serves steps down to
 DRIFT_SHARE = 0.25  # a failed tick re-linearises if the Jacobian's drift makes this share of the tolerance, else
 # the step halves (a new Jacobian costs its step matrices, some 1000 steps on UARS; a halved step for GROW_TICKS
 # ticks some 100)
+RELINEARISATION_STEPS = 1000  # the steps a new Jacobian's step matrices cost on UARS (25-30 ms against 14-28 us a step)
 JACOBIAN_AGE = 64  # ticks: a failed restart re-linearises if the Jacobian is this old
 GROW_TICKS = 32  # the control tries a longer step at each multiple of these ticks, if it may
 GROW_BELOW = 0.3  # ... when every estimate since the last try stayed below this. ETD3's local error goes as h^4 where
@@ -646,7 +653,10 @@ class TickLoop:
     def control_state(self) -> tuple:
         """The error control's state (its Jacobian, step, statistics), for :meth:`restore_control`:
         a chunk taken again (with a break found in it) starts from the same decisions."""
-        return (self._A, self.steps, self._phi, dict(self._sets), self._linearised_at, self._worst, dict(self.stats))
+        return (
+            *(self._A, self.steps, self._phi, dict(self._sets)),
+            *(self._linearised_at, self._worst, dict(self.stats)),
+        )
 
     def restore_control(self, state: tuple) -> None:
         """Back to a :meth:`control_state`."""
@@ -695,7 +705,7 @@ class TickLoop:
         driver_ints = np.ascontiguousarray(np.r_[D, len(runs), runs[:, 0]].astype(np.intc))
         run_times = np.ascontiguousarray(np.r_[runs[:, 1], runs[:, 2], runs[:, 3], 0.0])
         self._edges = np.r_[runs[:, 1], runs[:, 2]]
-        i, retried, retries = 0, -1, 0
+        i = 0
         while i < n:
             k = k0 + i
             length = n - i
@@ -707,11 +717,9 @@ class TickLoop:
             i += done
             self.stats["steps"] += done * m * self.steps
             if done < length:  # the estimate exceeded the tolerance in tick k0 + i
-                retries = retries + 1 if k0 + i == retried else 1
-                retried = k0 + i
-                if stop[1] and retries <= RESTART_HALVINGS:  # a restart's error: the loop takes the tick again
-                    self.stats["rejected"] += 1  # with more substeps
-                else:  # (two restarts in a tick can trade the substeps back and forth: then as any failure)
+                if stop[1]:  # a restart's error: the loop takes the tick again with more substeps (their number
+                    self.stats["rejected"] += 1  # never falls within a tick, so at most RESTART_HALVINGS times)
+                else:
                     self._reject(k0 + i, x, zd, history)  # a new step: the loop makes the history's steps its own
                 continue
             if c:
@@ -767,15 +775,18 @@ class TickLoop:
     def _reject(self, k: int, x, zd, history) -> bool:
         """Tick k failed the error test (x, zd, history: its start): re-linearise there if the
         Jacobian's drift since the one in use explains the estimate (:meth:`_drift`), or, where the
-        history is too short to tell, if the Jacobian is JACOBIAN_AGE ticks old or older; else halve
-        the step. Whether the step changed."""
+        history is too short to tell, if the Jacobian is JACOBIAN_AGE ticks old or older, or where
+        halving the step would cost more than a new Jacobian (the steps it adds until the next try of
+        a longer step, GROW_TICKS ticks, against RELINEARISATION_STEPS); else halve the step. Whether
+        the step changed."""
         c = self.control
         self.stats["rejected"] += 1
         young = k - self._linearised_at < JACOBIAN_AGE
         level = abs(history[0])  # negative: a restart whose error is not estimated yet
-        if self._linearised_at != k and (level >= 3 or not young or self.steps >= c.most):
+        costly = GROW_TICKS * self._substeps * self.steps >= RELINEARISATION_STEPS  # a halving's added steps
+        if self._linearised_at != k and (level >= 3 or not young or costly or self.steps >= c.most):
             A = np.asarray(c.jacobian(k * self.base_tick, x, zd), dtype=float)
-            if self.steps >= c.most or level < 3 or self._drift(A, x, history) >= DRIFT_SHARE:
+            if self.steps >= c.most or level < 3 or costly or self._drift(A, x, history) >= DRIFT_SHARE:
                 self._A = A
                 self._phi, self._sets = None, {}
                 self._use(self.steps)
@@ -797,12 +808,15 @@ class TickLoop:
         """The part of a step's error estimate that the Jacobian's drift from the one in use to A
         makes, at the start x of a tick and its multistep history: G3 (A - A_used) D3x in the
         control's norm (D3x = x - 3 x1 + 3 x2 - x3; the steps in f alone take A x + N = f for
-        any A, so the drift enters the estimate G3 (D3f - A D3x) as the change of A times D3x).
-        The history must hold three steps (:meth:`_reject` halves the step of a failed restart,
-        whose ETD2RK error is that of its second order: a shorter step lowers it by 8 at a fraction
-        of a new Jacobian's cost)."""
+        any A, so the drift enters the estimate G3 (D3f - A D3x) as the change of A times D3x),
+        D3x taken to the step in use as (h / h_history)^3 where the history's steps are of another
+        length (a failed tick right after a change of step: the loop converts the history at its
+        first step, and the tick's start is before it). The history must hold three steps
+        (:meth:`_reject` halves the step of a failed restart, whose ETD2RK error is that of its
+        second order: a shorter step lowers it by 8 at a fraction of a new Jacobian's cost)."""
         nx, c = x.size, self.control
         x1, x2, x3 = (history[3 + i * nx : 3 + (i + 1) * nx] for i in range(3))
-        G3 = self._sets[self.steps].full[4].T  # stored column-major
-        est = G3 @ ((A - self._A) @ (x - 3 * (x1 - x2) - x3))
+        mats = self._sets[self.steps]
+        G3 = mats.full[4].T  # stored column-major
+        est = G3 @ ((A - self._A) @ (x - 3 * (x1 - x2) - x3)) * (mats.h / history[1]) ** 3
         return float(np.sqrt(np.mean((est / (c.reltol * np.abs(x) + c.abstol)) ** 2)))
