@@ -94,9 +94,10 @@ every other step (a halved step restarts it: the step is halved where N is not r
 longer one, so that no interpolation of its N there can be trusted; on orbit-adjust at reltol
 1e-8 the cubic through the history's N at the midpoints took 135 508 steps, the restart 128 468). A tick
 that fails is taken again from its start: with the Jacobian there if its drift from the one in
-use explains a quarter of the tolerance or more (G3 (A_new - A) D3x, the steps in f alone hold
-for any A, so the history stays valid; the history's D3x taken to the step in use as h^3 where
-its steps are of another length), or, for a failed restart (too short a history to tell), if the
+use alone would fail the test (G3 (A_new - A) D3x, the steps in f alone hold for any A, so the
+history stays valid; A_new D3x by one forward derivative, the whole Jacobian made only if it is
+taken; the history's D3x taken to the step in use as h^3 where its steps are of another
+length), or, for a failed restart (too short a history to tell), if the
 Jacobian is 64 ticks old, or where a halved step would add more steps until the next try of a
 longer one (32 ticks) than a new Jacobian costs (its step matrices, on UARS some 1000 steps'
 worth); else with half the step (on orbit-adjust at reltol 1e-8, 128 468 steps halving where the
@@ -365,6 +366,9 @@ class ErrorControl:
         re-linearisation.
     fewest, most : the range of steps per output substep the control moves in (powers of two
         times ``fewest``).
+    jacobian_times : (t, x, zd, v) -> A v, the Jacobian's product with a vector v (one forward
+        derivative), for the test whether to re-linearise without the whole Jacobian (None: from
+        ``jacobian``).
     """
 
     reltol: float
@@ -372,12 +376,14 @@ class ErrorControl:
     jacobian: Callable[[float, np.ndarray, np.ndarray], np.ndarray]
     fewest: int = 1
     most: int = 1024
+    jacobian_times: Callable[[float, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
 
 
 HALVINGS = 3  # the table of a Jacobian under error control serves steps down to 1/2^3 of the first
-DRIFT_SHARE = 0.25  # a failed tick re-linearises if the Jacobian's drift makes this share of the tolerance, else
-# the step halves (a new Jacobian costs its step matrices, some 1000 steps on UARS; a halved step for GROW_TICKS
-# ticks some 100)
+DRIFT_SHARE = 1.0  # a failed tick re-linearises if the Jacobian's drift alone would fail the test, else the step
+# halves (a new Jacobian costs its step matrices, some 1000 steps on UARS; a halved step for GROW_TICKS ticks some
+# 100). Measured on mls-scan at reltol 1e-8: a quarter took 20 re-linearisations and 30 560 steps, 1.0-1.25 s of CPU,
+# the whole tolerance 10 and 30 988 steps, 0.85-0.90 s, the final quaternion 2.6e-9 off CVODES at 1e-10 either way
 RELINEARISATION_STEPS = 1000  # the steps a new Jacobian's step matrices cost on UARS (25-30 ms against 14-28 us a step)
 JACOBIAN_AGE = 64  # ticks: a failed restart re-linearises if the Jacobian is this old
 GROW_TICKS = 32  # the control tries a longer step at each multiple of these ticks, if it may
@@ -784,16 +790,18 @@ class TickLoop:
         young = k - self._linearised_at < JACOBIAN_AGE
         level = abs(history[0])  # negative: a restart whose error is not estimated yet
         costly = GROW_TICKS * self._substeps * self.steps >= RELINEARISATION_STEPS  # a halving's added steps
-        if self._linearised_at != k and (level >= 3 or not young or costly or self.steps >= c.most):
-            A = np.asarray(c.jacobian(k * self.base_tick, x, zd), dtype=float)
-            if self.steps >= c.most or level < 3 or costly or self._drift(A, x, history) >= DRIFT_SHARE:
-                self._A = A
-                self._phi, self._sets = None, {}
-                self._use(self.steps)
-                self._linearised_at = k
-                self.stats["relinearised"] += 1
-                self._worst = 0.0
-                return False
+        if self._linearised_at != k and (
+            self.steps >= c.most
+            or costly
+            or (not young if level < 3 else self._drift(k, x, zd, history) >= DRIFT_SHARE)
+        ):
+            self._A = np.asarray(c.jacobian(k * self.base_tick, x, zd), dtype=float)
+            self._phi, self._sets = None, {}
+            self._use(self.steps)
+            self._linearised_at = k
+            self.stats["relinearised"] += 1
+            self._worst = 0.0
+            return False
         if self.steps < c.most:
             self._use(self.steps * 2)
             self.stats["shorter"] += 1
@@ -804,9 +812,9 @@ class TickLoop:
             f"{self.steps} steps per output sample (the most it takes)"
         )
 
-    def _drift(self, A: np.ndarray, x, history) -> float:
-        """The part of a step's error estimate that the Jacobian's drift from the one in use to A
-        makes, at the start x of a tick and its multistep history: G3 (A - A_used) D3x in the
+    def _drift(self, k: int, x, zd, history) -> float:
+        """The part of a step's error estimate that the Jacobian's drift from the one in use to A,
+        the Jacobian at the start (x, zd) of tick k, makes with the multistep history: G3 (A - A_used) D3x in the
         control's norm (D3x = x - 3 x1 + 3 x2 - x3; the steps in f alone take A x + N = f for
         any A, so the drift enters the estimate G3 (D3f - A D3x) as the change of A times D3x),
         D3x taken to the step in use as (h / h_history)^3 where the history's steps are of another
@@ -818,5 +826,7 @@ class TickLoop:
         x1, x2, x3 = (history[3 + i * nx : 3 + (i + 1) * nx] for i in range(3))
         mats = self._sets[self.steps]
         G3 = mats.full[4].T  # stored column-major
-        est = G3 @ ((A - self._A) @ (x - 3 * (x1 - x2) - x3)) * (mats.h / history[1]) ** 3
+        d3x, t = x - 3 * (x1 - x2) - x3, k * self.base_tick
+        moved = c.jacobian_times(t, x, zd, d3x) if c.jacobian_times else c.jacobian(t, x, zd) @ d3x
+        est = G3 @ (np.asarray(moved, dtype=float).ravel() - self._A @ d3x) * (mats.h / history[1]) ** 3
         return float(np.sqrt(np.mean((est / (c.reltol * np.abs(x) + c.abstol)) ** 2)))

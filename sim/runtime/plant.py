@@ -154,6 +154,17 @@ class Plant:
         """d(xdot)/dx, exact (forward AD through the generated fwd1_ode)."""
         return np.array(self._state_jacobian_fn(t, x, np.concatenate([p, zd, u])))
 
+    @cached_property
+    def _state_jacobian_times_fn(self) -> ca.Function:
+        t, x, v = ca.MX.sym("t"), ca.MX.sym("x", self.states.size), ca.MX.sym("v", self.states.size)
+        pa = ca.MX.sym("pa", self.parameters.size + self.discrete.size + self.inputs.size)
+        f = self.ode(t, x, ca.MX(0, 1), pa, ca.MX(0, 1))[0]
+        return ca.Function("state_jacobian_times", [t, x, pa, v], [ca.jtimes(f, x, v)])
+
+    def state_jacobian_times(self, t, x, zd, u, p, v) -> np.ndarray:
+        """d(xdot)/dx v, exact (one forward derivative through the generated fwd1_ode): (n_x,)."""
+        return np.array(self._state_jacobian_times_fn(t, x, np.concatenate([p, zd, u]), v)).ravel()
+
     def mass_matrix(self, t, x, zd, u, p) -> np.ndarray:
         return np.array(self.mass_matrix_fn(t, x, zd, u, p))
 

@@ -587,7 +587,10 @@ class Stepper:
         control = None
         if s.etd_error_control and not s.etd_steps_per_substep:
             control = exponential.ErrorControl(
-                s.reltol, s.abstol, lambda t, x_t, zd_t: plant.state_jacobian(t, x_t, zd_t, u, p)
+                s.reltol,
+                s.abstol,
+                lambda t, x_t, zd_t: plant.state_jacobian(t, x_t, zd_t, u, p),
+                jacobian_times=lambda t, x_t, zd_t, v: plant.state_jacobian_times(t, x_t, zd_t, u, p, v),
             )
         held, switches = ode_structure(plant, u, p)
         drivers = driver_responses(plant, x, zd, u, p)
