@@ -109,7 +109,7 @@ tick grid, so the control's changes of step cost products, not a matrix exponent
 
 Measured on 700 s of mls-scan against CVODES at 1e-10 (`make bench`, row E): reltol 1e-6 takes
 the fixed steps' 21 876 (32 ms) with one re-linearisation, 3e-8 off in the quaternion; 1e-8
-some 31 000 steps, 20 re-linearisations, 3e-9 off, some three times the fixed steps' CPU. Where
+some 31 000 steps, 10 re-linearisations, 2.6e-9 off, some three times the fixed steps' CPU. Where
 the history restarts often (the stepper blocks' pulse edges in haloe-sunrise and all-payloads,
 a thruster's onset in orbit-adjust) and where the rest varies fast (the burn's onset and end
 in orbit-adjust) the control costs more than the fixed steps (see the README), so it is not
