@@ -45,8 +45,9 @@ band's edge is at a fixed frequency, and the envelope theorem still gives its de
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
-from functools import cache
+from functools import cache, cached_property
 
 import casadi as ca
 import numpy as np
@@ -91,6 +92,21 @@ def _jacobian_derivatives(plant: Plant) -> ca.Function:
     mats = [ca.jacobian(f, x), ca.jacobian(f, zd), ca.jacobian(f, u), ca.jacobian(g, x), ca.jacobian(g, zd)]
     mats.append(ca.jacobian(g, u))
     return ca.Function("d_jacobians", [t, tick, x, zd, u, p, dp], [ca.jtimes(m, p, dp) for m in mats])
+
+
+@cache
+def _affine_in(plant: Plant, cols: tuple[int, ...]) -> bool:
+    """Whether the tick Jacobians are affine in the parameters ``cols`` (their derivatives along them,
+    `_jacobian_derivatives`, depend structurally on none of those parameters): then the derivatives at
+    an operating point are the same whatever the values of those parameters (block gains in linear
+    laws), and a tuning evaluates them once per point."""
+    t, tick, x, zd, u, p = linear.sx_args(plant, "t", "tick")
+    dq = ca.SX.sym("dq", len(cols))
+    dp = ca.SX.zeros(p.numel())
+    dp[list(cols)] = dq
+    mats = _jacobian_derivatives(plant)(t, tick, x, zd, u, p, dp)
+    depends = ca.which_depends(ca.veccat(*mats), p, 1, False)  # per parameter: whether it enters
+    return not any(depends[c] for c in cols)
 
 
 @cache
@@ -154,14 +170,15 @@ class _PointMargins:
 
     @classmethod
     def of(
-        cls, plant: Plant, op: linear.OperatingPoint, loops, parameters, band=None, directions=None
+        cls, plant: Plant, op: linear.OperatingPoint, loops, parameters, band=None, directions=None, maps=None
     ) -> _PointMargins:
-        """``directions``: `_jacobian_directions` at ``op`` if known."""
+        """``directions``: `_jacobian_directions` at ``op`` if known; ``maps``: `linear.tick_maps` at ``op``
+        if known (with any inputs and outputs)."""
         _check_single_rate(plant)
         labels = tuple(parameters)
         cols = [plant.parameters.scalar_index(lab) for lab in labels]
         breaks = {loop: _one_break(plant, loop) for loop in loops}
-        maps = linear.tick_maps(plant, op)
+        maps = linear.tick_maps(plant, op) if maps is None else maps
         sensed = margins.sensed_maps(plant, op) if any(b.sensor for b in breaks.values()) else None
         result = margins.margins(plant, op, list(loops), band, maps, together=False, sensed=sensed)
         ticks = tuple(_tick_derivatives(plant, op, maps, cols, directions))
@@ -200,7 +217,7 @@ class _PointMargins:
 
     def sensitivity(self, loop: str, quantity: str) -> MarginSensitivity:
         """``quantity`` of the break at ``loop`` (one of the loops) and its derivative."""
-        plant, maps, labels = self.plant, self.maps, self.labels
+        plant, labels = self.plant, self.labels
         if quantity == "spectral_radius":
             return self._radius(loop)
         brk = self.breaks[loop]
@@ -209,49 +226,67 @@ class _PointMargins:
         value, omega = float(getattr(m, attr)), float(getattr(m, freq))
         if not math.isfinite(value) or not math.isfinite(omega):
             return MarginSensitivity(m.loop, quantity, value, labels, np.zeros(len(labels)))
-        Phi = maps.transition(0)
+        Phi = self.transition
         b, c, D = self._channel(brk)
         z = np.exp(1j * omega * plant.base_tick)
-        Rz = z * np.eye(Phi.shape[0]) - Phi
-        rb = _solve(Rz, b)
-        cr = _solve(Rz.T, c)
+        Rz = _Shifted(z * np.eye(Phi.shape[0]) - Phi)
+        rb = Rz.solve(b)
+        cr = Rz.solve(c, transposed=True)
         s = 1.0 + c @ rb + D
         ell = 1.0 / s - 1.0  # the loop transfer L = S⁻¹ - 1 at the crossing
         # dL/dθ at fixed p: dH/dθ = -j z c R² b, dL = -dH / S²
-        ell_theta = 1j * z * (c @ _solve(Rz, rb)) / (s * s)
+        ell_theta = 1j * z * (c @ Rz.solve(rb)) / (s * s)
         edge = abs(omega * plant.base_tick - math.pi) < 1e-9
         out = np.zeros(len(labels))
-        for i, (ticks, reads) in enumerate(zip(self.derivatives, self.sensed_derivatives)):
+        for i, (ticks, reads, dPhi) in enumerate(zip(self.derivatives, self.sensed_derivatives, self.dtransitions)):
             db, dc, dD = self._channel(brk, ticks, reads)
-            dH = cr @ _transition_derivative(maps, ticks) @ rb + dc @ rb + cr @ db + dD
+            dH = cr @ dPhi @ rb + dc @ rb + cr @ db + dD
             out[i] = _margin_derivative(quantity, value, s, ell, ell_theta, dH, edge)
         return MarginSensitivity(m.loop, quantity, value, labels, out)
+
+    @cached_property
+    def transition(self) -> np.ndarray:
+        """Φ of the tick (single rate)."""
+        return self.maps.transition(0)
+
+    @cached_property
+    def dtransitions(self) -> tuple[np.ndarray, ...]:
+        """dΦ along each parameter (`_transition_derivative`), shared by the requirements at this point."""
+        return tuple(_transition_derivative(self.maps, ticks) for ticks in self.derivatives)
 
     def _radius(self, loop: str) -> MarginSensitivity:
         """ρ = |λ| of the dominant mode in the loops (`margins.Margins.loop_spectral_radius`) and dρ/dp =
         Re(conj(λ)/|λ| wᴴ dΦ v / wᴴ v), v and w its right and left eigenvectors (a simple eigenvalue; of a
         complex pair either gives the same)."""
-        maps, value = self.maps, self.result.loop_spectral_radius
-        Phi = maps.transition(0)
+        value, Phi = self.result.loop_spectral_radius, self.transition
         lam = np.linalg.eigvals(Phi)
         z = complex(lam[np.argmin(np.abs(np.abs(lam) - value) + 1e-3 * (lam.imag < 0))])
         v, w = _eigenvector(Phi, z), _eigenvector(Phi.conj().T, np.conj(z))
         out = np.zeros(len(self.labels))
-        for i, ticks in enumerate(self.derivatives):
-            dlam = (w.conj() @ _transition_derivative(maps, ticks) @ v) / (w.conj() @ v)
+        for i, dPhi in enumerate(self.dtransitions):
+            dlam = (w.conj() @ dPhi @ v) / (w.conj() @ v)
             out[i] = float(np.real(np.conj(z) / abs(z) * dlam))
         return MarginSensitivity(self.breaks[loop].label, "spectral_radius", float(value), self.labels, out)
 
 
-def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """M⁻¹ b, M = zI - Φ. M is singular at a frequency on an eigenvalue of Φ: z = 1 of a free motion no
-    loop acts on (a translation) at the band's edge θ = 0, where |T| can peak (|T(1)| = 1 for a loop with
-    an integrator in it). The break neither excites nor sees those modes (`margins` leaves them out of H),
-    and the minimum-norm solution leaves them out here too."""
-    try:
-        return np.linalg.solve(M, b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(M, b, rcond=None)[0]
+class _Shifted:
+    """Solves with M = zI - Φ and with Mᵀ from one LU. M is singular at a frequency on an eigenvalue of Φ:
+    z = 1 of a free motion no loop acts on (a translation) at the band's edge θ = 0, where |T| can peak
+    (|T(1)| = 1 for a loop with an integrator in it). The break neither excites nor sees those modes
+    (`margins` leaves them out of H), and the minimum-norm solution leaves them out here too."""
+
+    def __init__(self, M: np.ndarray) -> None:
+        self.M = M
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", linalg.LinAlgWarning)  # a singular M: lstsq below
+            lu, piv = linalg.lu_factor(M, check_finite=False)
+        self.lu = None if np.any(np.diag(lu) == 0) else (lu, piv)
+
+    def solve(self, b: np.ndarray, transposed: bool = False) -> np.ndarray:
+        """M⁻¹ b, or M⁻ᵀ b (``transposed``)."""
+        if self.lu is None:
+            return np.linalg.lstsq(self.M.T if transposed else self.M, b, rcond=None)[0]
+        return linalg.lu_solve(self.lu, b, trans=1 if transposed else 0, check_finite=False)
 
 
 def _one_break(plant: Plant, loop: str) -> margins.Break:
@@ -350,15 +385,13 @@ class _Resolvent:
 
     @classmethod
     def of(cls, Phi: np.ndarray) -> _Resolvent:
-        _, (d, _) = linalg.matrix_balance(Phi, permute=False, separate=True)
-        T, U, ns = linalg.schur(
-            Phi * (1 / d)[:, None] * d, output="real", sort=lambda re, im: math.hypot(re, im) < 1 - 1e-9
-        )
-        n = T.shape[0]
-        X = linalg.solve_sylvester(T[:ns, :ns], -T[ns:, ns:], T[:ns, ns:]) if 0 < ns < n else np.zeros((ns, n - ns))
+        # the split of `margins` (kept for the last two matrices: the margins at this point reuse it)
+        modes = margins._stable_modes(margins._ByValue(Phi))
+        d, T, U, X = modes.d, modes.T, modes.U, modes.X
+        n, ns = T.shape[0], X.shape[0]
         E, Einv = np.eye(n), np.eye(n)
         E[:ns, ns:], Einv[:ns, ns:] = -X, X
-        lam, V = np.linalg.eig(T[:ns, :ns])
+        lam, V = modes.eig[0]
         if ns and np.linalg.cond(V) > 1e10:
             raise PlantError("the sampled loop's stable modes are not diagonalisable (defective): no jitter gradient")
         return cls((d[:, None] * U) @ E, (Einv @ U.T) / d[None, :], V, np.linalg.inv(V), lam, T[ns:, ns:])
@@ -401,11 +434,11 @@ class TermSensitivity:
     derivative: np.ndarray
 
 
-def _sampled_channels(plant: Plant, op: linear.OperatingPoint, inputs, output: str):
+def _sampled_channels(plant: Plant, op: linear.OperatingPoint, inputs, output: str, maps=None):
     """The sampled closed loop from the disturbance ``inputs`` (held over the tick) to ``output`` (after the
     update of a tick, as the simulation logs it): ξ+ = Φ ξ + Γ w, y = C ξ + D w with Γ = [Bdz Fu + Bdu; Fu],
-    C = [Cx + Dz Fx, Dz Fz], D = Dz Fu + Du; with the tick maps and the output rows."""
-    maps = linear.tick_maps(plant, op, inputs, [output])
+    C = [Cx + Dz Fx, Dz Fz], D = Dz Fu + Du; with the tick maps (``maps``, if known) and the output rows."""
+    maps = linear.tick_maps(plant, op, inputs, [output]) if maps is None else maps
     Fx, Fz, Fu = maps.Fx[0], maps.Fz[0], maps.Fu[0]
     Phi = maps.transition(0)
     Gam = np.vstack([maps.Bdz @ Fu + maps.Bdu, Fu])
@@ -457,6 +490,7 @@ def sampled_jitter(
     parameters=(),
     grid_modes: np.ndarray | None = None,
     directions=None,
+    maps: linear.TickMaps | None = None,
 ) -> TermSensitivity:
     """RMS of an error index (``weight``) of the scalar ``output`` of the sampled closed loop (single rate)
     under ``environment`` (its inputs held over each tick, below the loop's Nyquist frequency; output units),
@@ -466,13 +500,14 @@ def sampled_jitter(
     ``grid_modes``: the transition's eigenvalues whose `linear.frequency_grid` to use (default: at ``op``;
     each evaluation re-chooses its grid, so σ(p) agrees with the gradient to the grid's quadrature error).
     The basis of a line-of-sight angle (`linear.output_rows`) is held at ``op`` in the derivative.
-    ``directions``: the Jacobians' derivatives along the parameters at ``op`` if known (internal)."""
+    ``directions``: the Jacobians' derivatives along the parameters at ``op`` if known, ``maps`` the
+    `linear.tick_maps` at ``op`` with ``environment.inputs`` and ``output`` if known (internal)."""
     _check_single_rate(plant)
     labels = tuple(parameters)
     inputs = environment.inputs
     if not inputs:
         raise PlantError("the environment has no disturbance input")
-    maps, Phi, Gam, C, D = _sampled_channels(plant, op, inputs, output)
+    maps, Phi, Gam, C, D = _sampled_channels(plant, op, inputs, output, maps)
     res = _Resolvent.of(Phi)
     lam = np.linalg.eigvals(Phi) if grid_modes is None else np.asarray(grid_modes)
     points = _spectrum_points(environment, inputs, lam, plant.base_tick, weight)
@@ -674,6 +709,7 @@ class _Problem:
         self.terms, self.requirements, self.scale = terms, requirements, scale
         self.cols = [plant.parameters.scalar_index(lab) for lab in labels]
         self._x, self._values = None, None
+        self._directions = None  # `_jacobian_directions` at the last x
 
     def point(self, x) -> linear.OperatingPoint:
         p = self.op.p.copy()
@@ -686,14 +722,33 @@ class _Problem:
         if self._x is not None and np.array_equal(x, self._x):
             return self._values
         op = self.point(x)
-        directions = _jacobian_directions(self.plant, op, self.cols)  # shared by the margins and the jitter
+        if self._directions is None or not _affine_in(self.plant, tuple(self.cols)):
+            # shared by the margins and the jitter; at this point x only moves the tuned parameters, so
+            # Jacobians affine in them have the same derivatives at every x
+            self._directions = _jacobian_directions(self.plant, op, self.cols)
+        directions = self._directions
         f, df = 0.0, np.zeros(x.size)
+        # the tick maps of the first environment term serve the margins too (the same loop; the split of its
+        # transition, `_Resolvent`, is then the margins' too)
+        first = next((t for t in self.terms if isinstance(t, EnvironmentTerm)), None)
+        maps = (
+            linear.tick_maps(self.plant, op)
+            if first is None
+            else linear.tick_maps(self.plant, op, first.environment.inputs, [first.output])
+        )
         for t in self.terms:
             if isinstance(t, MarginTerm):
                 s = margin_sensitivities(self.plant, op, t.loop, t.quantity, self.labels, self.band)
             elif isinstance(t, EnvironmentTerm):
                 s = sampled_jitter(
-                    self.plant, op, t.output, t.environment, t.weight, self.labels, directions=directions
+                    self.plant,
+                    op,
+                    t.output,
+                    t.environment,
+                    t.weight,
+                    self.labels,
+                    directions=directions,
+                    maps=maps if t is first else None,
                 )
             else:
                 s = sensitivity.sensitivities(self.plant, op, t.input, t.output, t.weight, self.labels, t.q)
@@ -701,7 +756,7 @@ class _Problem:
             df += t.factor * s.derivative * self.scale
         values, jac = np.zeros(len(self.requirements)), np.zeros((len(self.requirements), x.size))
         loops = sorted({r.loop for r in self.requirements})
-        shared = _PointMargins.of(self.plant, op, loops, self.labels, self.band, directions) if loops else None
+        shared = _PointMargins.of(self.plant, op, loops, self.labels, self.band, directions, maps) if loops else None
         for j, r in enumerate(self.requirements):
             m = shared.sensitivity(r.loop, r.quantity)
             values[j] = m.value
@@ -846,7 +901,8 @@ def tune(
     if requirements:
         _check_single_rate(plant)
         for k, point in enumerate(points):
-            start = margins.margins(plant, _with(point, cols, x0), sorted({r.loop for r in requirements}), band)
+            loops = sorted({r.loop for r in requirements})
+            start = margins.margins(plant, _with(point, cols, x0), loops, band, together=False)  # stable or not
             if not start.stable:
                 where = f" (operating point {k})" if len(points) > 1 else ""
                 raise PlantError(

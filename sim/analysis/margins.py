@@ -71,6 +71,7 @@ a thousand times slower than the attitude loops and designed apart from them; th
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 from functools import cache, lru_cache
@@ -95,6 +96,7 @@ _PER_BANDWIDTH = 6  # grid points per half-power bandwidth of each mode; maxima 
 _LIGHT = 1e-3  # damping ratio below which an oscillating mode in the loops is nearly undamped (module doc)
 _NEAR = 0.05  # relative distance in frequency at which a margin is that of a nearly undamped mode
 _SEEN = 1e-2  # peak |term| of a mode in S = I + H on the unit circle from which the loops see it
+_trtrs = linalg.lapack.ztrtrs  # complex upper triangular solve, without solve_triangular's checks (2x faster)
 
 
 @dataclass(frozen=True)
@@ -322,20 +324,48 @@ class _Part:
             return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, None, None, None, (R, CQ[sl], QB[:, sl]))
         return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, self.cv[sl], self.vb[:, sl], self.residues[:, sl, sl])
 
-    def __call__(self, z: np.ndarray, dt: float) -> np.ndarray:
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        """(n_z, p, m): C (zI - T)⁻¹ B at each z."""
+        return self.blocks(z, [slice(None)])[0]
+
+    def blocks(self, z: np.ndarray, slices) -> list[np.ndarray]:
+        """The diagonal blocks (channels ``sl`` to channels ``sl``, one per slice) of C (zI - T)⁻¹ B at each
+        z: what the loop-at-a-time margins need, without the cross terms between loops."""
         p, m = self.C.shape[0], self.B.shape[1]
+        shapes = [(len(range(p)[sl]), len(range(m)[sl])) for sl in slices]
         if self.T.shape[0] == 0:
-            return np.zeros((z.size, p, m), complex)
+            return [np.zeros((z.size, *shape), complex) for shape in shapes]
         if self.residues is not None:  # Σ_k residue_k / (z - λ_k): one matrix product over the grid
             n = self.lam.size
-            return ((1.0 / (z[:, None] - self.lam)) @ self.residues.reshape(n, p * m)).reshape(z.size, p, m)
-        # a defective block: (zI - R) is triangular, so each point is a back substitution, O(n² m)
-        # against an LU's O(n³) (a 120-state block: 81 against 306 us a point, measured), exact as the LU
+            gathered = np.concatenate([self.residues[:, sl, sl].reshape(n, -1) for sl in slices], axis=1)
+            H = (1.0 / (z[:, None] - self.lam)) @ gathered
+            ends = np.cumsum([0, *(a * b for a, b in shapes)])
+            return [H[:, ends[k] : ends[k + 1]].reshape(z.size, *shape) for k, shape in enumerate(shapes)]
+        # a defective block: (zI - R) is triangular, so X = (zI - R)⁻¹ Qᴴ B is a back substitution, O(n² m) a
+        # point against an LU's O(n³) (a 29-state block at 7261 points: 29 ms; an LU per point, 306 us a point)
         R, CQ, QB = self.schur
-        eye, H = np.eye(R.shape[0]), np.empty((z.size, p, m), complex)
-        for k, zk in enumerate(z):
-            H[k] = CQ @ linalg.solve_triangular(zk * eye - R, QB, check_finite=False)
-        return H
+        n = R.shape[0]
+        if z.size < n:  # a few points: LAPACK's solve at each (`at`)
+            H = np.stack([self.at(zk) for zk in z])
+            return [H[:, sl, sl] for sl in slices]
+        # the grid: row i of (zI - R) X = Qᴴ B, (z - R_ii) X_i = (Qᴴ B)_i + Σ_{j>i} R_ij X_j, every z at once
+        X = np.empty((n, z.size, m), complex)
+        flat = X.reshape(n, z.size * m)
+        for i in range(n - 1, -1, -1):
+            X[i] = (QB[i] + (R[i, i + 1 :] @ flat[i + 1 :]).reshape(z.size, m)) / (z - R[i, i])[:, None]
+        return [np.einsum("pi,izm->zpm", CQ[sl], X[:, :, sl]) for sl in slices]
+
+    def at(self, z: complex) -> np.ndarray:
+        """(p, m): C (zI - T)⁻¹ B at one z, what a root or maximum search asks for (`blocks` at one point
+        costs 5 times more); NaN on a pole of a defective block."""
+        p, m, n = self.C.shape[0], self.B.shape[1], self.T.shape[0]
+        if n == 0:
+            return np.zeros((p, m), complex)
+        if self.residues is not None:
+            return ((1.0 / (z - self.lam)) @ self.residues.reshape(n, p * m)).reshape(p, m)
+        R, CQ, QB = self.schur
+        x, info = _trtrs(z * np.eye(n) - R, QB)  # LAPACK's triangular solve, 6 us for 29 states
+        return CQ @ x if info == 0 else np.full((p, m), complex(math.nan, math.nan))  # info > 0: z = R_ii
 
     def visible(self, scale: float) -> bool:
         """Whether the inputs reach the outputs through this block: some Markov parameter C T^i B
@@ -390,17 +420,39 @@ class _Response:
 
     def __call__(self, theta) -> np.ndarray:
         """(n_theta, m, m) sensitivity at z = exp(jθ)."""
-        z = np.exp(1j * np.atleast_1d(np.asarray(theta, float)))
+        return self.blocks(theta, [slice(None)])[0]
+
+    def at(self, theta: float) -> np.ndarray:
+        """(m, m) sensitivity at z = exp(jθ), one θ (`_Part.at`)."""
+        z = cmath.exp(1j * theta)
         with np.errstate(divide="ignore", invalid="ignore"):
-            H = self.stable(z, self.dt) + self.D
+            H = self.stable.at(z) + self.D
             if self.rest.T.shape[0]:
-                H += self.rest(z, self.dt)
-        eye = np.eye(self.D.shape[0])
+                H += self.rest.at(z)
+        eye = np.eye(H.shape[0])
         if self.loop:
-            S = np.linalg.inv(eye + np.where(np.isfinite(H), H, 0.0))
-            S[~np.all(np.isfinite(H), axis=(1, 2))] = 0.0  # a pole of L on the circle: S = 0 there
-            return S
+            return np.linalg.inv(eye + H) if np.all(np.isfinite(H)) else np.zeros_like(H)  # a pole of L: S = 0
         return eye + H
+
+    def blocks(self, theta, slices) -> list[np.ndarray]:
+        """The diagonal blocks of the sensitivity at z = exp(jθ), (n_theta, m_k, m_k) for the channels of
+        each slice: each the sensitivity of `channels` (slice), from one evaluation of the modes."""
+        z = np.exp(1j * np.atleast_1d(np.asarray(theta, float)))
+        out = []
+        with np.errstate(divide="ignore", invalid="ignore"):
+            parts = [self.stable.blocks(z, slices)]
+            if self.rest.T.shape[0]:
+                parts.append(self.rest.blocks(z, slices))
+            for k, sl in enumerate(slices):
+                H = sum(part[k] for part in parts) + self.D[sl, sl]
+                eye = np.eye(H.shape[1])
+                if self.loop:
+                    S = np.linalg.inv(eye + np.where(np.isfinite(H), H, 0.0))
+                    S[~np.all(np.isfinite(H), axis=(1, 2))] = 0.0  # a pole of L on the circle: S = 0 there
+                    out.append(S)
+                else:
+                    out.append(eye + H)
+        return out
 
     def visible_radius(self, excluded=()) -> float:
         """Spectral radius of the modes in the loops: the strictly stable ones, and the others if the
@@ -458,7 +510,7 @@ class _ByValue:
 
     def __init__(self, a: np.ndarray) -> None:
         self.a = a
-        self._hash = hash((a.shape, a.tobytes()))
+        self._hash = hash((a.shape, (a + 0.0).tobytes()))  # + 0.0: -0.0 and 0.0 hash alike (they are equal)
 
     def __hash__(self) -> int:
         return self._hash
@@ -542,9 +594,9 @@ def _grid(sens: _Response) -> np.ndarray:
     if theta.size < 200:  # a smooth loop with far-off modes: keep a floor of resolution across the band
         theta = np.union1d(theta, np.geomspace(1e-4, math.pi, 200, endpoint=False))
     theta = np.append(theta, math.pi)
-    try:
-        at_dc = bool(np.all(np.isfinite(sens(0.0))))
-    except np.linalg.LinAlgError:  # a pole at z = 1 of a defective part, solved exactly there
+    try:  # a pole of a defective part at z = 1 gives NaN there
+        at_dc = bool(np.all(np.isfinite(sens.at(0.0))))
+    except np.linalg.LinAlgError:  # a loop transfer with I + L(1) singular: a pole of S at z = 1
         at_dc = False
     return np.insert(theta, 0, 0.0) if at_dc else theta
 
@@ -552,9 +604,15 @@ def _grid(sens: _Response) -> np.ndarray:
 # --------------------------------------------------------------------------- loci and their crossings
 
 
+def _eigvals(S: np.ndarray) -> np.ndarray:
+    """(..., m) eigenvalues of each matrix of a stack (..., m, m); of a 1 x 1 its entry (LAPACK's call
+    costs 5 us a matrix)."""
+    return S[..., 0] if S.shape[-2:] == (1, 1) else np.linalg.eigvals(S)
+
+
 def _eig_loci(S: np.ndarray) -> np.ndarray:
     """(n_theta, m) eigenvalues of each S(θ), ordered along θ by nearest continuation."""
-    ev = np.linalg.eigvals(S)
+    ev = _eigvals(S)
     for i in range(1, ev.shape[0]):
         if ev.shape[1] > 1:
             cost = np.abs(ev[i][None, :] - ev[i - 1][:, None])
@@ -571,8 +629,7 @@ def _loop_eigs(s: np.ndarray) -> np.ndarray:
 
 def _tracked(sens: _Response, theta: float, near: complex) -> complex:
     """The eigenvalue ℓ of L(e^jθ) closest to ``near``."""
-    S = sens(theta)[0]
-    ell = _loop_eigs(S[0] if S.shape == (1, 1) else np.linalg.eigvals(S))
+    ell = _loop_eigs(_eigvals(sens.at(theta)))
     return complex(ell[np.argmin(np.abs(ell - near))])
 
 
@@ -650,13 +707,15 @@ def _analyse(
     eye = np.eye(m)
 
     def rho_disk(t):
-        return float(np.max(np.abs(np.linalg.eigvals(sens(t)[0] - eye / 2))))
+        return float(np.max(np.abs(_eigvals(sens.at(t) - eye / 2))))
 
     def sig(t, comp=False):
-        s = sens(t)[0]
+        s = sens.at(t)
+        if m == 1:
+            return float(abs(1.0 - s[0, 0]) if comp else abs(s[0, 0]))
         return float(np.linalg.norm(eye - s if comp else s, 2))
 
-    mu, t_mu = _refined_max(rho_disk, theta, np.max(np.abs(np.linalg.eigvals(S - eye / 2)), axis=1))
+    mu, t_mu = _refined_max(rho_disk, theta, np.max(np.abs(_eigvals(S - eye / 2)), axis=1))
     ps, t_s = _refined_max(sig, theta, _sigma_max(S))
     pt, t_t = _refined_max(lambda t: sig(t, True), theta, _sigma_max(eye - S))
     margins = LoopMargins(
@@ -732,7 +791,7 @@ def _multi_loop_disk(sens: _Response, theta: np.ndarray, S: np.ndarray, blocks) 
     t_best = theta[at]
     if hi > lo:
         r = optimize.minimize_scalar(
-            lambda t: -mu_upper_bound(sens(t)[0] - eye / 2, blocks, x)[0], bounds=(lo, hi), method="bounded"
+            lambda t: -mu_upper_bound(sens.at(t) - eye / 2, blocks, x)[0], bounds=(lo, hi), method="bounded"
         )
         if r.success and -r.fun > best:
             best, t_best = -r.fun, r.x
@@ -1063,17 +1122,22 @@ def margins(
     H = lifted_break(maps, cuts, sensed)
     sens = _Response.of(H.A, H.B, H.C, H.D, H.dt, loop=False)
     theta = _in_band(_grid(sens), band, H.dt)
-    S = sens(theta)
     sizes = [L // b.ticks for b in cuts]
     offsets = np.cumsum([0, *sizes])
-    eye = np.eye(S.shape[1])
+    slices = [slice(offsets[k], offsets[k + 1]) for k in range(len(cuts))]
     results, loci = [], {}
-    sigma_s, sigma_t = ({"all": _sigma_max(S)}, {"all": _sigma_max(eye - S)}) if together else ({}, {})
-    for k, b in enumerate(cuts):
-        sl = slice(offsets[k], offsets[k + 1])
-        res, loci[b.label] = _analyse(b.label, sens.channels(sl), theta, S[:, sl, sl])
+    if together:
+        S = sens(theta)
+        eye = np.eye(S.shape[1])
+        sigma_s, sigma_t = {"all": _sigma_max(S)}, {"all": _sigma_max(eye - S)}
+        diagonal = [S[:, sl, sl] for sl in slices]
+    else:  # the loop-at-a-time margins need the diagonal blocks only
+        S, sigma_s, sigma_t = None, {}, {}
+        diagonal = sens.blocks(theta, slices)
+    for b, sl, Sk in zip(cuts, slices, diagonal):
+        res, loci[b.label] = _analyse(b.label, sens.channels(sl), theta, Sk)
         results.append(res)
-        sigma_s[b.label], sigma_t[b.label] = _sigma_max(S[:, sl, sl]), _sigma_max(eye[sl, sl] - S[:, sl, sl])
+        sigma_s[b.label], sigma_t[b.label] = _sigma_max(Sk), _sigma_max(np.eye(Sk.shape[1]) - Sk)
     alpha, w_alpha = _multi_loop_disk(sens, theta, S, sizes) if together else (math.nan, math.nan)
     rho = float(np.max(np.abs(sens.lam), initial=0.0))
     names = _scalars(plant, "states") + _scalars(plant, "discrete")
