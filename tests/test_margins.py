@@ -89,6 +89,31 @@ def test_integrator_loop_gain_margin_at_the_band_edge():
     assert m.phase_margin_frequency == pytest.approx(theta / dt, rel=1e-9)
 
 
+def test_a_defective_block_by_back_substitution_over_a_grid_and_at_points():
+    """`margins._Part` of a block without well-conditioned eigenvectors (a Jordan chain at z = 1, as held
+    states and free motion give, turned by an orthogonal similarity): C (zI - T)⁻¹ B over a grid (back
+    substitution row by row, every z at once), at single points (LAPACK's triangular solve) and by an LU
+    solve of zI - T per point agree; its diagonal blocks are those of the whole; on a pole, NaN."""
+    rng = np.random.default_rng(3)
+    n, m = 6, 2
+    T = np.eye(n) + np.diag(np.full(n - 1, 0.3), 1) + np.triu(rng.normal(size=(n, n)), 2) * 0.1
+    P = np.linalg.qr(rng.normal(size=(n, n)))[0]
+    B, C = rng.normal(size=(n, m)), rng.normal(size=(m, n))
+    part = margins._Part.of(P @ T @ P.T, B, C)
+    assert part.residues is None  # defective: no modal sums
+    z = np.exp(1j * np.linspace(0.05, math.pi, 40))
+    lu = np.array([C @ np.linalg.solve(zk * np.eye(n) - P @ T @ P.T, B) for zk in z])
+    grid = part(z)
+    # zI - T has a condition number up to ~1e6 here (|H| from 0.6 to 2.5e5): 1e-9 is round-off times that
+    np.testing.assert_allclose(grid, lu, rtol=1e-9)
+    # the same substitutions, in another order
+    np.testing.assert_allclose(np.stack([part.at(zk) for zk in z]), grid, rtol=1e-13)
+    first, second = part.blocks(z, [slice(0, 1), slice(1, 2)])
+    np.testing.assert_allclose(first, grid[:, :1, :1], rtol=1e-14)
+    np.testing.assert_allclose(second, grid[:, 1:, 1:], rtol=1e-14)
+    assert np.all(np.isnan(part.at(part.schur[0][0, 0])))  # z on a diagonal entry of the Schur form
+
+
 def test_structured_singular_value_bound_is_exact_for_two_and_three_scalars():
     """For diagonal complex scalars μ(M) = max over unitary diagonal Q of ρ(Q M) (exact lower bound), by
     a brute-force search over the phases; the D-scaled bound equals it for up to three blocks."""

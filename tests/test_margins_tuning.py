@@ -137,6 +137,43 @@ def test_objective_and_requirement_gradients_on_a_flexible_craft(compile_plant):
     assert np.count_nonzero(df) == len(labels)
 
 
+def test_directions_are_evaluated_once_a_point_only_where_the_jacobians_are_affine(compile_plant):
+    """`_Problem` keeps the tick Jacobians' derivatives of its first x when CasADi proves them independent
+    of the tuned parameters (block gains of linear laws, a modal damping), not for a parameter they hold
+    nonlinearly (a modal frequency). Evaluated at a second x after the first, it agrees with a problem
+    evaluated there first (same operations: 1e-12 relative), and its gradients still match central
+    differences of what it evaluates."""
+    plant = compile_plant(models.observatory(kinematic=False, damping=0.01, blocks=SINGLE_RATE))
+    op = linear.OperatingPoint.nominal(plant)
+    gains = ("acs.gain[0]", "acs.gain[6]", "damper.gain[0]")
+    index = plant.parameters.scalar_index
+    assert ft._affine_in(plant, tuple(index(lab) for lab in gains))
+    # a modal damping enters A as 2 ζ ω (affine); a modal frequency as ω² (not), and so with a gain
+    assert ft._affine_in(plant, (index("boom.damping[0]"),))
+    assert not ft._affine_in(plant, (index("boom.frequency[0]"),))
+    assert not ft._affine_in(plant, (index("acs.gain[0]"), index("boom.frequency[0]")))
+    environment = env.Environment(lines=(env.Line("bus.torque[0]", 0.37, 0.01),))
+    terms = (ft.EnvironmentTerm("antenna_los.los_angle[0]", environment, jitter.Weight("rpe", window=2.0)),)
+    reqs = (ft.Requirement("acs.output[0]", "disk_margin", 0.5),)
+    cols = [index(lab) for lab in gains]
+    scale = np.abs(op.p[cols])
+    x0, x1 = op.p[cols] / scale, op.p[cols] / scale * np.array([1.1, 0.9, 1.2])
+    kept = ft._Problem(plant, op, gains, terms, reqs, scale)
+    kept.evaluate(x0)
+    first = kept._directions
+    moved = kept.evaluate(x1)
+    assert kept._directions is first  # not evaluated again at x1
+    fresh = ft._Problem(plant, op, gains, terms, reqs, scale).evaluate(x1)
+    for a, b in zip(moved, fresh):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
+    for i in range(len(gains)):
+        e = np.eye(len(gains))[i]
+        fd_v = _richardson(lambda t, e=e: kept.evaluate(x1 + t * e)[2][0], 2e-3)
+        # the slack of ">=": value - bound; abs: the damper's gain barely moves the roll wheel's margin
+        # (5e-5), where the margin's evaluation noise (~1e-12 of 0.5) over the step (1e-3) decides
+        assert moved[3][0, i] == pytest.approx(fd_v, rel=1e-6, abs=1e-9)
+
+
 def test_tuning_maximises_a_disk_margin_under_a_peak_requirement(pd_plant):
     """Roll kp, kd tuned for the largest disk margin with |T| <= 1.3: IPOPT converges, the requirement
     holds, and the optimum is a KKT point (kp on its bound, the margin stationary in kd)."""

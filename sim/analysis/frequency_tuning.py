@@ -391,8 +391,8 @@ class _Resolvent:
         n, ns = T.shape[0], X.shape[0]
         E, Einv = np.eye(n), np.eye(n)
         E[:ns, ns:], Einv[:ns, ns:] = -X, X
-        lam, V = modes.eig[0]
-        if ns and np.linalg.cond(V) > 1e10:
+        lam, V, condition = modes.eig[0]
+        if ns and condition > 1e10:
             raise PlantError("the sampled loop's stable modes are not diagonalisable (defective): no jitter gradient")
         return cls((d[:, None] * U) @ E, (Einv @ U.T) / d[None, :], V, np.linalg.inv(V), lam, T[ns:, ns:])
 
@@ -536,16 +536,14 @@ def sampled_jitter(
     out = np.zeros(len(labels))
     if not labels or sigma == 0:
         return TermSensitivity(sigma, labels, out)
-    rows = tuple(int(r) for r in np.flatnonzero(linear.output_rows(plant, op, [output])[1][0]))
-    sel = linear.output_rows(plant, op, [output])[1][0][list(rows)]
+    basis = linear.output_rows(plant, op, [output])[1][0]
+    rows = tuple(int(r) for r in np.flatnonzero(basis))
+    sel = basis[list(rows)]
     in_cols = [plant.inputs.scalar_index(lab) for lab in linear.input_columns(plant, inputs)[0]]
     dout = _output_derivatives(plant, rows)
     directions = directions or _jacobian_directions(plant, op, [plant.parameters.scalar_index(lab) for lab in labels])
-    A, Bz = maps.A, maps.Bz
-    Bu = np.array(linear._jacobian_fns(plant)[0](op.t, op.x, op.zd, op.u, op.p)[2])[:, in_cols]
     h = plant.base_tick
-    M = np.zeros((nx + nz + nu, nx + nz + nu))
-    M[:nx, :nx], M[:nx, nx : nx + nz], M[:nx, nx + nz :] = A, Bz, Bu
+    M = None  # [[A, Bz, Bu], [0]]: the ZOH's, needed only for a parameter that moves the plant
     Fx, Fz, Fu = maps.Fx[0], maps.Fz[0], maps.Fu[0]
     for k, lab in enumerate(labels):
         dp = np.zeros(plant.parameters.size)
@@ -554,9 +552,13 @@ def sampled_jitter(
         dBu, dFu = dBu[:, in_cols], dFu[:, in_cols]
         dCx, dDz, dDu = (sel @ np.array(v) for v in dout(op.t, op.x, op.zd, op.u, op.p, dp))
         dDu = dDu[in_cols]
-        dM = np.zeros_like(M)
-        dM[:nx, :nx], dM[:nx, nx : nx + nz], dM[:nx, nx + nz :] = dA, dBz, dBu
-        if np.any(dM):
+        if np.any(dA) or np.any(dBz) or np.any(dBu):
+            if M is None:
+                Bu = np.array(linear._jacobian_fns(plant)[0](op.t, op.x, op.zd, op.u, op.p)[2])[:, in_cols]
+                M = np.zeros((nx + nz + nu, nx + nz + nu))
+                M[:nx, :nx], M[:nx, nx : nx + nz], M[:nx, nx + nz :] = maps.A, maps.Bz, Bu
+            dM = np.zeros_like(M)
+            dM[:nx, :nx], dM[:nx, nx : nx + nz], dM[:nx, nx + nz :] = dA, dBz, dBu
             dE = linalg.expm_frechet(M * h, dM * h, compute_expm=False)
             dAd, dBdz, dBdu = dE[:nx, :nx], dE[:nx, nx : nx + nz], dE[:nx, nx + nz :]
         else:

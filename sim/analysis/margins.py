@@ -310,9 +310,9 @@ class _Part:
 
     @classmethod
     def of(cls, T, B, C, eig=None) -> _Part:
-        """``eig``: (λ, V) of ``T`` if known."""
-        lam, V = np.linalg.eig(T) if eig is None else eig
-        if T.shape[0] and np.linalg.cond(V) < _MAX_CONDITION:
+        """``eig``: (λ, V, cond V) of ``T`` if known (`_eigen`)."""
+        lam, V, condition = _eigen(T) if eig is None else eig
+        if T.shape[0] and condition < _MAX_CONDITION:
             cv, vb = C @ V, np.linalg.solve(V, B)
             return cls(T, B, C, lam, cv, vb, cv.T[:, :, None] * vb[:, None, :])
         R, Q = linalg.schur(T, output="complex")
@@ -495,9 +495,15 @@ def _ordered_schur(A: np.ndarray, first) -> tuple[np.ndarray, np.ndarray, np.nda
     return T, U, X
 
 
+def _eigen(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(λ, V, cond V) of ``T`` (cond inf for an empty T)."""
+    lam, V = np.linalg.eig(T)
+    return lam, V, float(np.linalg.cond(V)) if T.shape[0] else math.inf
+
+
 def _parts(T, U, X, B, C, eig=(None, None)) -> tuple[_Part, _Part]:
-    """The two decoupled parts of C (zI - U T Uᵀ)⁻¹ B (`_ordered_schur`); ``eig``: (λ, V) of each diagonal
-    block if known."""
+    """The two decoupled parts of C (zI - U T Uᵀ)⁻¹ B (`_ordered_schur`); ``eig``: (λ, V, cond V) of each
+    diagonal block if known."""
     ns = X.shape[0]
     bt, ct = U.T @ B, C @ U  # Q = U [[I, -X], [0, I]]: Q⁻¹ B, C Q
     return _Part.of(T[:ns, :ns], bt[:ns] + X @ bt[ns:], ct[:, :ns], eig[0]), _Part.of(
@@ -522,13 +528,14 @@ class _ByValue:
 @dataclass(frozen=True)
 class _StableModes:
     """A balanced (D⁻¹ A D, D = diag(d)) and split by `_ordered_schur` into its strictly stable modes and
-    the rest, with (λ, V) of both diagonal blocks: what `_Response.of` needs of A whatever B and C."""
+    the rest, with (λ, V, cond V) of both diagonal blocks (`_eigen`): what `_Response.of` needs of A whatever
+    B and C."""
 
     d: np.ndarray
     T: np.ndarray
     U: np.ndarray
     X: np.ndarray
-    eig: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+    eig: tuple[tuple[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]]
 
 
 @lru_cache(maxsize=2)
@@ -539,32 +546,41 @@ def _stable_modes(A: _ByValue) -> _StableModes:
     _, (d, _) = linalg.matrix_balance(A.a, permute=False, separate=True)
     T, U, X = _ordered_schur(A.a * (1 / d)[:, None] * d, lambda z: abs(z) < _EDGE)
     ns = X.shape[0]
-    return _StableModes(d, T, U, X, (np.linalg.eig(T[:ns, :ns]), np.linalg.eig(T[ns:, ns:])))
+    return _StableModes(d, T, U, X, (_eigen(T[:ns, :ns]), _eigen(T[ns:, ns:])))
 
 
-def _light_modes(sens: _Response, A: np.ndarray, names: list[str], seen: bool = True) -> tuple[LoopMode, ...]:
+def _light_modes(
+    sens: _Response, A: np.ndarray, names: list[str], every: bool = False
+) -> tuple[tuple[LoopMode, ...], tuple[LoopMode, ...]]:
     """The nearly undamped modes in the loops (damping ratio < `_LIGHT`, module doc), least damped first:
     of the strictly stable part those whose term in S peaks on the unit circle above `_SEEN` (residue
-    ‖C v‖ ‖w B‖ over 1 - |z|; all of them if the eigenvectors are ill-conditioned, or if not ``seen``: every
-    mode the spectral radius counts), and the pairs of the rest the inputs reach the outputs through; each
-    named by the largest components of its eigenvector of ``A`` (states ``names``)."""
+    ‖C v‖ ‖w B‖ over 1 - |z|; all of them if the eigenvectors are ill-conditioned), and the pairs of the
+    rest the inputs reach the outputs through; each named by the largest components of its eigenvector of
+    ``A`` (states ``names``). Returns them and, if ``every``, the same with every strictly stable mode
+    (whatever its term: every mode the spectral radius counts), else ()."""
     part = sens.stable
     lam = part.lam
-    if part.cv is not None and seen:
+    seen = np.ones(lam.size, bool)
+    if part.cv is not None:
         residue = np.linalg.norm(part.cv, axis=0) * np.linalg.norm(part.vb, axis=1)
-        lam = lam[residue > _SEEN * (1 - np.abs(lam))]
+        seen = residue > _SEEN * (1 - np.abs(lam))
+    if not every:
+        lam, seen = lam[seen], seen[seen]
     if sens.rest_visible:
         rest = sens.rest
         scale = np.linalg.norm(rest.C) * np.linalg.norm(rest.B)
 
-        def seen(z: complex) -> bool:
+        def reached(z: complex) -> bool:
             """Whether the inputs reach the outputs through the pair z, z̄ of the rest (split off)."""
             pair, _ = _split(rest.T, rest.B, rest.C, lambda w: min(abs(w - z), abs(w - np.conj(z))) <= 1e-12)
             return bool(pair.T.shape[0]) and pair.visible(scale)
 
-        lam = np.concatenate([lam, [z for z in rest.lam if z.imag > 0 and seen(z)]])
-    out = []
-    for z in lam[lam.imag > 0]:  # oscillations; a real z is a decay or, at z = 1, free motion
+        pairs = [z for z in rest.lam if z.imag > 0 and reached(z)]
+        lam, seen = np.concatenate([lam, pairs]), np.concatenate([seen, np.ones(len(pairs), bool)])
+    modes, flags = [], []
+    for z, flag in zip(lam, seen):
+        if z.imag <= 0:  # oscillations, once a pair; a real z is a decay or, at z = 1, free motion
+            continue
         s = np.log(complex(z)) / sens.dt
         damping = -s.real / abs(s) if abs(s) > 0 else 0.0
         if damping >= _LIGHT:
@@ -576,8 +592,10 @@ def _light_modes(sens: _Response, A: np.ndarray, names: list[str], seen: bool = 
             v = linalg.lu_solve(lu, v / np.linalg.norm(v))
         top = np.argsort(-np.abs(v))[:3]
         states = tuple(names[i] for i in top if abs(v[i]) > 0.1 * abs(v[top[0]]))
-        out.append(LoopMode(abs(s.imag), s.real, damping, states, complex(z)))
-    return tuple(sorted(out, key=lambda m: m.damping))
+        modes.append(LoopMode(abs(s.imag), s.real, damping, states, complex(z)))
+        flags.append(bool(flag))
+    order = sorted(range(len(modes)), key=lambda i: modes[i].damping)
+    return tuple(modes[i] for i in order if flags[i]), tuple(modes[i] for i in order) if every else ()
 
 
 def _grid(sens: _Response) -> np.ndarray:
@@ -1141,15 +1159,11 @@ def margins(
     alpha, w_alpha = _multi_loop_disk(sens, theta, S, sizes) if together else (math.nan, math.nan)
     rho = float(np.max(np.abs(sens.lam), initial=0.0))
     names = _scalars(plant, "states") + _scalars(plant, "discrete")
-    light = _light_modes(sens, H.A, names)
+    light, every = _light_modes(sens, H.A, names, every=band is not None)
     w_lo, w_hi = theta[0] / H.dt, theta[-1] / H.dt
     # excluded: every nearly undamped mode outside the band that the spectral radius would count, whether
     # or not its term in S is large at these breaks
-    excluded = (
-        tuple(k for k in _light_modes(sens, H.A, names, seen=False) if not w_lo <= k.frequency <= w_hi)
-        if band is not None
-        else ()
-    )
+    excluded = tuple(k for k in every if not w_lo <= k.frequency <= w_hi)
     return Margins(
         tuple(results),
         H.dt,

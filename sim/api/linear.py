@@ -494,8 +494,9 @@ def tune_frequency(
     extra = [list(_override_list(overrides)) + list(_override_list(o)) for o in operating_points]
     points = [operating_point(plant, o, result, time, "tune --domain frequency") for o in extra] or [op]
     radii = []
+    loops = sorted({r.loop for r in reqs}) or None
     for k, point in enumerate(points):
-        start = stability.margins(plant, point, sorted({r.loop for r in reqs}) or None, _band(band))
+        start = stability.margins(plant, point, loops, _band(band), together=False)  # its stability only
         radii.append(start.loop_spectral_radius)
         if not start.stable:
             where = f" (operating point {k}: {' '.join(extra[k])})" if extra else ""
