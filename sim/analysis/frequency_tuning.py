@@ -240,7 +240,7 @@ class _PointMargins:
         out = np.zeros(len(labels))
         for i, (ticks, reads, dPhi) in enumerate(zip(self.derivatives, self.sensed_derivatives, self.dtransitions)):
             db, dc, dD = self._channel(brk, ticks, reads)
-            dH = cr @ dPhi @ rb + dc @ rb + cr @ db + dD
+            dH = cr @ _real_times(dPhi, rb) + dc @ rb + cr @ db + dD
             out[i] = _margin_derivative(quantity, value, s, ell, ell_theta, dH, edge)
         return MarginSensitivity(m.loop, quantity, value, labels, out)
 
@@ -264,7 +264,7 @@ class _PointMargins:
         v, w = _eigenvector(Phi, z), _eigenvector(Phi.conj().T, np.conj(z))
         out = np.zeros(len(self.labels))
         for i, dPhi in enumerate(self.dtransitions):
-            dlam = (w.conj() @ dPhi @ v) / (w.conj() @ v)
+            dlam = (w.conj() @ _real_times(dPhi, v)) / (w.conj() @ v)
             out[i] = float(np.real(np.conj(z) / abs(z) * dlam))
         return MarginSensitivity(self.breaks[loop].label, "spectral_radius", float(value), self.labels, out)
 
@@ -301,10 +301,19 @@ def _one_break(plant: Plant, loop: str) -> margins.Break:
 
 
 def _transition_derivative(maps: linear.TickMaps, ticks) -> np.ndarray:
-    """dΦ of Φ = [[Ad + Bdz Fx, Bdz Fz], [Fx, Fz]] from (dAd, dBdz, dFx, dFz) of one parameter."""
+    """dΦ of Φ = [[Ad + Bdz Fx, Bdz Fz], [Fx, Fz]] from (dAd, dBdz, dFx, dFz) of one parameter (the ZOH's
+    terms left out when they are zero: a block parameter leaves the plant alone)."""
     dAd, dBdz, dFx, dFz = ticks
     Fx, Fz, Bdz = maps.Fx[0], maps.Fz[0], maps.Bdz
-    return np.block([[dAd + dBdz @ Fx + Bdz @ dFx, dBdz @ Fz + Bdz @ dFz], [dFx, dFz]])
+    top, right = Bdz @ dFx, Bdz @ dFz
+    if np.any(dAd) or np.any(dBdz):
+        top, right = dAd + dBdz @ Fx + top, dBdz @ Fz + right
+    return np.block([[top, right], [dFx, dFz]])
+
+
+def _real_times(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M v for a real M and a complex v, as two real products (M @ v would copy M to complex first)."""
+    return M @ v.real + 1j * (M @ v.imag)
 
 
 def _eigenvector(A: np.ndarray, lam: complex) -> np.ndarray:
@@ -564,7 +573,7 @@ def sampled_jitter(
         else:
             dAd, dBdz, dBdu = np.zeros((nx, nx)), np.zeros((nx, nz)), np.zeros((nx, nu))
         Bdz = maps.Bdz
-        dPhi = np.block([[dAd + dBdz @ Fx + Bdz @ dFx, dBdz @ Fz + Bdz @ dFz], [dFx, dFz]])
+        dPhi = _transition_derivative(maps, (dAd, dBdz, dFx, dFz))
         dGam = np.vstack([dBdz @ Fu + Bdz @ dFu + dBdu, dFu])
         dC = np.concatenate([dCx + dDz @ Fx + maps.Dz[0] @ dFx, dDz @ Fz + maps.Dz[0] @ dFz])
         dD = dDz @ Fu + maps.Dz[0] @ dFu + dDu
