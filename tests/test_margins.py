@@ -103,7 +103,7 @@ def test_a_defective_block_by_back_substitution_over_a_grid_and_at_points():
     assert part.residues is None  # defective: no modal sums
     z = np.exp(1j * np.linspace(0.05, math.pi, 40))
     lu = np.array([C @ np.linalg.solve(zk * np.eye(n) - P @ T @ P.T, B) for zk in z])
-    grid = part(z)
+    (grid,) = part.blocks(z, [slice(None)])
     # zI - T has a condition number up to ~1e6 here (|H| from 0.6 to 2.5e5): 1e-9 is round-off times that
     np.testing.assert_allclose(grid, lu, rtol=1e-9)
     # the same substitutions, in another order

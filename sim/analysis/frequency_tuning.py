@@ -35,11 +35,14 @@ Jacobians and Fréchet derivatives as the margins', contracted with the frequenc
 (`sampled_jitter`), so a gradient costs one evaluation plus a CasADi call per parameter.
 
 In the IPOPT problem each operating point's evaluation computes the tick Jacobians' parameter derivatives
-once (`_jacobian_directions`, shared by the jitter and the margins) and the margins of all the
-requirements' loops in one `margins.margins` call (`_PointMargins`: each loop's margins are the
-loop-at-a-time ones, the other loops closed; a spectral-radius requirement is of the modes these breaks
-see together). A ``band`` restricts every margin quantity to it (`margins.margins`): a maximum on the
-band's edge is at a fixed frequency, and the envelope theorem still gives its derivative.
+once (`_jacobian_directions`, shared by the jitter and the margins; when CasADi proves those derivatives
+independent of the tuned parameters, `_affine_in`, as for block gains of linear laws, once per point for
+the whole run), the tick maps once (the first jitter term's serve the margins, and the margins reuse the
+jitter's Schur split of the transition) and the margins of all the requirements' loops in one
+`margins.margins` call (`_PointMargins`: each loop's margins are the loop-at-a-time ones, the other loops
+closed; a spectral-radius requirement is of the modes these breaks see together; the requirements share
+each parameter's dΦ). A ``band`` restricts every margin quantity to it (`margins.margins`): a maximum on
+the band's edge is at a fixed frequency, and the envelope theorem still gives its derivative.
 """
 
 from __future__ import annotations

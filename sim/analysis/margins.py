@@ -324,10 +324,6 @@ class _Part:
             return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, None, None, None, (R, CQ[sl], QB[:, sl]))
         return _Part(self.T, self.B[:, sl], self.C[sl], self.lam, self.cv[sl], self.vb[:, sl], self.residues[:, sl, sl])
 
-    def __call__(self, z: np.ndarray) -> np.ndarray:
-        """(n_z, p, m): C (zI - T)⁻¹ B at each z."""
-        return self.blocks(z, [slice(None)])[0]
-
     def blocks(self, z: np.ndarray, slices) -> list[np.ndarray]:
         """The diagonal blocks (channels ``sl`` to channels ``sl``, one per slice) of C (zI - T)⁻¹ B at each
         z: what the loop-at-a-time margins need, without the cross terms between loops."""
@@ -342,7 +338,8 @@ class _Part:
             ends = np.cumsum([0, *(a * b for a, b in shapes)])
             return [H[:, ends[k] : ends[k + 1]].reshape(z.size, *shape) for k, shape in enumerate(shapes)]
         # a defective block: (zI - R) is triangular, so X = (zI - R)⁻¹ Qᴴ B is a back substitution, O(n² m) a
-        # point against an LU's O(n³) (a 29-state block at 7261 points: 29 ms; an LU per point, 306 us a point)
+        # point against an LU's O(n³); over a grid row by row for every z at once (UARS's 29-state block at
+        # 7261 points: 29 ms, against 122 ms for a triangular solve at each point)
         R, CQ, QB = self.schur
         n = R.shape[0]
         if z.size < n:  # a few points: LAPACK's solve at each (`at`)
