@@ -17,7 +17,8 @@ the mechanics without the blocks, exact), so that a change of the blocks generat
 
 Translation units (:func:`write_library`), compiled in the background as soon as each is
 written (:class:`ObjectBuilder`):
-  plant       plant_outputs(t, x, u, p) -> (y, xdot) and plant_ode -> xdot through its body: the
+  plant       plant_outputs(t, x, u, p) -> (y, xdot) and plant_ode -> xdot through its body (-O1 with
+              fused multiply-adds: the tick loop's right-hand side, toolchain.HOT_CFLAGS): the
               mechanics in the plant's own states, inputs and parameters (the first of x and p)
   plant_fwd1  fwd1_plant_ode, the ode's forward derivative (the largest unit)
   plant_mass  plant_mass -> M (-O0)
@@ -76,7 +77,14 @@ from csisynth.modelgen.compiler.synthesis import PlantPart, System, synthesise
 from csisynth.modelgen.contract.descriptors import FlexibleBodyDescriptor
 from csisynth.modelgen.contract.errors import CompilerNotFound, ToolchainError
 from csisynth.modelgen.contract.manifest import BuildTiming, CSource, Manifest, ManifestError
-from csisynth.modelgen.contract.toolchain import CFLAGS, COLD_CFLAGS, COLD_FUNCTIONS, TICK_LOOP_CFLAGS
+from csisynth.modelgen.contract.toolchain import (
+    CFLAGS,
+    COLD_CFLAGS,
+    COLD_FUNCTIONS,
+    HOT_CFLAGS,
+    HOT_FUNCTIONS,
+    TICK_LOOP_CFLAGS,
+)
 from csisynth.modelgen.description.spec import Spacecraft
 
 # the etd tick loop and its forward sensitivities, fixed sources linked into every library (compiled
@@ -104,7 +112,7 @@ def fingerprint(craft: Spacecraft) -> str:
     if description.is_file():
         h.update(description.read_bytes())
     _feed_sources(h, craft)
-    h.update(" ".join((*CFLAGS, *COLD_CFLAGS, *COLD_FUNCTIONS)).encode())
+    h.update(" ".join((*CFLAGS, *COLD_CFLAGS, *COLD_FUNCTIONS, *HOT_CFLAGS, *HOT_FUNCTIONS)).encode())
     return h.hexdigest()
 
 
@@ -410,8 +418,11 @@ def write_units(
 
 
 def _cflags(functions: tuple[str, ...]) -> tuple[str, ...]:
-    """The flags of a unit defining ``functions`` (:mod:`csisynth.modelgen.contract.toolchain`)."""
-    return COLD_CFLAGS if all(name in COLD_FUNCTIONS for name in functions) else CFLAGS
+    """The flags of a unit defining ``functions`` (:mod:`csisynth.modelgen.contract.toolchain`): cold
+    (the mass matrix), hot (the plant's outputs and ode) or the others'."""
+    if all(name in COLD_FUNCTIONS for name in functions):
+        return COLD_CFLAGS
+    return HOT_CFLAGS if all(name in HOT_FUNCTIONS for name in functions) else CFLAGS
 
 
 def xdot_through_outputs(ode: ca.Function, outputs: ca.Function) -> ca.Function:

@@ -194,7 +194,14 @@ def environment() -> str:
         origin = None if spec is None else spec.origin
         st = os.stat(origin) if origin else None
         packages.append((name, origin, st and (st.st_size, st.st_mtime_ns)))
-    flags = (toolchain.CFLAGS, toolchain.COLD_CFLAGS, toolchain.COLD_FUNCTIONS, toolchain.TICK_LOOP_CFLAGS)
+    flags = (
+        toolchain.CFLAGS,
+        toolchain.COLD_CFLAGS,
+        toolchain.COLD_FUNCTIONS,
+        toolchain.HOT_CFLAGS,
+        toolchain.HOT_FUNCTIONS,
+        toolchain.TICK_LOOP_CFLAGS,
+    )
     return hashlib.sha256(repr((sys.version, sys.prefix, packages, flags)).encode()).hexdigest()
 
 
