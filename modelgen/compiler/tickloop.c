@@ -121,6 +121,23 @@ VECTOR_CLONES static void add_matvec3(int n, const double *restrict A, const dou
     }
 }
 
+/* y += A v for a column-major rows x cols A, four columns a pass over y (the pulse table's Taylor
+ * sums: 25 columns of 110, 0.27 against 0.52-0.63 us for 25 passes of one column, measured) */
+VECTOR_CLONES static void add_columns(int rows, int cols, const double *restrict A, const double *restrict v,
+                                      double *restrict y) {
+    int j = 0;
+    for (; j + 4 <= cols; j += 4) {
+        const double v0 = v[j], v1 = v[j + 1], v2 = v[j + 2], v3 = v[j + 3];
+        const double *restrict a = A + (size_t)j * rows, *restrict b = a + rows, *restrict c = b + rows,
+                               *restrict d = c + rows;
+        for (int i = 0; i < rows; ++i) y[i] += a[i] * v0 + b[i] * v1 + c[i] * v2 + d[i] * v3;
+    }
+    for (; j < cols; ++j) {
+        const double vj = v[j], *restrict a = A + (size_t)j * rows;
+        for (int i = 0; i < rows; ++i) y[i] += a[i] * vj;
+    }
+}
+
 typedef struct {
     const double **arg;
     double **res;
@@ -224,7 +241,7 @@ static int pulse_edge_at(const pulses *P, const double *zd, double t, double wid
 }
 
 /* out += c g_s(sigma), 0 <= sigma <= the step */
-static void pulse_add_g(const pulses *P, int nx, int s, double sigma, double c, double *out) {
+static void pulse_add_g(const pulses *P, int nx, int s, double sigma, double c, double *restrict out) {
     int i = (int)(sigma / P->hq);
     if (i > P->Qp) i = P->Qp;
     if (i < 0) i = 0;
@@ -237,11 +254,7 @@ static void pulse_add_g(const pulses *P, int nx, int s, double sigma, double c, 
         term *= delta / (k + 1);
         w[k + 1] = term; /* c delta^(k+1) / (k+1)! */
     }
-    for (int k = 0; k <= P->m; ++k) {
-        const double wk = w[k], *restrict vk = v + (size_t)k * nx;
-        if (wk != 0.0)
-            for (int e = 0; e < nx; ++e) out[e] += wk * vk[e];
-    }
+    add_columns(nx, delta == 0.0 ? 1 : P->m + 1, v, w, out); /* at a table point: its value alone */
 }
 
 /* I = the pulses' integral over [t, t + h] (zero if none runs), h = jq h_full / q; returns 1 if a stepper pulse edge
@@ -279,7 +292,7 @@ static int pulse_integral(const pulses *P, int nx, const double *zd, double t, d
 }
 
 /* ETD2RK step of x from t with f0 = f(t, x) (smooth part): matrices M = (P1, R, P2) of its length h; with the
- * pulses' integral I over the step (NULL: none), a = x + P1 f0 + I and
+ * pulses' integral I over the step (NULL: none), a = x + P1 f0 + I (overwritten) and
  * x <- x + R f0 + P2 f(t + h, a) + I - P2 A I, P2 A = P1 / h - 1 */
 static int rk_step(const double *M, int nx, double t, double h, double *x, const double *f0, double *a, double *f1,
                    double *pa, workspace *ws, long *calls, const pulses *P, const double *zd, const double *I) {
@@ -294,14 +307,14 @@ static int rk_step(const double *M, int nx, double t, double h, double *x, const
     ++calls[1];
     if (call(ode, ws, arg, 5, f1, NULL)) return 1;
     if (forced(P)) pulse_smooth(P, nx, zd, t1, f1);
-    add_matvec2(nx, M + nn, f0, M + 2 * nn, f1, x);
-    if (I) {
-        for (int e = 0; e < nx; ++e) x[e] += 2.0 * I[e];
-        const double *P1 = M;
-        for (int j = 0; j < nx; ++j) {
-            const double c = -I[j] / h, *restrict col = P1 + (size_t)j * nx;
-            for (int e = 0; e < nx; ++e) x[e] += col[e] * c;
+    if (I) { /* the stage a is done with: it takes -I / h, for P2 A I = P1 I / h - I in the same pass */
+        for (int e = 0; e < nx; ++e) {
+            x[e] += 2.0 * I[e];
+            a[e] = -I[e] / h;
         }
+        add_matvec3(nx, M + nn, f0, M + 2 * nn, f1, M, a, x);
+    } else {
+        add_matvec2(nx, M + nn, f0, M + 2 * nn, f1, x);
     }
     return 0;
 }
