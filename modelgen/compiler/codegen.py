@@ -567,9 +567,9 @@ def write_library(
     else:
         plant = {f.name(): f for f in plant_functions(system.t, system.plant)}
         through = xdot_through_outputs(plant["plant_ode"], plant["plant_outputs"])
-        units = {  # the slowest to compile first
-            "plant_fwd1": [plant["fwd1_plant_ode"]],
+        units = {  # the slowest to compile first (UARS: 5.5, 3.2 and 0.6 s of CPU)
             "plant": [plant["plant_outputs"], through],
+            "plant_fwd1": [plant["fwd1_plant_ode"]],
             "plant_mass": [plant["plant_mass"]],
         }
         sources = write_units(units, target, prefix, written)

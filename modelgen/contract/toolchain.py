@@ -71,7 +71,9 @@ COLD_FUNCTIONS = ("mass_matrix", "plant_mass")
 # without), which takes the UARS plant's body from 51.4 k to 39.6 k instructions (7.7 k vfmadd, 3.4 k
 # vfnmadd). Measured with gcc 12 on a loaded 2-core machine, alternated: 5.4 against 1.6-2.2 s of CPU to
 # compile; the 700 s of mls-scan (bench row A3) 0.266-0.326 s of CPU (median 0.276) against 0.287-0.395
-# (median 0.309). Plain -O1 gives no FMA and no gain (7.4-8.2 against 7.6-8.3 us per call).
+# (median 0.309). Plain -O1 gives no FMA and no gain (7.4-8.2 against 7.6-8.3 us per call). The price is
+# in `generate` from clean, where the plant's unit becomes the last to finish: 22.6 and 25.0 against
+# 19.6 and 20.0 s of wall under a load of 3 (HOT_FUNCTIONS empty takes the -Og build back).
 # -fno-semantic-interposition lets gcc inline CasADi's exported helpers (casadi_sq, fmin, fmax, fabs:
 # 266 calls a evaluation on UARS, 2.6 % of the body's samples in a profile) as the library binds
 # them to itself anyway (-Bsymbolic at the link).
