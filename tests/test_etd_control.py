@@ -4,7 +4,6 @@ tick grid, the Jacobian made again where the state moved far from the start's.""
 from __future__ import annotations
 
 import logging
-from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -113,15 +112,6 @@ def test_phi_table_agrees_with_the_augmented_matrix_exponential():
         for k, got in enumerate(table.phi(j), start=1):
             ref = E[:n, k * n : (k + 1) * n] / a ** (k - 1)
             assert np.max(np.abs(got - ref)) <= 1e-11 * np.max(np.abs(ref)), (j, k)
-
-
-def test_auto_falls_back_for_an_analog_delay_and_says_why():
-    """An analog delay's interpolated output kinks inside every tick, where etd is not told:
-    auto takes CVODES Adams and names the block in one line."""
-    plant = SimpleNamespace(blocks=[SimpleNamespace(name="late", kind="analog_delay")], library=None)
-    settings, why = IntegratorSettings().resolve(plant)
-    assert settings.method == "adams"
-    assert "analog delay block late" in why and "\n" not in why
 
 
 def test_etd_splits_its_steps_where_the_state_crosses_a_saturation(compile_plant, monkeypatch, caplog):
@@ -249,7 +239,7 @@ def test_etd_control_keeps_its_history_across_a_controller_update(compile_plant)
     history as the jump of the rest instead of restarting it. At reltol 1e-9 the roll rate stays
     within 1e-9 rad/s of CVODES at 1e-12 (measured 9e-11) with about one right-hand side a step and
     two a tick (measured 978 for 632 steps over 156 ticks); restarting at every update, the
-    checked restarts would take some 20 more a tick."""
+    restart's two ETD2RK steps would take two more a tick at the least."""
     pid = Block("pi", "pid", 0.128, ("bus.attitude[0]",), ("bus.torque[0]",), {"kp": -4.0, "ki": -0.2})
     plant = compile_plant(_craft("pi_roll", [pid], with_arm=False))
     x0 = plant.states.vector({"bus.rate": [0.01, 0.0, 0.0]})
@@ -262,3 +252,66 @@ def test_etd_control_keeps_its_history_across_a_controller_update(compile_plant)
     err = np.max(np.abs(got.signal("bus.rate")[:, 0] - ref.signal("bus.rate")[:, 0]))
     assert err < 1e-9, err
     assert stepper.rhs_calls < 2 * stepper.etd_stats["steps"], (stepper.rhs_calls, stepper.etd_stats)
+
+
+def test_etd_control_keeps_its_history_across_a_longer_step(tmp_path):
+    """A damped 3-Hz oscillator forced by 1 + t + t^2 / 2: ETD3 integrates a forcing quadratic in time
+    exactly (the linear part is the Jacobian), so once the run start's ETD2RK restart has decayed
+    (damping 0.7: by e^-13 a second) the steps are exact to round-off. The control's longer steps
+    (each doubling takes every other step of the six-step history) keep that: measured 4e-17 off
+    the reference after three doublings, where restarting the history at each leaves the ETD2RK
+    restarts' 1e-6 (relative: 1e-4)."""
+    w, damping = 2 * np.pi * 3.0, 0.7
+    A = np.array([[0.0, 1.0], [-(w**2), -2 * damping * w]])
+    h, x0 = 0.1, np.array([0.01, 0.0])
+    library = _etd_library(A, lambda t, x, zd: ca.vertcat(0, 1 + t + t**2 / 2), tmp_path)
+    plan = ((8, 10), (4, 2), (2, 2), (1, 2))  # (steps per tick, ticks): three doublings of the step
+    duration = h * sum(ticks for _, ticks in plan)
+    ref = solve_ivp(
+        lambda t, x: A @ x + [0.0, 1 + t + t**2 / 2], (0, duration), x0, method="DOP853", rtol=1e-13, atol=1e-15
+    ).y[:, -1]
+    errors = {}
+    for restart in (False, True):
+        loop = exponential.TickLoop(library, (2, 0, 0, 0, 2), h)
+        control = exponential.ErrorControl(1e3, 1e3, lambda t, x, zd: A, fewest=1, most=64)  # the steps as planned
+        loop.set_step(A, np.zeros(0, dtype=bool), 1, 8, control=control)
+        history, x, k = loop.new_history(), x0, 0
+        for steps, ticks in plan:
+            loop._use(steps)
+            if restart:
+                history[0] = 0
+            x, *_ = loop.run(x, np.zeros(0), k, ticks, [], [], history)
+            k += ticks
+        errors[restart] = np.max(np.abs(x - ref))
+    scale = np.max(np.abs(ref))
+    assert errors[False] < 1e-13 * scale, errors  # round-off of some 100 steps
+    assert errors[True] > 1e-6 * scale, errors
+
+
+def test_etd_control_takes_a_tick_with_two_restarts_again_once(tmp_path):
+    """Two restarts of the history in one tick: at its start (no forcing yet: the restart's estimate is zero,
+    which lets the restarts take fewer substeps) and at a kink where the forcing 10 (t - t2)^2 starts (its
+    ETD2RK error over 1e-6 with one substep, below with two). The tick is taken again once, with two substeps;
+    the fewer substeps the first restart allows come from the next tick on, so that the first restart cannot
+    halve them again inside the tick (it did: the tick was then taken again for ever). ETD3 integrates the
+    quadratic exactly, so the error left is the restart's: within the tolerance (measured 5.7e-7)."""
+    w, damping, c = 2 * np.pi, 0.7, 10.0
+    A = np.array([[0.0, 1.0], [-(w**2), -2 * damping * w]])
+    h, t2 = 0.01, 0.03  # eight steps a tick; the kink on the fourth step's start
+    library = _etd_library(A, lambda t, x, zd: ca.vertcat(0, c * ca.fmax(t - t2, 0) ** 2), tmp_path)
+    loop = exponential.TickLoop(library, (2, 0, 0, 0, 2), 8 * h)
+    loop.set_step(A, np.zeros(0, dtype=bool), 1, 8, control=exponential.ErrorControl(1e-6, 1e-6, lambda *_: A, 8, 8))
+    history = loop.new_history()
+    x, *_ = loop.run(np.zeros(2), np.zeros(0), 0, 1, [], [], history, kinks=[t2])
+    assert loop.stats["rejected"] == 1, loop.stats  # taken again once, by the loop itself
+    assert history[2] == 1, history[:3]  # the restarts of the next tick take one substep again
+    ref = solve_ivp(
+        lambda t, y: A @ y + [0.0, c * max(t - t2, 0.0) ** 2],
+        (0, 8 * h),
+        [0.0, 0.0],
+        "DOP853",
+        rtol=1e-13,
+        atol=1e-16,
+        max_step=1e-3,
+    ).y[:, -1]
+    assert np.max(np.abs(x - ref)) < 1e-6, (x, ref)

@@ -71,6 +71,7 @@ from csisynth.runtime.exponential import (
     cycloid_factors,
     cycloid_integrals,
     kink_plan,
+    split_lengths,
 )
 from csisynth.runtime.plant import Plant, PlantError
 
@@ -125,7 +126,7 @@ class _Functions:
         out[3][:, 0], out[4][:, 0], out[7][:] = u, p, dp
 
 
-SENSITIVITY_LOOP_VERSION = 1  # csisynth_etd_sensitivity_version() of modelgen/compiler/sensloop.c
+SENSITIVITY_LOOP_VERSION = 2  # csisynth_etd_sensitivity_version() of modelgen/compiler/sensloop.c
 
 
 def _fields(kind, names: str) -> list[tuple]:
@@ -226,11 +227,9 @@ class EtdSensitivity:
 
     # ---- the step matrices ----------------------------------------------------------------
     def _ensure_splits(self, plan: np.ndarray) -> None:
-        """The matrices and cycloid integrals of the split steps of a plan (both parts of each) in the
+        """The matrices and cycloid integrals of the split steps of a plan (every piece of each) in the
         loop's arrays: the values', then the derivatives' (:meth:`_derivatives`)."""
-        Q = KINK_RESOLUTION
-        split = np.unique(plan[plan > 0])
-        for j in np.union1d(split, Q - split):
+        for j in split_lengths(plan):
             if self._have_split[j]:
                 continue
             self._mats.ensure_substeps([j])
@@ -263,6 +262,7 @@ class EtdSensitivity:
         n = self._n = plant.states.size
         nf = len(self._cols)
         self._held, switches = runtime.ode_structure(plant, u, p)  # the run's own rule and switches
+        self._restarting = self._held & ~runtime.delay_samples(plant)  # held inputs whose change restarts (the run's)
         self._crossings = runtime.SwitchCrossings(switches)
         self._m, self._steps = s.log_substeps, s.etd_steps(plant)
         self._h = plant.base_tick / (self._m * self._steps)
@@ -397,7 +397,7 @@ class EtdSensitivity:
         for k0 in range(0, n_ticks, self.settings.chunk_ticks):  # the kink plans as the run's chunks take them
             n_chunk = min(self.settings.chunk_ticks, n_ticks - k0)
             # the drivers in closed form split the steps at their pulses' ends (edges), restarting nothing
-            kinks = runtime.pulse_kinks(plant, p, k0 * dt, (k0 + n_chunk) * dt, exclude=self._driver_index)
+            kinks = runtime.scheduled_kinks(plant, p, self._held, k0 * dt, (k0 + n_chunk) * dt, self._driver_index)
             self._chunk_runs(p, k0 * dt, (k0 + n_chunk) * dt)
             edges, located = np.r_[self._runs[1], self._runs[2]], []
             while True:  # again from the chunk's start with each crossing of a switch found as a kink (Stepper._chunk)
@@ -445,7 +445,7 @@ class EtdSensitivity:
             up[0][0, 0], up[1][0, 0], up[2][:, 0], up[3][:, 0], up[6][:], up[7][:] = tk, tick, X[0], zd, X[1:].T, Szt.T
             fn.update()
             z_new, Szt = fn.update.res[0][:, 0].copy(), np.ascontiguousarray(fn.update.res[1].T)
-            if np.any(self._held & (z_new != zd)):
+            if np.any(self._restarting & (z_new != zd)):
                 level.value = 0
             zd = zd_log[i] = z_new
             self._hold(zd)
