@@ -339,8 +339,9 @@ def test_csi_tune_bad_environments_are_one_line_exit_2(uars_plant, capsys, tmp_p
     assert "INPUT=FREQUENCY_HZ:AMPLITUDE" in capsys.readouterr().err
     assert main([*base, "--domain", "frequency", "--line", "nowhere.torque=0.5:1"]) == 2
     assert "nowhere" in capsys.readouterr().err
-    assert main([*base, "--require", "disk_margin@acs.output[1]>=0.5"]) == 2
-    assert "need --domain frequency" in capsys.readouterr().err
+    for flag in (["--require", "disk_margin@acs.output[1]>=0.5"], ["--quantisation"]):
+        assert main([*base, *flag]) == 2
+        assert "need --domain frequency" in capsys.readouterr().err
 
 
 def test_gain_and_phase_margin_gradients_at_interior_crossings_on_uars(uars_plant):
@@ -395,14 +396,18 @@ def test_robust_tuning_minimises_the_worst_point_and_meets_requirements_at_each(
     assert got.tuning.objective_tuned >= alone.tuning.objective_tuned * (1 - 1e-6)
 
 
-def test_csi_tune_takes_the_descriptions_environment_by_default(uars_plant, capsys):
+@pytest.mark.parametrize("quantisation", [False, True])
+def test_csi_tune_takes_the_descriptions_environment_by_default(uars_plant, capsys, quantisation):
     """Without --psd and --line, `csi tune --domain frequency` tunes against the description's
     [[environment]] (UARS: the MLS scan's lines): its starting objective is the sampled-loop RPE under
-    that environment, evaluated here (`sampled_jitter`), and --band reaches the margins it prints."""
+    that environment, evaluated here (`sampled_jitter`), and --band reaches the margins it prints. The
+    surrogates' line says the fine sensor's quantisation noise is left out, or with --quantisation that it
+    is in the environment (at the nominal state, night, the fine-track loop is open: it reaches no loop and
+    the objective is the same)."""
     argv = ["tune", "all-payloads", "--generated", str(GENERATED), "--quiet", "--domain", "frequency"]
     argv += ["--signal", "haloe.los_angle[1]", "--tune", "acs.gain[4]=45:750", "--max-iter", "1"]
     argv += ["--duration", "3", "--band", "0.001:", "--require", "disk_margin@acs.output[1]>=0.6646"]
-    assert main(argv) == 0
+    assert main([*argv, *(["--quantisation"] if quantisation else [])]) == 0
     out = capsys.readouterr().out
     op = linear.OperatingPoint.nominal(uars_plant)
     want = ft.sampled_jitter(
@@ -411,8 +416,9 @@ def test_csi_tune_takes_the_descriptions_environment_by_default(uars_plant, caps
     start = float(out.split("(sampled loop, environment) ")[1].split(" ->")[0])
     assert start == pytest.approx(want, rel=1e-5)  # printed to 6 significant digits
     assert "margins over the band 0.001 to 3.906 Hz" in out and "EXCLUDED" in out
-    # the fine sensor's quantisation noise is in the environment (at night it reaches no loop), and said so
-    assert "haloe_fine_sensor: unit gain, its quantisation white noise of variance q²/12 = 5.01e-10" in out
+    noise = "haloe_fine_sensor: unit gain, its quantisation white noise of variance q²/12 = 5.01e-10 in the environment"
+    left_out = "haloe_fine_sensor: unit gain (the quantisation, of variance q²/12, left out)"
+    assert (noise in out, left_out in out) == (quantisation, not quantisation)
 
 
 def test_margin_gradients_inside_a_band_equal_central_differences(pd_plant):

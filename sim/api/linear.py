@@ -430,7 +430,7 @@ def tune_frequency(
     band: tuple[float, float] | None = None,
     result: str | Path | Result | None = None,
     time: float | None = None,
-    quantisation: bool = True,
+    quantisation: bool = False,
 ) -> FrequencyTuning:
     """Tune parameters (block gains, ...) to minimise a jitter metric of the sampled closed loop under a
     disturbance environment, subject to margin requirements: IPOPT on exact gradients
@@ -475,8 +475,9 @@ def tune_frequency(
         Linearise at the state of a simulation result at ``time`` s (`operating_point`), every operating
         point's overrides on top of it; default the nominal state.
     quantisation : bool
-        Add the quantisers' quantisation noise (white, q²/12 at their rate: `environment` module doc) to
-        the environment (default); False leaves it out (any the environment had too).
+        True: add the quantisers' quantisation noise (white, q²/12 at their rate: `environment` module doc)
+        to the environment. False (default): the environment as given, without it unless it has it
+        (`Environment.with_quantisation`).
 
     Returns
     -------
@@ -512,7 +513,8 @@ def tune_frequency(
     if not any(r.quantity == "spectral_radius" for r in reqs):
         # stay stable: the dominant mode in the loops at most halfway from the start to the unit circle
         reqs.append(ft.Requirement(start.loops[0].loop, "spectral_radius", (1.0 + max(radii)) / 2))
-    environment = environment.with_quantisation(plant, op) if quantisation else replace(environment, quantisation=())
+    if quantisation:
+        environment = environment.with_quantisation(plant, op)
     term = ft.EnvironmentTerm(signal, environment, weight)
     ft.sampled_jitter(plant, op, signal, environment, weight)  # names and the environment's inputs, checked once
     bounds = [(b.label, b.lower, b.upper) for b in parsed]

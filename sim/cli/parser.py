@@ -451,11 +451,10 @@ def _time_domain_commands(sub) -> None:
         "without --psd and --line: the description's [[environment]] tables)",
     )
     p.add_argument(
-        "--no-quantisation",
-        dest="quantisation",
-        action="store_false",
-        help="--domain frequency: leave the quantisers' quantisation noise (white, q²/12 at their rate, at their "
-        "outputs) out of the environment (default: in it)",
+        "--quantisation",
+        action="store_true",
+        help="--domain frequency: add the quantisers' quantisation noise (white, q²/12 at their rate, at their "
+        "outputs) to the environment (default: left out, a quantiser unit gain)",
     )
 
     p = add_command(

@@ -47,8 +47,8 @@ def cmd_tune(args) -> int:
     plant = models.generate(args.model, args.generated, log=say(args))
     if args.domain == "frequency":
         return _frequency(args, plant)
-    if args.require or args.psd or args.line or args.at or args.band or not args.quantisation:
-        raise UsageError("--require, --psd, --line, --at, --band and --no-quantisation need --domain frequency")
+    if args.require or args.psd or args.line or args.at or args.band or args.quantisation:
+        raise UsageError("--require, --psd, --line, --at, --band and --quantisation need --domain frequency")
     result = metrics.tune(
         plant,
         args.scenario,
