@@ -32,17 +32,11 @@ print("whole band, before:")
 print(study.whole_band_initial.format())
 print("whole band, after:")
 print(study.whole_band_tuned.format())
-print("HALOE's sun error (haloe.sun[2]), 2-s RPE before -> after, arcsec:")
-for name, check in tuning.verify(plant, study).items():
-    for label, (before, after) in [
-        ("frequency domain, lines and quantisation noise", check.frequency),
-        ("frequency domain, lines alone", check.frequency_lines),
-        ("time domain", check.time),
-        ("time domain, fine sensor unquantised", check.time_unquantised),
-        ("time domain, the MLS scan's (line of sight)", check.time_scan),
-        ("time domain, the mean sun error (the loop's lag)", check.time_lag),
-    ]:
-        print(f"  {name}, {label:48s} {before * ARCSEC_PER_RAD:.4g} -> {after * ARCSEC_PER_RAD:.4g}")
+for name, (scan0, scan1, whole0, whole1) in tuning.verify(plant, study).items():
+    print(
+        f"time domain, {name}: the MLS scan's rpe {scan0 * ARCSEC_PER_RAD:.4g} -> {scan1 * ARCSEC_PER_RAD:.4g} arcsec, "
+        f"the whole window's {whole0 * ARCSEC_PER_RAD:.4g} -> {whole1 * ARCSEC_PER_RAD:.4g} arcsec"
+    )
 figures = tuning.jitter_figures(plant, study)
 for name, (before, after) in figures.items():
     print(f"{name:20s} rpe {before * ARCSEC_PER_RAD:.4g} -> {after * ARCSEC_PER_RAD:.4g} arcsec")

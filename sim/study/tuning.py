@@ -31,10 +31,10 @@ The choices, as a spacecraft control engineer makes them (README, "The UARS tuni
   harmonic lines (`mls_scan_lines`), declared in the UARS description's ``[[environment]]``. The array
   drive's step rate (6.9 Hz) and HRDI's stepper pulses lie above it, where the sampled loop does not act
   (their flexible response is `JitterTerm`'s, not tuned here); the HGA and SSPP programs are slow slews,
-  not jitter. And the fine sensor's quantisation as white noise of variance q²/12 at its rate
-  (`csisynth.analysis.environment`), which `tune_frequency` adds by default: 70 times the lines in HALOE's
-  RPE, it decides the tuning. The elevation stepper's whole steps are not in it (white at the tick they
-  would be twice the time domain's whole error: README); `verify` shows what the time domain makes of it.
+  not jitter. The fine sensor's quantisation as white noise of variance q²/12 at its rate
+  (`csisynth.analysis.environment`) is not in it; ``run(plant, quantisation=True)`` adds it, a variant
+  the time domain does not confirm for HALOE's sensor, which the loop holds within two steps (README).
+  `verify` shows what the unit gain leaves out.
 """
 
 from __future__ import annotations
@@ -62,14 +62,9 @@ VERIFY_SCENARIO = "all-payloads"
 VERIFY_OVERRIDES = [f"{b}.enabled=false" for b in ("sad_drive", "sspp_drive", "hga_track", "hrdi_elevation")]
 TRACK_TIME = 115.0  # s: HALOE tracks the sun at sunrise (rise_track from 98 s to 141 s): the operating point
 # the time-domain check: HALOE tracking through the MLS scan's second cycle of forward steps (from 65.5 s),
-# before its rewind pulses at 123.5 and 126.5 s (not lines here), from 12 s after rise_track starts (98 s):
-# three time constants of a fine-track loop at its lowest gain (0.5 /s) have settled its acquisition
-VERIFY_WINDOW = (110.0, 120.8)  # s
+# before its rewind pulses at 123.5 and 126.5 s (not lines here)
+VERIFY_WINDOW = (100.0, 120.8)  # s
 SIGNAL = "haloe.los_angle[1]"  # rad: HALOE's pitch-axis line of sight (its elevation, the limb-scan axis)
-# rad: the sun's elevation off HALOE's boresight, what the fine sensor reads: in the linear model the same
-# motion as SIGNAL's (the sun fixed), in the time domain the line of sight's error from the sun it tracks
-SUN_ERROR = "haloe.sun[2]"
-FINE_SENSOR_STEP = 7.7570e-5  # rad (16 arcsec), haloe_fine_sensor.step
 BAND_HZ = (1e-3, math.inf)
 DISK_6DB = 0.6646  # balanced disk α: 20 log10((1 + α/2)/(1 - α/2)) = 6.0 dB, 2 atan(α/2) = 36.8 deg
 WHEELS = ("acs.output[0]", "acs.output[1]", "acs.output[2]")
@@ -155,9 +150,9 @@ class Study:
         return replace(op, p=self.tuning.tuned_vector(plant)) if tuned else op
 
 
-def run(plant: Plant, max_iter: int = 40, quantisation: bool = True) -> Study:
+def run(plant: Plant, max_iter: int = 40, quantisation: bool = False) -> Study:
     """The study (module doc): the tuning and its margins (`verify` checks it in the time domain);
-    ``quantisation`` False leaves the fine sensor's quantisation noise out of the objective."""
+    ``quantisation`` True adds the fine sensor's quantisation noise to the objective's environment."""
     track = track_state(plant)
     tuning = linear_api.tune_frequency(
         plant,
@@ -186,88 +181,58 @@ def run(plant: Plant, max_iter: int = 40, quantisation: bool = True) -> Study:
     )
 
 
-def _environment_at(plant: Plant, op: linear.OperatingPoint, quantisation: bool = True) -> env.Environment:
-    """The study's environment at ``op``, with the fine sensor's quantisation noise (or not)."""
-    return environment().with_quantisation(plant, op) if quantisation else environment()
-
-
 def jitter_figures(plant: Plant, study: Study) -> dict[str, tuple[float, float]]:
     """HALOE's 2-s RPE (rad) of the sampled loop before and after: at each array angle under the whole
-    environment (the MLS scan's lines and the fine sensor's quantisation noise), at 0 deg under each line
-    alone and under the quantisation noise alone ({label: (before, after)})."""
+    environment (the lines, and the quantisation noise if the study had it), and at 0 deg under each line
+    alone ({label: (before, after)})."""
     weight = jitter.Weight("rpe", window=2.0)
+    whole = replace(environment(), quantisation=study.tuning.quantisation)
     out = {}
     for angle, sets in zip(ARRAY_ANGLES_DEG, operating_points()):
         out[f"array {angle:g} deg"] = tuple(
-            ft.sampled_jitter(plant, o, SIGNAL, _environment_at(plant, o), weight).value
-            for o in (study.point(plant, sets, tuned) for tuned in (False, True))
+            ft.sampled_jitter(plant, study.point(plant, sets, tuned), SIGNAL, whole, weight).value
+            for tuned in (False, True)
         )
     points = [study.point(plant, operating_points()[0], tuned) for tuned in (False, True)]
-    for line in environment().lines:
+    for line in whole.lines:
         alone = env.Environment(lines=(line,))
         out[f"MLS {line.frequency:.3g} Hz"] = tuple(
             ft.sampled_jitter(plant, o, SIGNAL, alone, weight).value for o in points
         )
-    out["fine sensor q²/12"] = tuple(
-        ft.sampled_jitter(
-            plant, o, SIGNAL, env.Environment(quantisation=env.quantisation_noise(plant, o)), weight
-        ).value
-        for o in points
-    )
     return out
 
 
-def _signals(plant: Plant, sets: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t, HALOE's line of sight `SIGNAL`, its sun error `SUN_ERROR`, rad) over `VERIFY_WINDOW` of
-    `VERIFY_SCENARIO` with ``sets``."""
+def _los(plant: Plant, sets: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(t, HALOE's line of sight `SIGNAL`, rad) over `VERIFY_WINDOW` of `VERIFY_SCENARIO` with ``sets``."""
     sc = models.scenario(VERIFY_SCENARIO, None, [*VERIFY_OVERRIDES, *sets], VERIFY_WINDOW[1])
     x0, u, p = trajectory_sensitivity.scenario_start(plant, sc, "rpe_rms", 2.0, None)
     row = trajectory_sensitivity.signal_row(plant, SIGNAL, x0, plant.discrete.nominal(), u, p)
     run = models.simulate(plant, sc)
     keep = run.time >= VERIFY_WINDOW[0]
-    return run.time[keep], run.y[keep] @ row, run.y[keep, plant.outputs.scalar_index(SUN_ERROR)]
+    return run.time[keep], run.y[keep] @ row
 
 
-@dataclass(frozen=True)
-class Check:
-    """HALOE's 2-s RPE (rad) at one array angle, before and after (each a pair): in the frequency domain
-    the sampled loop's sun error `SUN_ERROR` under the study's environment (the scan's lines and the fine
-    sensor's quantisation noise) and under the lines alone; in the time domain over `VERIFY_WINDOW` the
-    sun error as simulated, the same with the fine sensor's step 1e-6 of its own (its quantisation
-    gone: what is left is the stepper's whole steps and the scan), the scan's jitter of the line of
-    sight (the difference of the runs with and without the scan), and the mean sun error (the loop's lag
-    behind the sun's elevation rate, which no RPE sees)."""
-
-    frequency: tuple[float, float]
-    frequency_lines: tuple[float, float]
-    time: tuple[float, float]
-    time_unquantised: tuple[float, float]
-    time_scan: tuple[float, float]
-    time_lag: tuple[float, float]
-
-
-def verify(plant: Plant, study: Study) -> dict[str, Check]:
-    """The tuning checked in the time domain at the array angles 0 and 90 deg (`Check`): `VERIFY_SCENARIO`
-    (the MLS scan, HALOE and the attitude loops, the other payloads off) simulated before and after, over
-    `VERIFY_WINDOW` (HALOE tracking the sun). The time domain runs the exact laws: the fine sensor rounds
-    to its 16-arcsec steps and the elevation stepper moves in whole steps, which the linear model takes as
-    the unit gain with the quantisation's white noise and as the mean rate (README)."""
-    weight = jitter.Weight("rpe", window=2.0)
+def verify(plant: Plant, study: Study) -> dict[str, tuple[float, float, float, float]]:
+    """The tuning checked in the time domain, at the array angles 0 and 90 deg: `VERIFY_SCENARIO` (the MLS
+    scan, HALOE and the attitude loops, the other payloads off) simulated with and without the scan (its
+    ``mls_scan.axis0.scale`` 0), before and after, over `VERIFY_WINDOW` (HALOE tracking the sun). The scan's
+    jitter is the RPE (2 s) of the difference of the two lines of sight (the real kinematic steps, the
+    sensor's quantisation and the stepper's pulses: the difference is the scan's response as far as the
+    pulse trains of the two runs agree); the whole window's RPE includes HALOE's tracking and its pulses.
+    Returns {label: (scan RPE before, after, whole-window RPE before, after)}, rad."""
+    weight_window = 2.0
     tuned = [f"{lab}={v!r}" for lab, v in zip(study.tuning.tuning.labels, study.tuning.tuning.tuned)]
-    fine = [f"haloe_fine_sensor.step={FINE_SENSOR_STEP * 1e-6!r}"]
     out = {}
     for angle, sets in list(zip(ARRAY_ANGLES_DEG, operating_points()))[:2]:
-        rows = {k: [] for k in ("frequency", "frequency_lines", "time", "time_unquantised", "time_scan", "time_lag")}
-        for is_tuned, gains in ((False, []), (True, tuned)):
-            o = study.point(plant, sets, is_tuned)
-            rows["frequency"].append(ft.sampled_jitter(plant, o, SUN_ERROR, _environment_at(plant, o), weight).value)
-            rows["frequency_lines"].append(ft.sampled_jitter(plant, o, SUN_ERROR, environment(), weight).value)
-            t, los, sun = _signals(plant, [*sets, *gains])
-            _, quiet, _ = _signals(plant, [*sets, *gains, "mls_scan.axis0.scale=0"])
-            _, _, smooth = _signals(plant, [*sets, *gains, *fine])
-            rows["time"].append(jitter.report(t, sun, 2.0).rpe_rms)
-            rows["time_unquantised"].append(jitter.report(t, smooth, 2.0).rpe_rms)
-            rows["time_scan"].append(jitter.report(t, los - quiet, 2.0).rpe_rms)
-            rows["time_lag"].append(float(np.mean(sun)))
-        out[f"array {angle:g} deg"] = Check(**{k: tuple(v) for k, v in rows.items()})
+        row = []
+        for gains in ([], tuned):
+            t, y = _los(plant, [*sets, *gains])
+            _, quiet = _los(plant, [*sets, *gains, "mls_scan.axis0.scale=0"])
+            row.append(
+                (
+                    jitter.report(t, y - quiet, weight_window, None).rpe_rms,
+                    jitter.report(t, y, weight_window, None).rpe_rms,
+                )
+            )
+        out[f"array {angle:g} deg"] = (row[0][0], row[1][0], row[0][1], row[1][1])
     return out
