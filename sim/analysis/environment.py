@@ -26,10 +26,13 @@ that leaves out, as a pointing engineer models it, is white noise sampled at the
 error, uniform in ±q/2, of variance q²/12 (input units²), white over the Nyquist band of its rate
 (one-sided density q²/12 x 2T up to 1/(2T)), added at its output; under the unit gain that is the same
 as at its reading (`sensed_update`'s perturbation), so the blocks that read it in the same tick see it
-too. A stepper's whole steps are not modelled so (README, the UARS tuning study: white at its rate, its
+too. A stepper's whole steps are not modelled so (README, linear surrogates: white at its rate, its
 error would be twice what the time domain shows on HALOE's elevation, whose pulses come at 1.6 a tick).
 It enters the sampled closed loop (`csisynth.analysis.frequency_tuning.sampled_jitter`) as further
-disturbance inputs, mutually uncorrelated and uncorrelated with the environment's.
+disturbance inputs, mutually uncorrelated and uncorrelated with the environment's. It is opt-in
+(`Environment.with_quantisation`; ``quantisation=True`` of `csisynth.api.linear.tune_frequency`): the
+white model needs a quantiser input that spans many steps, which HALOE's fine sensor, held within two
+by its loop, does not (README, the UARS tuning study).
 """
 
 from __future__ import annotations
