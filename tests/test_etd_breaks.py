@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 from test_blocks import AMP, ANGLE, H, W, _craft
+from test_etd_control import spy_on_located_switches
+from test_etd_sensitivity import loop_against_the_default_run
 from test_integrators import _etd_library, _forced, _modes
 
-from csisynth.analysis import trajectory_sensitivity as sens
 from csisynth.modelgen.description import spec
 from csisynth.modelgen.description.spec import Block, Thruster, Wheel
 from csisynth.runtime import exponential, run
@@ -285,24 +286,7 @@ def test_etd_derivatives_through_a_delayed_damper_take_the_splits(compile_plant)
     the parameters)."""
     plant = compile_plant(_damper(pitch=True))
     x0 = plant.states.vector({"bus.rate": [0.01, 0.005, 0.002]})
-    zd0, u, p = plant.discrete.nominal(), plant.inputs.nominal(), plant.parameters.nominal()
-    stepper, duration, params = Stepper(plant), 4.0, ["damp.gain", "bus.inertia_xx"]
-    row = sens.signal_row(plant, "bus.rate[0]", x0, zd0, u, p)
-    cols = [plant.parameters.scalar_index(label) for label in params]
-    loop = sens.differentiable_loop(plant, IntegratorSettings())
-    _, y, dy = loop.run(duration, row[None, :], cols, x0, zd0, u, p)
-    y_run = stepper.run(duration, x0=x0, u=u, p=p).y @ row
-    np.testing.assert_allclose(y[:, 0], y_run, rtol=0, atol=1e-13 * np.max(np.abs(y_run)))
-    for j, (label, col) in enumerate(zip(params, cols)):
-        h = 1e-4 * abs(p[col])
-        hi, lo = p.copy(), p.copy()
-        hi[col] += h
-        lo[col] -= h
-        fd = (stepper.run(duration, x0=x0, u=u, p=hi).y @ row - stepper.run(duration, x0=x0, u=u, p=lo).y @ row) / (
-            2 * h
-        )
-        assert np.max(np.abs(fd)) > 0, label
-        np.testing.assert_allclose(dy[:, 0, j], fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)), err_msg=label)
+    loop_against_the_default_run(plant, x0, 4.0, ["damp.gain", "bus.inertia_xx"])
 
 
 def test_auto_falls_back_where_the_manifest_lacks_a_delay_and_says_why():
@@ -341,15 +325,7 @@ def test_etd_splits_at_a_wheels_and_a_thrusters_saturation_onset(compile_plant, 
     for rate, limit in ((rates[:, 0], 0.5 / 100.0), (rates[:, 1], 1.0 / 400.0)):
         r = int(np.flatnonzero(rate > limit)[0])
         onsets.append(np.interp(limit, rate[r - 1 : r + 1], ref.time[r - 1 : r + 1]))
-    found = []
-    locate = Stepper._locate_switches
-
-    def spy(self, *args):
-        t = locate(self, *args)
-        found.append(t)
-        return t
-
-    monkeypatch.setattr(Stepper, "_locate_switches", spy)
+    found = spy_on_located_switches(monkeypatch)
     stepper = Stepper(plant, IntegratorSettings(log_substeps=m))
     assert stepper.settings.method == "etd"
     split = np.max(np.abs(stepper.run(duration, u=u).signal("bus.rate")[:, :2] - rates), axis=0)

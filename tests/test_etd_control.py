@@ -131,15 +131,7 @@ def test_etd_splits_its_steps_where_the_state_crosses_a_saturation(compile_plant
     t_cross = ref.time[r - 1] + (ref.time[r] - ref.time[r - 1]) * (0.005 - angle[r - 1]) / (angle[r] - angle[r - 1])
     stepper = Stepper(plant)
     assert stepper.settings.method == "etd"
-    found = []
-    locate = Stepper._locate_switches
-
-    def spy(self, *args):
-        t = locate(self, *args)
-        found.append(t)
-        return t
-
-    monkeypatch.setattr(Stepper, "_locate_switches", spy)
+    found = spy_on_located_switches(monkeypatch)
     caplog.set_level(logging.WARNING)
     rate = ref.signal("bus.rate")[:, 0]
     split = np.max(np.abs(stepper.run(2.0, x0=x0).signal("bus.rate")[:, 0] - rate))
@@ -149,6 +141,21 @@ def test_etd_splits_its_steps_where_the_state_crosses_a_saturation(compile_plant
     monkeypatch.setattr(Stepper, "_locate_switches", lambda *args: None)
     chord = np.max(np.abs(Stepper(plant).run(2.0, x0=x0).signal("bus.rate")[:, 0] - rate))
     assert chord > 20 * split, (split, chord)
+
+
+def spy_on_located_switches(monkeypatch) -> list:
+    """Record what each Stepper's search for a switch crossing returns (a time in s or None, one per
+    chunk searched), in the list returned, for the rest of the test."""
+    found = []
+    locate = Stepper._locate_switches
+
+    def spy(self, *args):
+        t = locate(self, *args)
+        found.append(t)
+        return t
+
+    monkeypatch.setattr(Stepper, "_locate_switches", spy)
+    return found
 
 
 def test_switch_crossings_read_the_switches_rows_alone(uars_plant):

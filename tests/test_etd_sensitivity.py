@@ -211,9 +211,21 @@ def test_the_sensitivity_loop_splits_where_the_default_run_locates_a_switch(comp
     sat = Block("sat", "saturation", 0.0, ("bus.attitude[0]",), ("bus.torque[0]",), {"lower": -0.005, "upper": 0.005})
     plant = compile_plant(_craft("saturating", [sat], with_arm=False))
     x0 = plant.states.vector({"bus.rate": [0.01, 0.0, 0.0]})
+    y_run, unsplit = loop_against_the_default_run(plant, x0, 2.0, ["bus.inertia_xx", "sat.upper"])
+    monkeypatch.setattr(runtime.SwitchCrossings, "first", lambda *args: None)  # the sensitivity loop's alone
+    assert np.max(np.abs(unsplit() - y_run)) > 1e-9 * np.max(np.abs(y_run))
+
+
+def loop_against_the_default_run(plant, x0, duration, params, signal="bus.rate[0]"):
+    """The sensitivity loop (auto: etd's fixed steps differentiated) of ``signal`` along the parameters
+    ``params`` from ``x0`` over ``duration`` s, checked against the default run: its value column that
+    run to round-off (1e-13 of the largest), its derivatives that run's central differences (steps of
+    1e-4 of each parameter: 1e-6 of the largest, the differences' truncation and the loop's round-off
+    far below it). Returns the run's signal and a function that runs the loop again (its value column),
+    for a test that changes what the loop locates."""
     zd0, u, p = plant.discrete.nominal(), plant.inputs.nominal(), plant.parameters.nominal()
-    stepper, duration, params = Stepper(plant), 2.0, ["bus.inertia_xx", "sat.upper"]
-    row = sens.signal_row(plant, "bus.rate[0]", x0, zd0, u, p)
+    stepper = Stepper(plant)
+    row = sens.signal_row(plant, signal, x0, zd0, u, p)
     cols = [plant.parameters.scalar_index(label) for label in params]
     loop = sens.differentiable_loop(plant, IntegratorSettings())
     _, y, dy = loop.run(duration, row[None, :], cols, x0, zd0, u, p)
@@ -229,6 +241,4 @@ def test_the_sensitivity_loop_splits_where_the_default_run_locates_a_switch(comp
         )
         assert np.max(np.abs(fd)) > 0, label
         np.testing.assert_allclose(dy[:, 0, j], fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)), err_msg=label)
-    monkeypatch.setattr(runtime.SwitchCrossings, "first", lambda *args: None)  # the sensitivity loop's alone
-    _, unsplit, _ = loop.run(duration, row[None, :], cols, x0, zd0, u, p)
-    assert np.max(np.abs(unsplit[:, 0] - y_run)) > 1e-9 * np.max(np.abs(y_run))
+    return y_run, lambda: loop.run(duration, row[None, :], cols, x0, zd0, u, p)[1][:, 0]
