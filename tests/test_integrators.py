@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 
 import casadi as ca
@@ -15,7 +16,7 @@ from scipy.integrate import solve_ivp
 from csisynth.modelgen.compiler import codegen
 from csisynth.modelgen.description.spec import Block
 from csisynth.runtime import exponential
-from csisynth.runtime.exponential import KINK_RESOLUTION, kink_plan
+from csisynth.runtime.exponential import KINK_RESOLUTION, MOST_SPLITS, kink_plan, split_pieces
 from csisynth.runtime.plant import PlantError
 from csisynth.runtime.run import IntegratorSettings, SimulationError, Stepper, _held_by_ode
 
@@ -312,6 +313,19 @@ def test_kink_plan_marks_the_steps_with_a_kink():
     assert plan.tolist() == [-1, -1, 0, 3 * Q // 8, -1, Q // 4 + Q // 2 * Q, -1, -1]
     assert exponential.split_pieces(plan[5]).tolist() == [Q // 4, Q // 4, Q // 2]
     assert kink_plan([(4 - 1e-12) * h], 0.0, h, 8)[4] == 0  # rounds up to the next step's start
+
+
+def test_kink_plan_says_when_it_drops_kinks_past_the_most_splits(caplog):
+    """Seven kinks inside one step: the plan splits it at the first MOST_SPLITS (5), in order, and warns
+    of the two it leaves out (that step's result is second order); five say nothing."""
+    h = 0.032
+    kinks = [(3 + j / 8) * h for j in range(1, 8)]
+    caplog.set_level(logging.WARNING)
+    plan = kink_plan(kinks[:MOST_SPLITS], 0.0, h, 8)
+    assert not caplog.records
+    assert kink_plan(kinks, 0.0, h, 8).tolist() == plan.tolist()
+    assert split_pieces(plan[3]).tolist() == [8] * MOST_SPLITS + [KINK_RESOLUTION - 8 * MOST_SPLITS]
+    assert len(caplog.records) == 1 and "2 kinks beyond the first 5" in caplog.records[0].getMessage()
 
 
 def test_a_streamed_run_keeps_two_chunk_buffers_and_gives_the_sink_every_sample(compile_plant):

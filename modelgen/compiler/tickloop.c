@@ -82,7 +82,7 @@ casadi_int outputs_n_out(void);
 /* the version of the loop's interface (csisynth_etd_controlled): 2 with the stepper pulses, 3 with the error
  * control, 4 with the kinematic drivers' cycloids in closed form, 5 with the six-step history and restart
  * substeps, 6 with several kinks in a step's plan entry; the Python side takes only its own */
-int csisynth_etd_version(void) { return 6; }
+int csisynth_etd_version(void) { return 7; }
 
 /* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
  * them against the manifest's tables */
@@ -358,6 +358,7 @@ enum { MOST_RESTART_SUBSTEPS = 16 };
 static const double RESTART_SHARE = 0.4, RESTART_FEWER = 0.1;
 
 enum { HISTORY = 6, FIXED_HISTORY = 3 }; /* the steps the history holds under error control, with fixed steps */
+enum { HISTORY_HEADER = 4 };              /* the history's values before its steps (etd_loop) */
 
 /* Under error control, the history of steps h_old made one of steps h = m h_old (a longer step): its every m-th
  * step. Returns the steps in the new history (0 for a shorter step: where the step had to be halved, N is not
@@ -378,7 +379,8 @@ static int history_convert(double h_old, double h, int level, double **hx, doubl
 
 /* Runs ticks k0 .. k0 + n_ticks - 1 from (x, zd, history), which it leaves at the end of the
  * last tick (undefined after a failure); history = (steps in it, negative while a restart's error is not
- * estimated yet; the step h of its steps; the restarts' substeps n_r; x1 .. x6; f1 .. f6): 3 + 12 n_x values, zero
+ * estimated yet; the step h of its steps; the restarts' substeps n_r; the substeps of the last restart, whose
+ * error may not be estimated yet; x1 .. x6; f1 .. f6): HISTORY_HEADER + 12 n_x values, zero
  * at a run's start (fixed steps use three of the six). `full` holds P1, R, P2, P3 of the step h; `held` flags the
  * entries of zd that the ode reads; `plan` has one entry per step (-1: smooth), `q` = Q;
  * `calls` counts the calls of outputs and ode (added to).
@@ -408,7 +410,9 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
                       D, n_runs, driver_ints ? driver_ints + 2 : NULL, runs, runs ? runs + n_runs : NULL,
                       runs ? runs + 2 * n_runs : NULL, driver_omega, driver_v, driver_forcing};
     const int n_pa = np + nz + nu, n_hist = 2 * HISTORY;
-    double *buf = malloc((size_t)((26 + 3 * HISTORY) * nx + 3 * nz + 2 * n_pa + 1) * sizeof(double));
+    /* f0, v1 .. v3, the history, x_start, I, est, fs and saved's x and history (9 + 2 n_hist columns); pa; znew and
+     * saved's zd */
+    double *buf = malloc((size_t)((9 + 2 * n_hist) * nx + n_pa + 2 * nz) * sizeof(double));
     int status = (workspace_alloc(&ws) || !buf) ? -1 : 0;
     double *f0 = buf, *v1 = f0 + nx, *v2 = v1 + nx, *v3 = v2 + nx, *hx[HISTORY], *hf[HISTORY];
     for (int k = 0; k < HISTORY; ++k) hx[k] = v3 + (1 + k) * nx, hf[k] = v3 + (1 + HISTORY + k) * nx;
@@ -429,10 +433,10 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
         level = abs(level);
         h_hist = history[1];
         n_r = history[2] >= 1 ? (int)history[2] : 1;
-        restart_nr = n_r;
+        restart_nr = history[3] >= 1 ? (int)history[3] : n_r;
         for (int k = 0; k < HISTORY; ++k) {
-            memcpy(hx[k], history + 3 + k * nx, nx * sizeof(double));
-            memcpy(hf[k], history + 3 + (HISTORY + k) * nx, nx * sizeof(double));
+            memcpy(hx[k], history + HISTORY_HEADER + k * nx, nx * sizeof(double));
+            memcpy(hf[k], history + HISTORY_HEADER + (HISTORY + k) * nx, nx * sizeof(double));
         }
         if (level > 0 && !control && fabs(h_hist - h) > 1e-9 * h) level = 0; /* steps of another length */
     }
@@ -442,6 +446,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
         const int level_saved = level;
         int restart_here = 0, pending_saved = restart_pending; /* a restart began in this tick (so that taking the tick again takes it again) */
         const double h_hist_saved = h_hist;
+        const int restart_nr_saved = restart_nr; /* a restart's substeps, pending from an earlier tick */
         if (control) {
             memcpy(saved, x, nx * sizeof(double));
             for (int k = 0; k < HISTORY; ++k) {
@@ -617,7 +622,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
             memcpy(zd, saved + (1 + n_hist) * nx, nz * sizeof(double));
             level = level_saved;
             h_hist = h_hist_saved;
-            restart_nr = n_r;
+            restart_nr = restart_nr_saved;
             restart_pending = pending_saved;
             stop[0] = i;
             stop[1] = local_retry;
@@ -629,9 +634,10 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
         history[0] = restart_pending ? -level : level;
         history[1] = h_hist;
         history[2] = n_r;
+        history[3] = restart_nr;
         for (int k = 0; k < HISTORY; ++k) {
-            memcpy(history + 3 + k * nx, hx[k], nx * sizeof(double));
-            memcpy(history + 3 + (HISTORY + k) * nx, hf[k], nx * sizeof(double));
+            memcpy(history + HISTORY_HEADER + k * nx, hx[k], nx * sizeof(double));
+            memcpy(history + HISTORY_HEADER + (HISTORY + k) * nx, hf[k], nx * sizeof(double));
         }
     }
     workspace_free(&ws);
@@ -639,7 +645,7 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
     return status;
 }
 
-/* The tick loop with error control (see the top) and the history of etd_loop, 3 + 12 n_x values: `full` also
+/* The tick loop with error control (see the top) and the history of etd_loop, HISTORY_HEADER + 12 n_x values: `full` also
  * holds G3, G3 A, G2 and G2 A after P1, R, P2, P3; tol = (reltol,
  * abstol); err_log (n_ticks) gets each tick's largest error estimate; stop[0] the tick at whose start the loop
  * stopped because an estimate exceeded 1 (-1: it ran all n_ticks), stop[1] 1 if the loop takes that tick again

@@ -141,6 +141,7 @@ generated library, called here once per chunk of ticks (:class:`TickLoop`).
 from __future__ import annotations
 
 import ctypes
+import logging
 import math
 import warnings
 from collections.abc import Callable
@@ -151,6 +152,8 @@ import numpy as np
 import scipy.linalg
 
 from csisynth.runtime.plant import PlantError
+
+log = logging.getLogger(__name__)
 
 
 def _product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -332,11 +335,12 @@ MOST_SPLITS = 5  # kinks a step is split at, at most (the earliest, if more): a 
 
 def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
     """One entry per step of h from t0 (s): -1 for a smooth step, 0 for a kink at its start, > 0
-    for kinks inside it at j_1 < j_2 < .. (up to MOST_SPLITS) KINK_RESOLUTION-ths of it (each at
-    the nearest), packed as j_1 + j_2 Q + j_3 Q^2 + .. (Q = KINK_RESOLUTION; one kink: j_1; the
-    loop steps from kink to kink, :func:`split_pieces`). ``edges``: breaks of a forcing the loop
-    integrates in closed form (the kinematic drivers' pulses), which need a split where they fall
-    inside a step but no restart where they fall on a step's start."""
+    for kinks inside it at j_1 < j_2 < .. (up to MOST_SPLITS, the later ones dropped with a
+    warning) KINK_RESOLUTION-ths of it (each at the nearest), packed as j_1 + j_2 Q + j_3 Q^2 + ..
+    (Q = KINK_RESOLUTION; one kink: j_1; the loop steps from kink to kink, :func:`split_pieces`).
+    ``edges``: breaks of a forcing the loop integrates in closed form (the kinematic drivers'
+    pulses), which need a split where they fall inside a step but no restart where they fall on a
+    step's start."""
     q = KINK_RESOLUTION
     times = np.concatenate([np.asarray(kinks, dtype=float), np.asarray(edges, dtype=float)])
     r = (times - t0) / h
@@ -353,6 +357,11 @@ def kink_plan(kinks, t0: float, h: float, n_steps: int, edges=()) -> np.ndarray:
         steps, first = np.unique(inside // q, return_index=True)
         rank = np.arange(inside.size) - np.repeat(first, np.diff(np.r_[first, inside.size]))  # its order in the step
         digits = np.where(rank < MOST_SPLITS, inside % q * q ** np.minimum(rank, MOST_SPLITS), 0)
+        if (dropped := int(np.sum(rank >= MOST_SPLITS))) > 0:
+            log.warning(
+                f"etd: {dropped} kinks beyond the first {MOST_SPLITS} of a step (in the steps of {h:g} s from "
+                f"t = {t0:g} s) are not split at: the result is second order there"
+            )
         plan[steps] = np.add.reduceat(digits, first)
     return plan
 
@@ -373,14 +382,15 @@ def split_lengths(plan: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate(pieces)) if pieces else np.zeros(0, dtype=np.int64)
 
 
-TICK_LOOP_VERSION = 6  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
+TICK_LOOP_VERSION = 7  # csisynth_etd_version() of modelgen/compiler/tickloop.c that this module calls
 HISTORY_STEPS = 6  # HISTORY of tickloop.c: the steps of x and f the multistep history holds
+HISTORY_HEADER = 4  # HISTORY_HEADER of tickloop.c: the history's values before its steps
 
 
 def history_size(nx: int) -> int:
-    """The length of the loop's history array (its steps, their length, the restarts' substeps, then x and f of
-    HISTORY_STEPS steps)."""
-    return 3 + 2 * HISTORY_STEPS * nx
+    """The length of the loop's history array (its steps, their length, the restarts' substeps, the last
+    restart's, then x and f of HISTORY_STEPS steps)."""
+    return HISTORY_HEADER + 2 * HISTORY_STEPS * nx
 
 
 def has_tick_loop(library: Path) -> bool:
@@ -421,7 +431,10 @@ DRIFT_SHARE = 1.0  # a failed tick re-linearises if the Jacobian's drift alone w
 # halves (a new Jacobian costs its step matrices, some 1000 steps on UARS; a halved step for GROW_TICKS ticks some
 # 100). Measured on mls-scan at reltol 1e-8: a quarter took 20 re-linearisations and 30 560 steps, 1.0-1.25 s of CPU,
 # the whole tolerance 10 and 30 988 steps, 0.85-0.90 s, the final quaternion 2.6e-9 off CVODES at 1e-10 either way
-RELINEARISATION_STEPS = 1000  # the steps a new Jacobian's step matrices cost on UARS (25-30 ms against 14-28 us a step)
+# the steps a new Jacobian's step matrices cost, as measured on UARS (110 states: 25-30 ms against 14-28 us a step)
+# and taken for every model: on a smaller one a new Jacobian costs fewer steps, so a failed tick halves its step
+# where re-linearising would be cheaper (more steps, the same error)
+RELINEARISATION_STEPS = 1000
 JACOBIAN_AGE = 64  # ticks: a failed restart re-linearises if the Jacobian is this old
 GROW_TICKS = 32  # the control tries a longer step at each multiple of these ticks, if it may
 GROW_BELOW = 0.3  # ... when every estimate since the last try stayed below this. ETD3's local error goes as h^4 where
@@ -859,7 +872,7 @@ class TickLoop:
         (:meth:`_reject` halves the step of a failed restart, whose ETD2RK error is that of its
         second order: a shorter step lowers it by 8 at a fraction of a new Jacobian's cost)."""
         nx, c = x.size, self.control
-        x1, x2, x3 = (history[3 + i * nx : 3 + (i + 1) * nx] for i in range(3))
+        x1, x2, x3 = (history[HISTORY_HEADER + i * nx : HISTORY_HEADER + (i + 1) * nx] for i in range(3))
         mats = self._sets[self.steps]
         G3 = mats.full[4].T  # stored column-major
         d3x, t = x - 3 * (x1 - x2) - x3, k * self.base_tick
