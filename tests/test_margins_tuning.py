@@ -18,6 +18,7 @@ from csisynth.analysis import frequency_tuning as ft
 from csisynth.analysis import jitter, linear, margins, sensitivity
 from csisynth.api import linear as linear_api
 from csisynth.cli.main import main
+from csisynth.modelgen.contract.errors import UsageError
 from csisynth.modelgen.description.spec import Block
 from csisynth.runtime.plant import PlantError
 
@@ -226,6 +227,16 @@ def test_bad_tuning_input_and_unstable_start(pd_plant):
             [(KP_ROLL, -40.0, -0.5)],
             margin,
             [ft.Requirement("acs.output[0]", "disk_margin", 0.5)],
+        )
+
+
+def test_quantisation_noise_asked_of_a_model_without_a_sampled_quantiser_is_refused(pd_plant):
+    """`tune_frequency(..., quantisation=True)` (`csi tune --quantisation`) on a model with no sampled
+    quantiser would add nothing: refused in one line (a UsageError, exit 2), before any tuning."""
+    environment = env.Environment(lines=(env.Line("bus.torque[0]", 0.37, 0.01),))
+    with pytest.raises(UsageError, match="has no sampled quantiser"):
+        linear_api.tune_frequency(
+            pd_plant, "bus.attitude[0]", [f"{KP_ROLL}=-40:-0.5"], environment, quantisation=True, max_iter=1
         )
 
 

@@ -201,6 +201,7 @@ class NoiseChannels:
 
     @property
     def inputs(self) -> list[str]:
+        """The sources' labels (``<block>.quantisation[i]``), one per column of F."""
         return [s.input for s in self.sources]
 
     def gamma(self, Bdz: np.ndarray) -> np.ndarray:

@@ -763,7 +763,8 @@ class _Problem:
         self.terms, self.requirements, self.scale = terms, requirements, scale
         self.cols = [plant.parameters.scalar_index(lab) for lab in labels]
         self._x, self._values = None, None
-        self._directions = None  # `_jacobian_directions` at the last x
+        # `_jacobian_directions`: at the last x, or at the first where the Jacobians are affine in the gains
+        self._directions = None
 
     def point(self, x) -> linear.OperatingPoint:
         p = self.op.p.copy()

@@ -515,6 +515,11 @@ def tune_frequency(
         reqs.append(ft.Requirement(start.loops[0].loop, "spectral_radius", (1.0 + max(radii)) / 2))
     if quantisation:
         environment = environment.with_quantisation(plant, op)
+        if not environment.quantisation:
+            raise UsageError(
+                f"--quantisation: {plant.manifest.system} has no sampled quantiser (a quantiser block with a period "
+                "> 0), so there is no quantisation noise to add"
+            )
     term = ft.EnvironmentTerm(signal, environment, weight)
     ft.sampled_jitter(plant, op, signal, environment, weight)  # names and the environment's inputs, checked once
     bounds = [(b.label, b.lower, b.upper) for b in parsed]
