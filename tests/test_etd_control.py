@@ -322,3 +322,38 @@ def test_etd_control_takes_a_tick_with_two_restarts_again_once(tmp_path):
         max_step=1e-3,
     ).y[:, -1]
     assert np.max(np.abs(x - ref)) < 1e-6, (x, ref)
+
+
+def test_etd_control_does_not_depend_on_how_the_run_is_cut_into_calls(tmp_path):
+    """Kinks at 3/8 of every tick and late in it (the second's restart waits for its estimate until the
+    next tick), quadratic forcings after each, which ETD3 integrates exactly: only the restarts err, and
+    their substeps grow from 1 to 8 and 16 and fall again. Twelve ticks in one call of the loop and in
+    twelve calls of one tick take the same steps, the same ticks again and end in the same state (round-off
+    alike: the same operations). Before the history kept the last restart's substeps (tick loop version 7),
+    a restart pending at a call's end was estimated with the next call's count: 2 against 1 retaken ticks
+    at 1e-6, 4 against 3 at 3e-7."""
+    w, damping, c, T, n = 2 * np.pi, 0.7, 10.0, 0.08, 12
+    A = np.array([[0.0, 1.0], [-(w**2), -2 * damping * w]])
+    kinks = sorted(k * T + f for k in range(n) for f in (0.03, 0.06 + 0.002 * (k % 3)))
+
+    def forcing(t, x, zd):
+        return ca.vertcat(0, sum(c * (1 + 0.3 * (i % 4)) * ca.fmax(t - tk, 0) ** 2 for i, tk in enumerate(kinks)))
+
+    library = _etd_library(A, forcing, tmp_path)
+    for tol in (1e-6, 3e-7):
+        runs = []
+        for calls in ([n], [1] * n):
+            loop = exponential.TickLoop(library, (2, 0, 0, 0, 2), T)
+            control = exponential.ErrorControl(tol, tol, lambda *_: A, 8, 8)  # eight steps a tick: no halving
+            loop.set_step(A, np.zeros(0, dtype=bool), 1, 8, control=control)
+            history, x, k, logs = loop.new_history(), np.zeros(2), 0, []
+            for ticks in calls:
+                x, _, x_log, _ = loop.run(x, np.zeros(0), k, ticks, [], [], history, kinks=kinks)
+                logs.append(x_log.copy())
+                k += ticks
+            runs.append((np.vstack(logs), dict(loop.stats), history[:4].copy()))
+        (one, one_stats, one_head), (cut, cut_stats, cut_head) = runs
+        assert one_stats["rejected"] > 0 and one_head[3] > 1, (one_stats, one_head)  # the restarts took substeps
+        assert cut_stats == one_stats, (tol, cut_stats, one_stats)
+        np.testing.assert_array_equal(cut, one)
+        np.testing.assert_array_equal(cut_head, one_head)
