@@ -81,7 +81,8 @@ casadi_int outputs_n_out(void);
 
 /* the version of the loop's interface (csisynth_etd_controlled): 2 with the stepper pulses, 3 with the error
  * control, 4 with the kinematic drivers' cycloids in closed form, 5 with the six-step history and restart
- * substeps, 6 with several kinks in a step's plan entry; the Python side takes only its own */
+ * substeps, 6 with several kinks in a step's plan entry, 7 with the last restart's substeps in the history; the
+ * Python side takes only its own */
 int csisynth_etd_version(void) { return 7; }
 
 /* n_x, n_zd, n_u, n_p, n_y and the number of outputs of `outputs` (2): the caller checks
@@ -645,8 +646,8 @@ static int etd_loop(const double *full, const double *fractions, int q, const in
     return status;
 }
 
-/* The tick loop with error control (see the top) and the history of etd_loop, HISTORY_HEADER + 12 n_x values: `full` also
- * holds G3, G3 A, G2 and G2 A after P1, R, P2, P3; tol = (reltol,
+/* The tick loop with error control (see the top) and the history of etd_loop, HISTORY_HEADER + 12 n_x values:
+ * `full` also holds G3, G3 A, G2 and G2 A after P1, R, P2, P3; tol = (reltol,
  * abstol); err_log (n_ticks) gets each tick's largest error estimate; stop[0] the tick at whose start the loop
  * stopped because an estimate exceeded 1 (-1: it ran all n_ticks), stop[1] 1 if the loop takes that tick again
  * with more restart substeps itself (the caller then changes nothing). tol[0] = 0: fixed steps, no control.
