@@ -715,6 +715,26 @@ def test_a_compiler_failure_leaves_no_lock_nor_partial_files(workspace, tmp_path
     assert not (tmp_path / "deep").exists()
 
 
+def test_a_compiler_failing_on_one_unit_is_one_line(workspace, tmp_path, monkeypatch, capsys):
+    """A C compiler that builds the probe's stub but fails on one unit of the model (as gcc killed for want of
+    memory on a large model would): exit 1, one line naming the unit and the compiler's error line (not gcc's
+    "In function" line before it), no traceback (the finished compilation was waited on twice, a ValueError)
+    and no partial files."""
+    cc = tmp_path / "cc"
+    cc.write_text(
+        f'#!/bin/sh\ncase "$*" in *_plant.c*) ;; *) exec {shutil.which("gcc") or shutil.which("cc")} "$@";; esac\n'
+        'echo "probe_plant.c: In function \'f\':" >&2\necho "probe_plant.c:1:1: error: boom" >&2\nexit 1\n'
+    )
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    out = tmp_path / "deep" / "generated"
+    assert main(["generate", str(workspace / "probe.toml"), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("csi: failed: ") and err.count("\n") == 1, err
+    assert "_plant.c (exit 1): probe_plant.c:1:1: error: boom" in err, err
+    assert not (tmp_path / "deep").exists()
+
+
 def test_the_python_api_checks_the_same(workspace, tmp_path):
     """The API's overrides go through the same physical checks as --set (and write nothing)."""
     plant = cs.load(workspace / "generated" / "probe")

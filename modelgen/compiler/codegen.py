@@ -780,11 +780,12 @@ class ObjectBuilder:
         """Wait for every compilation; the first failure raises ToolchainError (the others are stopped)."""
         try:
             while self._running:
-                src, obj, tmp, proc = self._running[0]
+                src, obj, tmp, proc = self._running.pop(0)  # done with here: abandon() never waits on it again
                 _, stderr = proc.communicate()
+                if proc.returncode != 0:
+                    tmp.unlink(missing_ok=True)
                 _check(self.cc, src, proc.returncode, stderr)
                 os.replace(tmp, obj)
-                self._running.pop(0)
                 self._start()
         finally:
             self.abandon()
@@ -853,8 +854,11 @@ def _prune(cache: Path) -> None:
 
 
 def _check(cc: str, what: Path, returncode: int, stderr: str) -> None:
+    """Raise ToolchainError for a failed compiler or linker run: its first line that names an error (gcc
+    opens with the function's name, "x.c: In function 'f':"), else its first line."""
     if returncode != 0:
-        first = (stderr.strip().splitlines() or ["(no output)"])[0]
+        lines = stderr.strip().splitlines() or ["(no output)"]
+        first = next((line for line in lines if "error" in line.lower()), lines[0])
         raise ToolchainError(f"{cc} failed on {what} (exit {returncode}): {first}")
 
 
