@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import gc
 import importlib
-import os
 import sys
 
 from csisynth.cli.parser import build_parser
@@ -16,13 +15,6 @@ from csisynth.modelgen.contract.errors import RunFailure, UserError
 from csisynth.modelgen.contract.outputs import check_output
 
 __all__ = ["main"]
-
-# OpenBLAS's idle threads spin 2^28 cycles (some 0.1 s) after each threaded call before they sleep; the
-# commands call small dense LAPACK and BLAS between compiled loops, and on a loaded 2-core machine the
-# spinning took the core the next call needed (measured on csi simulate mls-scan: 0.1-0.2 s of CPU,
-# results bit-identical: the same threads split the same work). 2^20 cycles (under 1 ms) instead; read
-# when numpy or scipy first loads OpenBLAS, which no import above does. A value in the environment wins.
-os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "20")
 
 
 def main(argv: list[str] | None = None) -> int:
