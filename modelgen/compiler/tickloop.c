@@ -34,7 +34,11 @@
  * [a_j, b_j] the part of pulse j inside the step: exact for the linear dynamics whatever the edges.
  * g_s comes from its table at sigma = i h / Qp plus a Taylor series in the rest (pulse_table). A
  * step with an edge in [t, t + h) is an ETD2RK step and restarts the history (the response to the
- * pulses drifts from B_s with the state: that small part jumps at the edges).
+ * pulses drifts from B_s with the state: that small part jumps at the edges). Under error control the
+ * history cannot be carried across instead: with the jump of N = f - A x there and the break of its
+ * slope, (f_x - A) times the jump of f, added to the history's f (tried, measured), sad-steady at reltol
+ * 1e-8 still failed the estimate at the SAD drive's edges from its third tick on, where the restarts pass
+ * (likely the break of the higher derivatives, through the stiff drive's response, which that leaves).
  *
  * Kinematic drivers (csisynth.runtime.exponential.cycloid_integrals): a cycloid pulse j of driver k forces
  * the ode by amp_j sin(omega_k (t - start_j)) v_k; the steps take f less that and add its integral over the
