@@ -18,8 +18,8 @@ import os
 # OpenBLAS's idle threads spin 2^28 cycles (some 0.1 s) after each threaded call before they sleep; csisynth
 # calls small dense LAPACK and BLAS between compiled loops, and the spinning took the core the next call
 # needed (measured on csi simulate mls-scan: 0.1-0.2 s of CPU on a loaded 2-core machine; through the Python
-# API with etd's error control, which makes step matrices between its loop's calls, 3.9 against 1.5 s on an
-# idle one; results bit-identical: the same threads split the same work). 2^20 cycles (under 1 ms) instead,
+# API with etd's error control, which makes step matrices between its loop's calls, 1.1-1.2 against 2.2-3.4 s
+# on an idle one; results bit-identical: the same threads split the same work). 2^20 cycles (under 1 ms) instead,
 # here so that the API has it as the csi command does: read when numpy or scipy first loads OpenBLAS (no
 # effect where the caller imported numpy before csisynth). A value in the environment wins.
 os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "20")

@@ -853,12 +853,16 @@ def _prune(cache: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+# gcc's lines that only place the diagnostics after them ("x.c: In function 'f':")
+_DIAGNOSTIC_CONTEXT = re.compile(r": In [a-z ]*function |: At top level:|^In file included from |^\s+from ")
+
+
 def _check(cc: str, what: Path, returncode: int, stderr: str) -> None:
-    """Raise ToolchainError for a failed compiler or linker run: its first line that names an error (gcc
-    opens with the function's name, "x.c: In function 'f':"), else its first line."""
+    """Raise ToolchainError for a failed compiler or linker run, quoting its first line that is not
+    only the place of the diagnostics after it."""
     if returncode != 0:
         lines = stderr.strip().splitlines() or ["(no output)"]
-        first = next((line for line in lines if "error" in line.lower()), lines[0])
+        first = next((line for line in lines if not _DIAGNOSTIC_CONTEXT.search(line)), lines[0])
         raise ToolchainError(f"{cc} failed on {what} (exit {returncode}): {first}")
 
 
