@@ -430,10 +430,11 @@ HALVINGS = 3  # the table of a Jacobian under error control serves steps down to
 DRIFT_SHARE = 1.0  # a failed tick re-linearises if the Jacobian's drift alone would fail the test, else the step
 # halves (a new Jacobian costs its step matrices, some 1000 steps on UARS; a halved step for GROW_TICKS ticks some
 # 100). Measured on mls-scan at reltol 1e-8: a quarter took 20 re-linearisations and 30 560 steps, 1.0-1.25 s of CPU,
-# the whole tolerance 10 and 30 988 steps, 0.85-0.90 s, the final quaternion 2.6e-9 off CVODES at 1e-10 either way
-# the steps a new Jacobian's step matrices cost, as measured on UARS (110 states: 25-30 ms against 14-28 us a step)
-# and taken for every model: on a smaller one a new Jacobian costs fewer steps, so a failed tick halves its step
-# where re-linearising would be cheaper (more steps, the same error)
+# the whole tolerance 10 and 30 988 steps, 0.85-0.90 s, the final quaternion 2.6e-9 off CVODES at 1e-10 either way.
+
+# RELINEARISATION_STEPS: the steps a new Jacobian's step matrices cost, as measured on UARS (110 states: 25-30 ms
+# against 14-28 us a step) and taken for every model: on a smaller one a new Jacobian costs fewer steps, so a failed
+# tick halves its step where re-linearising would be cheaper (more steps, the same error)
 RELINEARISATION_STEPS = 1000
 JACOBIAN_AGE = 64  # ticks: a failed restart re-linearises if the Jacobian is this old
 GROW_TICKS = 32  # the control tries a longer step at each multiple of these ticks, if it may
