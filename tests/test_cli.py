@@ -204,7 +204,7 @@ def test_existing_result_is_not_overwritten(tmp_path):
     target.write_bytes(b"precious")
     out = csi("simulate", "mls-scan", "--duration", "1", "--out", target, "--quiet")
     assert out.returncode == 2 and target.read_bytes() == b"precious"
-    assert "overwrite" in out.stderr
+    assert "--overwrite" in out.stderr and out.stderr.count("\n") == 1  # the flag the command takes, one line
 
 
 BAD = [

@@ -65,6 +65,8 @@ log = logging.getLogger(__name__)
 FORMAT = "csisynth-result/1"
 _LIBVER = ("v110", "latest")  # v110 is the oldest file format that supports SWMR
 _STATUS_BYTES = 256
+# one line for both ways in: the csi commands' flag and the Python API's argument
+_EXISTS = "result file {} already exists; --overwrite (csi) or overwrite=True (Python API) replaces it"
 
 
 class ResultFileError(UserError):
@@ -166,7 +168,7 @@ class ResultWriter:
         settings = json.dumps(dict(metadata.settings), sort_keys=True)
 
         if not overwrite and self.path.exists():
-            raise OutputExists(f"result file {self.path} already exists; pass overwrite=True to replace it")
+            raise OutputExists(_EXISTS.format(self.path))
         row_bytes = 8 * (1 + sum(self._widths.values()) + sum(len(labels) for labels in (states or {}).values()))
         self._block_rows = max(1, block_bytes // (row_bytes * chunk_rows)) * chunk_rows if block_bytes else 0
         # without a block, appends need not cover whole chunks: HDF5's chunk cache (1 MiB per dataset)
@@ -175,7 +177,7 @@ class ResultWriter:
         try:
             self._file = h5py.File(self.path, "w" if overwrite else "w-", libver=_LIBVER, rdcc_nbytes=cache)
         except FileExistsError:
-            raise OutputExists(f"result file {self.path} already exists; pass overwrite=True to replace it") from None
+            raise OutputExists(_EXISTS.format(self.path)) from None
 
         attrs = self._file.attrs
         attrs["format"] = FORMAT
