@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from csisynth.runtime.results import read_result
-from csisynth.study.validation import CASES, case_arguments, displacements, dominant_frequency
+from csisynth.runtime.results import Result, read_result
+from csisynth.study.validation import CASES, case_arguments, displacements, dominant_frequency, sad_start
 
 
 def test_displacements_counts_forward_and_return_motions():
@@ -21,6 +21,17 @@ def test_dominant_frequency_finds_a_tone_in_its_band():
     y = np.sin(2 * np.pi * 0.25 * t) + 3 * np.sin(2 * np.pi * 4.0 * t)  # the stronger tone is out of band
     # Welch segments of 40 s resolve 0.025 Hz
     assert abs(dominant_frequency(t, y, (0.1, 2.0)) - 0.25) <= 0.025
+
+
+def test_a_run_ending_before_the_array_drive_starts_says_so():
+    """`csi validate --duration 2`: sad-start's drive starts at 10 s, so there is no rise to read (it
+    raised an IndexError on the empty record after the start)."""
+    t = np.arange(0, 2.0, 0.032)
+    (check,) = sad_start(Result(t, {"bus.rate.roll": np.zeros_like(t)}, {}, {}))
+    assert check.quantity.endswith("the run ends before 10 s") and np.isnan(check.simulated)
+    t = np.arange(0, 60.0, 0.032)  # a run past the start reads it
+    rise = sad_start(Result(t, {"bus.rate.roll": np.where(t > 10, 1e-4 * (t - 10), 0.0)}, {}, {}))[0]
+    assert rise.simulated == pytest.approx(1e-4 * (t[-1] - t[t > 10][0]) * 180 / np.pi * 3600)
 
 
 @pytest.mark.parametrize("case", ["mls-scan", "haloe-sunrise"])

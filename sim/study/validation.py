@@ -94,9 +94,12 @@ def sad_start(result: Result, start: float = 10.0) -> list[Check]:
     """The solar-array drive starting (study: Fig. 10)."""
     t, rate = result.time, result.signal("bus.rate.roll")
     after = t > start
+    quantity = "roll-rate rise after the drive starts"
+    if not after.any():  # a run cut short before the drive starts
+        return [Check(f"{quantity}: the run ends before {start:g} s", "arcsec/s", 110.0, float("nan"))]
     rise = np.max(np.abs(rate[after] - rate[after][0])) * ARCSEC
     return [
-        Check("roll-rate rise after the drive starts", "arcsec/s", 110.0, rise),
+        Check(quantity, "arcsec/s", 110.0, rise),
         Check("dominant roll-rate frequency", "Hz", 0.25, dominant_frequency(t[after], rate[after], (0.1, 2.0))),
     ]
 
