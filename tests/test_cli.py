@@ -219,11 +219,11 @@ BAD = [
     (("simulate", "mls-scan", "--duration", "1e12"), "out of range"),
     (("simulate", "mls-scan", "--set", "initial.bus.rat=1"), "unknown state 'bus.rat'"),
     (("simulate", "mls-scan", "--set", "inputs.bus.torque[7]=1"), "index out of range"),
-    (("simulate", "mls-scan", "--set", "integrator.method=euler"), "method must be"),
-    (("simulate", "mls-scan", "--set", "integrator.step=3"), "unknown integrator setting 'step'"),
+    (("simulate", "mls-scan", "--set", "integrator.method=euler"), "--set integrator.method: expected one of"),
+    (("simulate", "mls-scan", "--set", "integrator.step=3"), "--set integrator.step: unknown setting"),
     (
         ("simulate", "mls-scan", "--set", "integrator.method=etd", "--set", "integrator.etd_steps_per_substep=-1"),
-        "invalid integrator settings",
+        "--set integrator.etd_steps_per_substep: expected at least 0, got -1",
     ),
     (
         (

@@ -75,7 +75,7 @@ import numpy as np
 
 from csisynth.modelgen.compiler.synthesis import PlantPart, System, synthesise
 from csisynth.modelgen.contract.descriptors import FlexibleBodyDescriptor
-from csisynth.modelgen.contract.errors import CompilerNotFound, ToolchainError
+from csisynth.modelgen.contract.errors import CompilerNotFound, OutputUnwritable, ToolchainError
 from csisynth.modelgen.contract.manifest import BuildTiming, CSource, Manifest, ManifestError
 from csisynth.modelgen.contract.toolchain import (
     CFLAGS,
@@ -274,7 +274,10 @@ def generate(
     target = out_root / craft.name
     cache = Path(cache) if cache else out_root / OBJECT_CACHE
     made = [folder for folder in (cache, target, *target.parents) if not folder.exists()]  # deepest first
-    target.mkdir(parents=True, exist_ok=True)
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # under a file, read-only, no permission: the folder the user named
+        raise OutputUnwritable(f"generated code folder {out_root}: cannot make {target} ({exc.strerror})") from None
     try:
         with open(target / ".lock", "w") as lock:
             # one generator at a time per system folder; a waiting one then finds it up to date

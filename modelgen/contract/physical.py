@@ -27,6 +27,7 @@ __all__ = [
     "check",
     "check_inertia",
     "check_parameters",
+    "check_tuned_range",
     "parameter_kind",
 ]
 
@@ -52,7 +53,7 @@ class Quantity:
     unit : str
         Its SI unit ("kg"; "1" dimensionless).
     sign : str
-        "positive" (> 0), "nonnegative" (>= 0) or "any".
+        "positive" (> 0), "nonnegative" (>= 0), "any", or "switch" (0 or 1 exactly).
     """
 
     what: str
@@ -75,6 +76,7 @@ QUANTITIES = {
     "compliance": Quantity("a compliance", "rad/(N m)", "nonnegative"),
     "period": Quantity("a period", "s", "nonnegative"),
     "duration": Quantity("a duration", "s"),
+    "switch": Quantity("a switch, 1 on or 0 off", "1", "switch"),
 }
 
 # runtime parameters: (last part of the label without index, unit) -> kind
@@ -91,6 +93,8 @@ _PARAMETERS = {
     ("stiffness", "N m/rad"): "stiffness",
     ("damping", "N m s/rad"): "damping",
     ("residual_compliance", "rad/(N m)"): "compliance",
+    ("enabled", "1"): "switch",  # a block's commands to the plant (descriptors.block_switch)
+    ("gravity_gradient", "1"): "switch",  # the orbit's gravity-gradient torque
 }
 _INDEX = re.compile(r"\[\d+\]\Z")
 _TENSOR = (("xx", "xy", "xz"), ("xy", "yy", "yz"), ("xz", "yz", "zz"))
@@ -128,6 +132,8 @@ def check(kind: str, value, name: str = "") -> float:
         raise PhysicalError(name, f"expected a finite number ({q.what}, {q.unit}), got {value!r}")
     if q.sign == "positive" and v <= 0:
         raise PhysicalError(name, f"expected a positive number ({q.what}, {q.unit}), got {value!r}")
+    if q.sign == "switch" and v not in (0.0, 1.0):
+        raise PhysicalError(name, f"expected 1 (on) or 0 (off), or true / false ({q.what}), got {value!r}")
     if q.sign == "nonnegative" and v < 0:
         raise PhysicalError(name, f"expected a number >= 0 ({q.what}, {q.unit}), got {value!r}")
     if abs(v) > MAX_MAGNITUDE:
@@ -157,7 +163,7 @@ def check_inertia(inertia, name: str = "") -> None:
 
 def parameter_kind(label: str, unit: str) -> str | None:
     """The kind (a key of `QUANTITIES`) of the runtime parameter ``label`` of ``unit``, or None (a gain,
-    a switch, a block setting: no physical check)."""
+    a block setting: no physical check)."""
     return _PARAMETERS.get((_INDEX.sub("", label).rpartition(".")[2], unit))
 
 
@@ -184,3 +190,24 @@ def check_parameters(table, p) -> None:
     for owner, parts in tensors.items():
         if len(parts) == 6:
             check_inertia([[parts[c] for c in row] for row in _TENSOR], f"parameters {owner}.inertia_*")
+
+
+def check_tuned_range(table, label: str, lower: float, upper: float) -> None:
+    """Raise `PhysicalError` unless a tuner may move the parameter ``label`` (a scalar label of ``table``)
+    within [``lower``, ``upper``]: both ends within its kind's range (a modal frequency stays positive, a
+    mass too), and not a switch, which has nothing between its 0 and its 1.
+
+    Parameters
+    ----------
+    table : csisynth.modelgen.contract.tables.SignalTable
+        The parameter table (labels and units).
+    label : str
+        The tuned parameter's scalar label.
+    lower, upper : float
+        Its range, in its SI unit.
+    """
+    kind = parameter_kind(label, table.owner(label).unit)
+    if kind == "switch":
+        raise PhysicalError(f"tuned parameter {label}", f"{QUANTITIES[kind].what}: nothing to tune between them")
+    for end in (lower, upper) if kind else ():
+        check(kind, end, f"tuned parameter {label}, range end")

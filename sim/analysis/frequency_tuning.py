@@ -58,6 +58,7 @@ from scipy import linalg
 
 from csisynth.analysis import environment as env
 from csisynth.analysis import jitter, linear, margins, sensitivity
+from csisynth.modelgen.contract import physical
 from csisynth.runtime.plant import Plant, PlantError
 
 QUANTITIES = {  # name -> (sense, attribute of margins.LoopMargins, attribute of its frequency)
@@ -949,6 +950,7 @@ def tune(
     for lab, lo, hi, v in zip(labels, lower, upper, x0):
         if not lo <= hi:
             raise PlantError(f"bounds of {lab}: lower {lo:g} > upper {hi:g}")
+        physical.check_tuned_range(plant.parameters, lab, lo, hi)
         if not lo <= v <= hi:
             raise PlantError(f"{lab} = {v:g} starts outside its bounds [{lo:g}, {hi:g}]")
     points = list(points) or [op]

@@ -16,6 +16,7 @@ import numpy as np
 from scipy import optimize
 
 from csisynth.analysis import trajectory_sensitivity as sens
+from csisynth.modelgen.contract import physical
 from csisynth.modelgen.contract.errors import UsageError
 from csisynth.runtime.plant import Plant, PlantError
 from csisynth.runtime.run import IntegratorSettings
@@ -94,6 +95,8 @@ def tune(
     twice = next((b.label for i, b in enumerate(bounds) if cols[i] in cols[:i]), None)
     if twice is not None:
         raise PlantError(f"{twice}: given twice (one parameter, one bound)")
+    for b in bounds:
+        physical.check_tuned_range(plant.parameters, b.label, b.lower, b.upper)
     lo, hi = np.array([b.lower for b in bounds]), np.array([b.upper for b in bounds])
     p0 = p[cols].copy()
     for b, v in zip(bounds, p0):

@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from csisynth.modelgen.contract.descriptors import STEPPER_IDLE_SLOT
-from csisynth.modelgen.contract.errors import RunFailure
+from csisynth.modelgen.contract.errors import RunFailure, UserError
 from csisynth.runtime import exponential
 from csisynth.runtime.plant import Plant, PlantError
 
@@ -381,6 +381,33 @@ class SimulationError(RunFailure):
 
 METHODS = ("auto", "etd", "adams", "bdf", "rk4")
 DEFAULT_RELTOL, DEFAULT_ABSTOL = 1e-8, 1e-10
+MAX_LOG_SUBSTEPS = 1024  # output samples per base tick (8 kHz on UARS's 0.128-s tick)
+# samples per compiled loop call (chunk_ticks x log_substeps): the chunk's buffers (outputs, states and
+# discrete states of every sample, twice where streaming) grow with it, some 0.6 GB at this bound on UARS
+MAX_CHUNK_SAMPLES = 1 << 18
+
+
+class SettingsError(UserError):
+    """An integrator setting of the wrong type or out of its range: the message names it."""
+
+
+def _count(name: str, value, least: int, most: float = math.inf) -> int:
+    """``value`` as an int if it is a whole number in [least, most] (a float of a whole value too:
+    TOML and JSON may write 4.0), else `SettingsError`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value % 1:
+        raise SettingsError(f"integrator.{name}: expected a whole number, got {value!r}")
+    if not least <= value <= most:
+        top = f" and at most {most:.0f}" if math.isfinite(most) else ""
+        raise SettingsError(f"integrator.{name}: expected at least {least}{top}, got {value!r}")
+    return int(value)
+
+
+def _real(name: str, value, what: str, ok) -> float:
+    """``value`` as a float if it is a finite number for which ``ok`` holds, else `SettingsError`
+    saying it must be ``what``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+        raise SettingsError(f"integrator.{name}: expected {what}, got {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -400,7 +427,8 @@ class IntegratorSettings:
     CVODES does, the step adapting on the tick grid from :meth:`etd_steps` and the Jacobian
     made again where a tick fails the test (the steps split at a kink or a stepper pulse's
     edge carry no estimate). ``max_step`` in s for CVODES (0: a quarter of the shortest
-    stepper pulse). ``log_substeps``: output samples per base tick."""
+    stepper pulse). ``log_substeps``: output samples per base tick (1 to `MAX_LOG_SUBSTEPS`). Each
+    setting is checked as the settings are made: `SettingsError` names the first out of its range."""
 
     method: str = "auto"
     reltol: float = DEFAULT_RELTOL
@@ -412,6 +440,31 @@ class IntegratorSettings:
     etd_error_control: bool = False
     chunk_ticks: int = 500  # ticks per compiled loop call: memory grows with it (about 0.14 MB a tick in a mapaccum)
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        """Every setting checked (`SettingsError` naming it); whole numbers given as floats become ints."""
+        if self.method not in METHODS:
+            raise SettingsError(f"integrator.method: expected one of {', '.join(METHODS)}, got {self.method!r}")
+        _real("reltol", self.reltol, "a number in (0, 1)", lambda v: 0 < v < 1)
+        _real("abstol", self.abstol, "a positive number (state units)", lambda v: v > 0)
+        _real("max_step", self.max_step, "a number of seconds >= 0 (0: the default)", lambda v: v >= 0)
+        counts = {
+            "rk_steps_per_tick": _count("rk_steps_per_tick", self.rk_steps_per_tick, 0),
+            "log_substeps": _count("log_substeps", self.log_substeps, 1, MAX_LOG_SUBSTEPS),
+            "etd_steps_per_substep": _count("etd_steps_per_substep", self.etd_steps_per_substep, 0),
+            "chunk_ticks": _count("chunk_ticks", self.chunk_ticks, 1),
+        }
+        for name, value in counts.items():
+            object.__setattr__(self, name, value)
+        if self.chunk_ticks * self.log_substeps > MAX_CHUNK_SAMPLES:
+            raise SettingsError(
+                f"integrator.chunk_ticks: {self.chunk_ticks} ticks of {self.log_substeps} samples each is more than "
+                f"{MAX_CHUNK_SAMPLES} samples a chunk (its memory grows with it)"
+            )
+        if not isinstance(self.etd_error_control, bool):
+            raise SettingsError(f"integrator.etd_error_control: expected true or false, got {self.etd_error_control!r}")
+        if not isinstance(self.extra, dict) or not all(isinstance(k, str) for k in self.extra):
+            raise SettingsError(f"integrator.extra: expected a table of CVODES options, got {self.extra!r}")
 
     def resolve(self, plant: Plant, differentiable: bool = False) -> tuple[IntegratorSettings, str | None]:
         """The settings a run takes, and for "auto" that falls back, the one-line reason.

@@ -34,7 +34,7 @@ import numpy as np
 from csisynth.modelgen.contract import physical
 from csisynth.modelgen.contract.errors import UsageError, UserError
 from csisynth.runtime.plant import Plant, PlantError
-from csisynth.runtime.run import METHODS, IntegratorSettings
+from csisynth.runtime.run import IntegratorSettings, SettingsError
 
 __all__ = [
     "MAX_DURATION",
@@ -136,10 +136,14 @@ class Scenario:
                 s = replace(s, duration=_duration(o.value, f"--set {o.key}"))
             elif o.section == "integrator":
                 table = {**_settings_dict(s.integrator), o.name: o.value}
-                s = replace(s, integrator=_integrator(table, f"--set {o.key}"))
+                s = replace(s, integrator=_integrator(table, "--set "))
             else:
                 s = replace(s, **{o.section: {**getattr(s, o.section), o.name: override_value(o)}})
         return s
+
+    def with_duration(self, duration: float) -> Scenario:
+        """The scenario with another duration (s), checked as the commands' ``--duration``."""
+        return replace(self, duration=_duration(duration, "--duration"))
 
     def vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x0, u, p) for ``plant``; unknown labels, values of the wrong shape and physical parameters out
@@ -190,24 +194,19 @@ def _settings_dict(settings: IntegratorSettings) -> dict:
     return {f.name: getattr(settings, f.name) for f in fields(settings)}
 
 
-def _integrator(table: dict, where: str) -> IntegratorSettings:
-    known = {f.name for f in fields(IntegratorSettings)} - {"extra"}
+def _integrator(table, where: str) -> IntegratorSettings:
+    """The settings of ``table``; ``where`` prefixes the setting's name in a message ("--set ", or a
+    scenario's place in its file and a dot)."""
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}integrator: expected a table of settings, got {table!r}")
+    known = {f.name for f in fields(IntegratorSettings)}
     for key in table:
-        if key not in known and key != "extra":
-            raise ScenarioError(f"{where}: unknown integrator setting {key!r} (known: {', '.join(sorted(known))})")
-    method = table.get("method", "auto")
-    if method not in METHODS:
-        raise ScenarioError(f"{where}: method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+        if key not in known:
+            raise ScenarioError(f"{where}integrator.{key}: unknown setting (known: {', '.join(sorted(known))})")
     try:
-        settings = IntegratorSettings(**table)
-        if settings.reltol <= 0 or settings.abstol <= 0 or settings.max_step < 0:
-            raise ValueError
-        for whole, least in ((settings.log_substeps, 1), (settings.etd_steps_per_substep, 0)):
-            if int(whole) != whole or whole < least:
-                raise ValueError
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{where}: invalid integrator settings {table}") from None
-    return settings
+        return IntegratorSettings(**table)
+    except SettingsError as exc:
+        raise ScenarioError(f"{where}{exc}") from None
 
 
 def scenarios_file(model: Path) -> Path:
@@ -220,34 +219,46 @@ def scenarios_file(model: Path) -> Path:
 
 def named_scenario(model: Path, name: str, overrides=(), duration: float | None = None) -> Scenario:
     """The scenario ``name`` of a model with ``--set`` overrides and an optional duration (s)."""
-    scenarios = load_scenarios(scenarios_file(model))
+    path = scenarios_file(model)
+    scenarios = load_scenarios(path)
     if name not in scenarios:
-        raise ScenarioError(f"unknown scenario {name!r} (known: {', '.join(scenarios)})")
+        known = f"known: {', '.join(scenarios)}" if scenarios else f"{path} has no [[scenario]] table"
+        raise ScenarioError(f"unknown scenario {name!r} ({known})")
     sc = scenarios[name].with_overrides(overrides)
-    return sc if duration is None else sc.with_overrides({"duration": duration})
+    return sc if duration is None else sc.with_duration(duration)
 
 
 def load_scenarios(path: str | Path) -> dict[str, Scenario]:
     """All scenarios of a file, by name."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not UTF-8 text (a TOML file is)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML ({exc})") from None
     out = {}
     allowed = {"name", "description", "duration", "initial", "inputs", "parameters", "integrator"}
-    for i, table in enumerate(data.get("scenario", [])):
+    tables = data.get("scenario", [])
+    if not isinstance(tables, list):
+        raise ScenarioError(f"{path}: scenario: expected [[scenario]] tables, got {tables!r}")
+    for i, table in enumerate(tables):
         where = f"{path}: scenario[{i}]"
         if not isinstance(table, dict) or not isinstance(table.get("name"), str):
             raise ScenarioError(f"{where}.name: missing or not a string")
+        if table["name"] in out:
+            raise ScenarioError(f"{where}.name: {table['name']!r} is the name of an earlier scenario too")
         unknown = set(table) - allowed
         if unknown:
             raise ScenarioError(f"{where}.{sorted(unknown)[0]}: unknown key")
         for key in ("initial", "inputs", "parameters"):
-            for label, value in table.get(key, {}).items():
-                table[key][label] = _numbers(_switch(value), f"{where}.{key}.{label}")
+            values = table.get(key, {})
+            if not isinstance(values, dict):
+                raise ScenarioError(f"{where}.{key}: expected a table of label = value, got {values!r}")
+            for label, value in values.items():
+                values[label] = _numbers(_switch(value), f"{where}.{key}.{label}")
         out[table["name"]] = Scenario(
             name=table["name"],
             description=str(table.get("description", "")),
@@ -255,6 +266,6 @@ def load_scenarios(path: str | Path) -> dict[str, Scenario]:
             initial=dict(table.get("initial", {})),
             inputs=dict(table.get("inputs", {})),
             parameters=dict(table.get("parameters", {})),
-            integrator=_integrator(table.get("integrator", {}), f"{where}.integrator"),
+            integrator=_integrator(table.get("integrator", {}), f"{where}."),
         )
     return out
