@@ -421,8 +421,13 @@ COMMAND_LINES = [
     simulate_set("integrator.abstol=-1", "--set integrator.abstol: expected a positive number"),
     simulate_set("integrator.log_substeps=1e9", "--set integrator.log_substeps: expected at least 1 and at most 1024"),
     simulate_set("integrator.log_substeps=2.5", "--set integrator.log_substeps: expected a whole number, got 2.5"),
-    simulate_set("integrator.chunk_ticks=0", "--set integrator.chunk_ticks: expected at least 1, got 0"),
-    simulate_set("integrator.chunk_ticks=1e12", "--set integrator.chunk_ticks: 1000000000000 ticks of 1 samples"),
+    simulate_set(
+        "integrator.chunk_ticks=0", "--set integrator.chunk_ticks: expected at least 1 and at most 262144, got 0"
+    ),
+    simulate_set(
+        "integrator.chunk_ticks=1e12",
+        "--set integrator.chunk_ticks: expected at least 1 and at most 262144, got 1000000000000.0",
+    ),
     simulate_set("integrator.rk_steps_per_tick=-2", "--set integrator.rk_steps_per_tick: expected at least 0"),
     simulate_set("integrator.etd_error_control=maybe", "--set integrator.etd_error_control: expected true or false"),
     simulate_set("integrator.extra=1", "--set integrator.extra: expected a table of CVODES options, got 1"),

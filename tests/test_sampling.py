@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 
 from csisynth.modelgen.description.spec import Block, Drive, Driver, Joint, RigidBody, Spacecraft
-from csisynth.runtime.run import IntegratorSettings, Stepper
+from csisynth.runtime.run import MAX_CHUNK_SAMPLES, IntegratorSettings, Stepper
 
 J_ROLL = 400.0  # kg m^2
 KP, KD, PERIOD = 20.0, 150.0, 0.256  # N m/rad, N m s/rad, s
@@ -69,6 +69,21 @@ def test_multirate_blocks_fire_exactly_on_their_instants_without_drift(compile_p
     z = traj.zd_final
     assert z[plant.discrete.index("fast.state[0]")] == n + 1
     assert z[plant.discrete.index("slow.state[0]")] == -(-n // 3) + 1
+
+
+def test_fine_sampling_takes_shorter_chunks_with_every_sample(compile_plant):
+    """log_substeps = 1024: a chunk of the default 500 ticks would be 512 000 samples, more than
+    MAX_CHUNK_SAMPLES, so the loop takes 256 ticks a call; the samples run on across its calls."""
+    count = {"a": [[1.0, 1.0], [0.0, 1.0]], "b": [[0.0], [0.0]], "c": [[1.0, 0.0]]}
+    plant = compile_plant(_rigid_bus([Block("fast", "state_space", 0.128, ("bus.rate[0]",), (), count)]))
+    settings = IntegratorSettings(method="rk4", log_substeps=1024)
+    assert settings.chunk_ticks * 1024 > MAX_CHUNK_SAMPLES and settings.ticks_per_chunk == 256
+    n = 600  # three calls: 256, 256, 88 ticks
+    zd0 = plant.discrete.vector({"fast.state": [1.0, 1.0]})
+    traj = Stepper(plant, settings).run(n * plant.base_tick, zd0=zd0)
+    assert len(traj.time) == n * 1024 + 1
+    np.testing.assert_array_equal(traj.time[::1024], np.arange(n + 1) * plant.base_tick)  # ticks, across the calls
+    np.testing.assert_array_equal(traj.signal("fast.output")[::1024], np.arange(n + 1) + 1)
 
 
 def test_digital_delay_is_an_exact_shift(compile_plant):

@@ -102,7 +102,7 @@ def signal_sensitivity(
     times, ys, dys = [], [], []
     k0 = 0
     while k0 < n_ticks:
-        n = min(stepper.settings.chunk_ticks, n_ticks - k0)
+        n = min(stepper.settings.ticks_per_chunk, n_ticks - k0)
         loop = stepper.loop(n)
         ticks = np.arange(k0, k0 + n, dtype=float)[None, :]
         try:

@@ -394,8 +394,8 @@ class EtdSensitivity:
         self._ys, self._dys = ys, dys
         # the state: X, zd, dzd/dp, the history's length and its X1, X2, F1, F2
         state = (X, zd, Szt, 0, np.zeros((4, 1 + nf, n)))
-        for k0 in range(0, n_ticks, self.settings.chunk_ticks):  # the kink plans as the run's chunks take them
-            n_chunk = min(self.settings.chunk_ticks, n_ticks - k0)
+        for k0 in range(0, n_ticks, self.settings.ticks_per_chunk):  # the kink plans as the run's chunks take them
+            n_chunk = min(self.settings.ticks_per_chunk, n_ticks - k0)
             # the drivers in closed form split the steps at their pulses' ends (edges), restarting nothing
             kinks = runtime.scheduled_kinks(plant, p, self._held, k0 * dt, (k0 + n_chunk) * dt, self._driver_index)
             self._chunk_runs(p, k0 * dt, (k0 + n_chunk) * dt)

@@ -382,8 +382,9 @@ class SimulationError(RunFailure):
 METHODS = ("auto", "etd", "adams", "bdf", "rk4")
 DEFAULT_RELTOL, DEFAULT_ABSTOL = 1e-8, 1e-10
 MAX_LOG_SUBSTEPS = 1024  # output samples per base tick (8 kHz on UARS's 0.128-s tick)
-# samples per compiled loop call (chunk_ticks x log_substeps): the chunk's buffers (outputs, states and
-# discrete states of every sample, twice where streaming) grow with it, some 0.6 GB at this bound on UARS
+# samples of one compiled loop call at most (fewer ticks than chunk_ticks where log_substeps is large): the
+# chunk's buffers hold the outputs (twice where streaming), states and discrete states of every sample, 1.3 GB
+# at this bound on UARS (207, 110 and 116 a sample)
 MAX_CHUNK_SAMPLES = 1 << 18
 
 
@@ -452,19 +453,20 @@ class IntegratorSettings:
             "rk_steps_per_tick": _count("rk_steps_per_tick", self.rk_steps_per_tick, 0),
             "log_substeps": _count("log_substeps", self.log_substeps, 1, MAX_LOG_SUBSTEPS),
             "etd_steps_per_substep": _count("etd_steps_per_substep", self.etd_steps_per_substep, 0),
-            "chunk_ticks": _count("chunk_ticks", self.chunk_ticks, 1),
+            "chunk_ticks": _count("chunk_ticks", self.chunk_ticks, 1, MAX_CHUNK_SAMPLES),
         }
         for name, value in counts.items():
             object.__setattr__(self, name, value)
-        if self.chunk_ticks * self.log_substeps > MAX_CHUNK_SAMPLES:
-            raise SettingsError(
-                f"integrator.chunk_ticks: {self.chunk_ticks} ticks of {self.log_substeps} samples each is more than "
-                f"{MAX_CHUNK_SAMPLES} samples a chunk (its memory grows with it)"
-            )
         if not isinstance(self.etd_error_control, bool):
             raise SettingsError(f"integrator.etd_error_control: expected true or false, got {self.etd_error_control!r}")
         if not isinstance(self.extra, dict) or not all(isinstance(k, str) for k in self.extra):
             raise SettingsError(f"integrator.extra: expected a table of CVODES options, got {self.extra!r}")
+
+    @property
+    def ticks_per_chunk(self) -> int:
+        """The ticks of one compiled loop call: ``chunk_ticks``, fewer where ``log_substeps`` would make
+        it more than `MAX_CHUNK_SAMPLES` samples."""
+        return min(self.chunk_ticks, MAX_CHUNK_SAMPLES // self.log_substeps)
 
     def resolve(self, plant: Plant, differentiable: bool = False) -> tuple[IntegratorSettings, str | None]:
         """The settings a run takes, and for "auto" that falls back, the one-line reason.
@@ -752,18 +754,18 @@ class Stepper:
         times = np.append(sample_times(0, n_ticks, m, plant.base_tick), n_ticks * plant.base_tick)
         if not keep and sink is None:
             raise ValueError("Stepper.run(keep=False) needs a sink for the samples it does not keep")
-        rows_kept = times.size if keep else min(s.chunk_ticks, n_ticks) * m + 1
+        rows_kept = times.size if keep else min(s.ticks_per_chunk, n_ticks) * m + 1
         ys = np.empty((rows_kept, plant.outputs.size))  # filled chunk by chunk (keep=False: a chunk's buffer)
         # keep=False: the chunks alternate between two buffers, one integrated while the sink has the other
-        buffers = (ys,) if keep or n_ticks <= s.chunk_ticks else (ys, np.empty_like(ys))
+        buffers = (ys,) if keep or n_ticks <= s.ticks_per_chunk else (ys, np.empty_like(ys))
         history = self._etd.new_history() if s.method == "etd" else None  # etd's multistep history
         delivery = ChunkDelivery(sink)
         k0 = 0
         with delivery:
             while k0 < n_ticks:
-                n = min(s.chunk_ticks, n_ticks - k0)
+                n = min(s.ticks_per_chunk, n_ticks - k0)
                 rows = slice(k0 * m, (k0 + n) * m)
-                y_out = ys[rows] if keep else buffers[(k0 // s.chunk_ticks) % len(buffers)][: n * m]
+                y_out = ys[rows] if keep else buffers[(k0 // s.ticks_per_chunk) % len(buffers)][: n * m]
                 start = None if history is None else history.copy()
                 try:
                     x_end, Z, XL, y = self._chunk(x, zd, k0, n, u, p, history, y_out)
