@@ -130,7 +130,7 @@ def scenario(
     """
     if isinstance(name, Scenario):
         sc = name.with_overrides(overrides)
-        return sc if duration is None else sc.with_duration(duration)
+        return sc if duration is None else sc.with_duration(duration, overrides)
     return named_scenario(description_path(model), name, overrides, duration)
 
 

@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import os
+import re
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -643,9 +644,17 @@ class Stepper:
                 {"number_of_finite_elements": settings.rk_steps_per_base_tick(plant), "error_on_fail": True},
             )
         else:
-            self.integrator = ca.integrator(
-                "tick", "cvodes", dae, 0.0, grid, {**settings.cvodes_options(plant), "error_on_fail": True}
-            )
+            try:
+                self.integrator = ca.integrator(
+                    "tick", "cvodes", dae, 0.0, grid, {**settings.cvodes_options(plant), "error_on_fail": True}
+                )
+            except RuntimeError as exc:  # CasADi's check of the options: the user's extra ones, if any
+                if not settings.extra:
+                    raise
+                # ".../options.cpp:255: Unknown option: foo", or an assertion and its explanation on the next line
+                lines = [re.sub(r"^\S+:\d+: ", "", line).strip() for line in str(exc).splitlines() if line.strip()]
+                reason = " ".join(lines[:2] if lines[0].endswith(":") else lines[:1])
+                raise SettingsError(f"integrator.extra: CVODES refuses {settings.extra}: {reason}") from None
         self.step = self._tick()
 
     def _tick(self) -> ca.Function:

@@ -141,8 +141,11 @@ class Scenario:
                 s = replace(s, **{o.section: {**getattr(s, o.section), o.name: override_value(o)}})
         return s
 
-    def with_duration(self, duration: float) -> Scenario:
-        """The scenario with another duration (s), checked as the commands' ``--duration``."""
+    def with_duration(self, duration: float, overrides=None) -> Scenario:
+        """The scenario with another duration (s), checked as the commands' ``--duration``; ``overrides``,
+        the ones applied with it, must not set one too."""
+        if any(o.section == "duration" for o in parse_overrides(overrides)):
+            raise UsageError(f"--duration {duration:g} and --set duration: give the duration once")
         return replace(self, duration=_duration(duration, "--duration"))
 
     def vectors(self, plant: Plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -225,7 +228,7 @@ def named_scenario(model: Path, name: str, overrides=(), duration: float | None 
         known = f"known: {', '.join(scenarios)}" if scenarios else f"{path} has no [[scenario]] table"
         raise ScenarioError(f"unknown scenario {name!r} ({known})")
     sc = scenarios[name].with_overrides(overrides)
-    return sc if duration is None else sc.with_duration(duration)
+    return sc if duration is None else sc.with_duration(duration, overrides)
 
 
 def load_scenarios(path: str | Path) -> dict[str, Scenario]:
