@@ -1,4 +1,4 @@
-"""csi compare and csi export on a synthetic run, and the one-line errors of bad input to
+"""csi compare, csi export and csi jitter on a synthetic run, and the one-line errors of bad input to
 compare, export and report."""
 
 from __future__ import annotations
@@ -88,12 +88,12 @@ def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert text == (out / "jitter.txt").read_text()
-    assert text.startswith("bus.rate[0] vs gyro_x [rad/s] (values in arcsec/s)")
+    assert text.startswith("bus.rate[0] vs gyro_x [rad/s]\n")
     header, *rows = text.splitlines()[1:]
     assert header.split() == ["simulated", "flight"]
     table = {" ".join(line.split()[:-2]): [None if v == "-" else float(v) for v in line.split()[-2:]] for line in rows}
     assert table["window [s]"] == [2.0, 2.0]
-    sim_pp, flight_pp = table["peak-to-peak in window [arcsec]"]
+    sim_pp, flight_pp = table["peak-to-peak in window [arcsec/s]"]
     amplitude = ROLL_AMPLITUDE * 2 * np.pi * ROLL_HZ * ARCSEC_PER_RAD  # arcsec/s
     assert sim_pp == pytest.approx(2 * amplitude, rel=1e-3)  # a 2 s window spans a period
     assert flight_pp == pytest.approx(2 * sim_pp, rel=1e-3)
@@ -125,6 +125,23 @@ def test_compare_an_export_of_the_run_with_itself(result, tmp_path, capsys):
     assert float(pp[0]) == pytest.approx(
         peak_to_peak(r.time, r.signals["bus.attitude"][:, 0], 0.4) * ARCSEC_PER_RAD, rel=1e-3
     )
+
+
+def test_jitter_of_one_component_in_its_units_unit(result, capsys):
+    """csi jitter takes LABEL[INDEX] as csi export does; rows in arcsec/s for a rate, in the
+    signal's own unit ("1" for a direction cosine) otherwise, never arcsec for a non-angle."""
+    r = read_result(result)
+    expected = {
+        "bus.rate[0]": ("arcsec/s", ARCSEC_PER_RAD * peak_to_peak(r.time, r.signals["bus.rate"][:, 0], 2.0)),
+        "mls.los[1]": ("1", peak_to_peak(r.time, r.signals["mls.los"][:, 1], 2.0)),
+    }
+    for signal, (unit, pp) in expected.items():
+        assert run("jitter", result, "--signal", signal, "--window", "2") == 0
+        header, *rows = capsys.readouterr().out.splitlines()
+        assert header.split() == [signal]
+        assert rows[2].split()[:-1] == ["peak-to-peak", "in", "window", f"[{unit}]"]
+        assert float(rows[2].split()[-1]) == pytest.approx(pp, rel=1e-3)  # the table's 4 digits
+        assert all(line.split()[-2] in ("[s]", f"[{unit}]") for line in rows)
 
 
 def _bad_files(tmp: Path) -> None:

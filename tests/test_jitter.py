@@ -258,3 +258,19 @@ def test_report_and_table():
     table = jitter.format_table({"roll": rep, "pitch": jitter.report(t, y, 0.25)})
     assert "roll" in table and "pitch" in table
     assert f"{rep.ape_max * 206264.806:12.4g}" in table
+
+
+def test_table_rows_name_the_signals_unit():
+    """Angles in arcsec, rates in arcsec/s, any other unit as it is (a displacement in m, unscaled)."""
+    t = 1e-2 * np.arange(1001)
+    y = 3e-6 * np.sin(2 * np.pi * 0.7 * t)
+    rows = {
+        unit: jitter.format_table(jitter.report(t, y, 2.0, unit=unit)).splitlines() for unit in ("rad", "rad/s", "m")
+    }
+    pp = jitter.peak_to_peak(t, y, 2.0)
+    assert rows["rad"][3].split() == ["peak-to-peak", "in", "window", "[arcsec]", f"{pp * 206264.806:.4g}"]
+    assert rows["rad/s"][3].split() == ["peak-to-peak", "in", "window", "[arcsec/s]", f"{pp * 206264.806:.4g}"]
+    assert rows["m"][3].split() == ["peak-to-peak", "in", "window", "[m]", f"{pp:.4g}"]
+    assert all("arcsec" not in line for line in rows["m"])
+    with pytest.raises(ValueError, match="one table shows one unit; these reports are in m, rad"):
+        jitter.format_table({"a": jitter.report(t, y, 2.0), "b": jitter.report(t, y, 2.0, unit="m")})

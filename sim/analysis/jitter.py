@@ -1,7 +1,9 @@
 """Pointing jitter: the reference study's windowed peak-to-peak excursion and the ECSS-E-ST-60-10C
 (ESA pointing error engineering handbook) error indices, in the time and the frequency domain.
 
-Units: signals in rad, time in s, angular frequency in rad/s (arcsec only in `format_table`).
+Units: signals in rad, time in s, angular frequency in rad/s (arcsec only in `format_table`). Every
+index is linear in the signal, so a signal in another SI unit (a rate in rad/s, a displacement in m)
+gives its indices in that unit: `JitterReport.unit` carries it to the table.
 ``window`` is the ECSS averaging window Δt, ``ts`` the stability time Ts.
 
 Statistics. Every RMS returned by a time-domain function is the root of the mean square over all
@@ -53,6 +55,7 @@ __all__ = [
     "Stat",
     "Weight",
     "ape",
+    "display_unit",
     "error_index",
     "format_table",
     "mpe",
@@ -489,7 +492,8 @@ def error_index(
 
 @dataclass(frozen=True)
 class JitterReport:
-    """All metrics of one signal for one window (rad; window and ts in s). See the functions above."""
+    """All metrics of one signal for one window, in the signal's SI unit ``unit`` (rad for an angle;
+    window and ts in s). See the functions above."""
 
     window: float
     ts: float | None
@@ -501,10 +505,12 @@ class JitterReport:
     rpe_peak: float
     stability_rms: float | None
     pde_rms: float | None
+    unit: str = "rad"
 
 
-def report(t, y, window: float, ts: float | None = None) -> JitterReport:
-    """Compute every metric on one common uniform grid; stability and PDE need `ts`."""
+def report(t, y, window: float, ts: float | None = None, unit: str = "rad") -> JitterReport:
+    """Compute every metric on one common uniform grid; stability and PDE need `ts`. ``unit``: the SI
+    unit of ``y``, which the metrics keep (for `format_table`)."""
     g = _uniform(t, y, (window,) if ts is None else (window, ts))
     a = _stat(g.y)
     r = _rpe(g, window)
@@ -519,10 +525,11 @@ def report(t, y, window: float, ts: float | None = None) -> JitterReport:
         rpe_peak=r.peak,
         stability_rms=None if ts is None else _stability(g, ts).rms,
         pde_rms=None if ts is None else _pde(g, window, ts).rms,
+        unit=unit,
     )
 
 
-REPORT_METRICS = tuple(f.name for f in fields(JitterReport) if f.name not in ("window", "ts"))
+REPORT_METRICS = tuple(f.name for f in fields(JitterReport) if f.name not in ("window", "ts", "unit"))
 NEEDS_TS = ("stability_rms", "pde_rms")  # report metrics that need ts
 
 # the error indices a user names (csi --metric, the API's metric=): the RMS indices, which have a
@@ -560,12 +567,25 @@ _ROWS = [
 ]
 
 
+def display_unit(unit: str) -> tuple[float, str]:
+    """(factor, unit shown) of a jitter table for a signal in the SI unit ``unit``: an angle (rad) in
+    arcsec, a unit over rad's (rad/s) in arcsec over the same (arcsec/s), any other unit as it is."""
+    if unit == "rad" or unit.startswith("rad/"):
+        return ARCSEC_PER_RAD, "arcsec" + unit[3:]
+    return 1.0, unit
+
+
 def format_table(reports: JitterReport | Mapping[str, JitterReport]) -> str:
-    """Text table of one report, or of labelled reports as columns (e.g. roll/pitch/yaw); angles in arcsec."""
+    """Text table of one report, or of labelled reports of one unit as columns (e.g. roll/pitch/yaw); each
+    row names its unit (`display_unit`: angles in arcsec, rates in arcsec/s, others in their SI unit)."""
     if isinstance(reports, JitterReport):
         reports = {"value": reports}
+    units = {r.unit for r in reports.values()}
+    if len(units) != 1:
+        raise ValueError(f"one table shows one unit; these reports are in {', '.join(sorted(units))}")
+    scale, shown = display_unit(units.pop())
     rows = [("window", "window [s]", 1.0), ("ts", "ts [s]", 1.0)]
-    rows += [(name, f"{label} [arcsec]", ARCSEC_PER_RAD) for name, label in _ROWS]
+    rows += [(name, f"{label} [{shown}]", scale) for name, label in _ROWS]
     width = max(len(label) for _, label, _ in rows) + 2
 
     def cell(x: float | None, scale: float) -> str:

@@ -20,6 +20,7 @@ from csisynth.api.linear import operating_point
 from csisynth.api.models import Overrides
 from csisynth.modelgen.contract.errors import UsageError
 from csisynth.modelgen.contract.labels import Label
+from csisynth.report.export import resolve
 from csisynth.runtime.plant import Plant
 from csisynth.runtime.results import Result, read_result
 from csisynth.runtime.run import Trajectory, tick_count
@@ -50,7 +51,7 @@ def jitter(
     data : str, Path, Result or Trajectory
         A result file, a Result read back, or a Trajectory of `simulate`.
     signal : str
-        A signal label; a vector gives one report per component.
+        A signal label (a vector gives one report per component) or one component, ``label[index]``.
     window : float
         Averaging window Δt, s.
     ts : float, optional
@@ -59,13 +60,19 @@ def jitter(
     Returns
     -------
     dict of str to JitterReport
-        By scalar label; every metric in the signal's unit (rad for angles).
+        By scalar label; every metric in the signal's unit (rad for angles), which the report carries.
     """
     run = data if isinstance(data, (Result, Trajectory)) else read_result(data)
-    y = np.asarray(run.signal(signal), float)
-    cols = {signal: y} if y.ndim == 1 else dict(zip(Label.expand(signal, y.shape[1]), y.T))
+    if isinstance(run, Trajectory):
+        y = np.asarray(run.signal(signal), float)
+        unit = run.plant.outputs.owner(signal).unit
+        columns = [y] if y.ndim == 1 else list(y.T)
+        labels = [signal] if y.ndim == 1 else Label.expand(signal, y.shape[1])
+        parts = [(label, unit, v) for label, v in zip(labels, columns)]
+    else:
+        parts = [(c.name, c.unit, c.values) for c in resolve(run, signal)]
     try:
-        return {label: jitter_metrics.report(run.time, v, window, ts) for label, v in cols.items()}
+        return {label: jitter_metrics.report(run.time, v, window, ts, unit) for label, unit, v in parts}
     except ValueError as exc:
         where = data if isinstance(data, (str, Path)) else signal
         raise UsageError(f"{where}: {exc}") from None

@@ -66,10 +66,9 @@ class Comparison:
     flight_jitter: JitterReport
 
     def table(self) -> str:
-        """Jitter metrics, simulated and flight as columns (angles in arcsec, rates in arcsec/s)."""
+        """Jitter metrics, simulated and flight as columns, each row in its unit (`format_table`)."""
 
-        note = " (values in arcsec/s)" if self.unit == "rad/s" else ""
-        title = f"{self.signal} vs {self.column} [{self.unit}]{note}"
+        title = f"{self.signal} vs {self.column} [{self.unit}]"
         return title + "\n" + format_table({"simulated": self.sim_jitter, "flight": self.flight_jitter})
 
 
@@ -174,8 +173,8 @@ def compare(result: Result, telemetry: Telemetry, mapping: dict[str, str], windo
                 sim,
                 tf[flight_in],
                 flight,
-                jitter_report(ts[sim_in], sim, window),
-                jitter_report(tf[flight_in], flight, window),
+                jitter_report(ts[sim_in], sim, window, unit=c.unit),
+                jitter_report(tf[flight_in], flight, window, unit=c.unit),
             )
         )
     return out
