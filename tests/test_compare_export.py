@@ -14,6 +14,7 @@ import pytest
 from test_report import ROLL_AMPLITUDE, ROLL_HZ, run, write_synthetic
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD, peak_to_peak
+from csisynth.modelgen.contract.errors import OutputExists, UsageError
 from csisynth.report.compare import ComparisonError
 from csisynth.runtime.results import ResultFileError, UnknownSignalError, read_result
 
@@ -66,6 +67,21 @@ def test_export_selected_components_to_stdout(result, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "time [s],bus.rate[2] [rad/s],mls_scan.angle [rad]"
     assert len(lines) == 1 + read_result(result).time.size
+
+
+def test_export_replaces_a_file_with_overwrite_only_and_never_the_result(result, tmp_path):
+    out = write_csv(tmp_path / "rates.csv", ["mine"], [[1]])
+    with pytest.raises(OutputExists, match="--out .*rates.csv: exists; --overwrite replaces it"):
+        run("export", result, "--signals", "bus.rate", "--out", out, "--quiet")
+    assert out.read_text() == "mine\n1\n"
+    assert run("export", result, "--signals", "bus.rate", "--out", out, "--overwrite", "--quiet") == 0
+    assert out.read_text().startswith("time [s],bus.rate[0] [rad/s]")
+    alias = tmp_path / "alias.h5"
+    alias.symlink_to(result)
+    for target in (result, alias):
+        with pytest.raises(UsageError, match="is the result file being exported; write the CSV elsewhere"):
+            run("export", result, "--out", target, "--overwrite", "--quiet")
+    assert read_result(result).time.size > 2  # still the HDF5 result
 
 
 def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):

@@ -374,6 +374,7 @@ def _result_commands(sub) -> None:
         metavar="FILE.csv",
         help="output file, '-' for stdout (default: <result>.csv beside it)",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file (never the result)")
 
 
 def _time_domain_commands(sub) -> None:

@@ -1,6 +1,7 @@
 """The ``csi report``, ``csi compare`` and ``csi export`` commands: work on a result file.
 
-User errors raise ResultFileError, UnknownSignalError or ComparisonError (one line each).
+User errors raise ResultFileError, UnknownSignalError, ComparisonError, OutputExists or UsageError
+(one line each).
 """
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from csisynth.cli.commands import say
+from csisynth.modelgen.contract.errors import UsageError
 from csisynth.report.compare import ComparisonError, compare, parse_pairs, read_telemetry, write_plots
 from csisynth.report.export import export_csv
 from csisynth.report.page import write_report
@@ -55,7 +57,9 @@ def cmd_compare(args) -> int:
 
 def cmd_export(args) -> int:
     out = args.out
-    columns = export_csv(read_result(args.result), out, args.signals)
+    if out != "-" and Path(out).exists() and Path(out).samefile(args.result):
+        raise UsageError(f"--out {out}: is the result file being exported; write the CSV elsewhere")
+    columns = export_csv(read_result(args.result), out, args.signals, args.overwrite)
     if str(out) != "-":
         say(args)(f"{len(columns) - 1} columns -> {out}")
     return 0

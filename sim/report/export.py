@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from csisynth.modelgen.contract.errors import OutputExists
 from csisynth.modelgen.contract.labels import Label, LabelError
 from csisynth.runtime.results import Result, UnknownSignalError
 
@@ -68,10 +69,13 @@ def column_name(component: Component) -> str:
     return f"{component.name} [{component.unit}]"
 
 
-def export_csv(result: Result, out: Path | str, refs: list[str] | None = None) -> list[str]:
+def export_csv(result: Result, out: Path | str, refs: list[str] | None = None, overwrite: bool = False) -> list[str]:
     """Write ``time`` and the components of ``refs`` (default: all signals) to ``out`` ("-": stdout).
 
+    An existing ``out`` is replaced only with ``overwrite`` (else `OutputExists`, before any work).
     Returns the column names."""
+    if str(out) != "-" and Path(out).exists() and not overwrite:
+        raise OutputExists(f"--out {out}: exists; --overwrite replaces it")
     cols = components(result, refs)
     header = ["time [s]"] + [column_name(c) for c in cols]
     table = np.column_stack([result.time] + [c.values for c in cols])
