@@ -227,6 +227,19 @@ BAD = [
         ComparisonError,
         "--scale gyro_x=deg: 'deg' is not a number",
     ),
+    *(
+        (
+            ("compare", "{run}", "flight.csv", *MAP, "--scale", f"gyro_x={factor}"),
+            ComparisonError,
+            f"--scale gyro_x={factor}: the factor must be finite and nonzero",
+        )
+        for factor in ("inf", "nan", "-inf", "0")
+    ),
+    (
+        ("compare", "{run}", "flight.csv", *MAP, "--scale", "time=0"),
+        ComparisonError,
+        "--scale time=0: the factor must be finite and nonzero",
+    ),
     (
         ("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_y=2"),
         ComparisonError,

@@ -98,11 +98,15 @@ def _find(header: list[str], name: str, path: Path) -> int:
 def read_telemetry(
     path: Path | str, names: list[str], time_column: str = "time", scales: dict[str, float] | None = None
 ) -> Telemetry:
-    """Read the time column and the columns ``names`` of a CSV file, each times ``scales[name]``.
+    """Read the time column and the columns ``names`` of a CSV file, each times ``scales[name]``
+    (finite and nonzero; negative flips a sign).
 
     Lines are numbered as in a text editor (the header is line 1)."""
     path = Path(path)
     scales = scales or {}
+    for name, factor in scales.items():
+        if not math.isfinite(factor) or factor == 0:  # inf, nan: no finite value left; 0: a flat record
+            raise ComparisonError(f"--scale {name}={factor:g}: the factor must be finite and nonzero")
     if not path.is_file():
         raise ComparisonError(f"{path}: no such telemetry file")
     with path.open(newline="", encoding="utf-8-sig") as f:
