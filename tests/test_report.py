@@ -17,6 +17,7 @@ from matplotlib.image import imread
 from csisynth.analysis.jitter import ARCSEC_PER_RAD
 from csisynth.cli.main import main
 from csisynth.modelgen.contract.descriptors import BlockDescriptor, DriverDescriptor, FlexibleBodyDescriptor
+from csisynth.modelgen.contract.errors import OutputExists
 from csisynth.modelgen.contract.manifest import BuildTiming, Manifest
 from csisynth.modelgen.contract.tables import SignalEntry, SignalTable
 from csisynth.report.page import jitter_curve, los_angles, welch_psd
@@ -173,6 +174,21 @@ def test_report_without_validation_or_manifest_says_so_and_shows_no_table(tmp_pa
     page = (tmp_path / "run-report" / "report.html").read_text()
     assert "Validation" not in page
     assert "No generated manifest with this model hash" in page
+
+
+def test_report_replaces_its_page_with_overwrite_only(tmp_path):
+    result = write_synthetic(tmp_path / "run.h5")
+    folder = tmp_path / "run-report"
+    folder.mkdir()
+    (folder / "report.html").write_text("an earlier page")
+    (folder / "notes.txt").write_text("the user's")
+    argv = ("report", result, "--generated", tmp_path / "nowhere", "--quiet")
+    with pytest.raises(OutputExists, match="run-report: holds a report.html already; --overwrite replaces it$"):
+        run(*argv)
+    assert (folder / "report.html").read_text() == "an earlier page"
+    assert run(*argv, "--overwrite") == 0
+    assert (folder / "report.html").read_text().startswith("<!DOCTYPE html>")
+    assert (folder / "notes.txt").read_text() == "the user's"
 
 
 def test_malformed_validation_is_a_one_line_error(tmp_path):

@@ -318,6 +318,7 @@ def _result_commands(sub) -> None:
     p.add_argument(
         "--generated", default="generated", help="folder searched for the model's manifest (default: generated)"
     )
+    p.add_argument("--overwrite", action="store_true", help="replace a report.html in the output folder")
 
     p = add_command(
         sub,

@@ -19,7 +19,7 @@ __all__ = ["cmd_compare", "cmd_export", "cmd_report"]
 
 
 def cmd_report(args) -> int:
-    out = write_report(args.result, args.out, args.generated)
+    out = write_report(args.result, args.out, args.generated, args.overwrite)
     say(args)(f"report -> {out}")
     return 0
 

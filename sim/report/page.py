@@ -302,14 +302,21 @@ def _validation(rows: list[tuple[str, float, float]]) -> str:
 # --------------------------------------------------------------------------- page
 
 
-def write_report(result_path: Path | str, out_dir: Path | str, generated: Path | str = "generated") -> Path:
-    """Write ``out_dir/report.html`` for the result file; returns its path."""
+def write_report(
+    result_path: Path | str, out_dir: Path | str, generated: Path | str = "generated", overwrite: bool = False
+) -> Path:
+    """Write ``out_dir/report.html`` for the result file; returns its path. An existing report.html
+    is replaced only with ``overwrite`` (else `OutputExists`, before any work); nothing else in
+    ``out_dir`` is touched."""
     result_path, out_dir, generated = Path(result_path), Path(out_dir), Path(generated)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputExists(f"--out {out_dir}: exists and is not a folder")
+    out = out_dir / "report.html"
+    if out.exists() and not overwrite:
+        raise OutputExists(f"--out {out_dir}: holds a report.html already; --overwrite replaces it")
     result = read_result(result_path)
     if result.time.size < 2:
         raise ResultFileError(f"{result_path}: {result.time.size} committed samples; a report needs at least 2")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputExists(f"--out {out_dir}: exists and is not a folder")
     validation = validation_rows(result, result_path)
     title = f"{result.metadata.get('scenario', '')} — {result_path.name}"
     sections = "".join(
@@ -323,6 +330,5 @@ def write_report(result_path: Path | str, out_dir: Path | str, generated: Path |
         f"{_validation(validation)}{sections}</body></html>\n"
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    out = out_dir / "report.html"
     out.write_text(page, encoding="utf-8")
     return out
