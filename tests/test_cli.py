@@ -347,8 +347,21 @@ def test_debug_shows_the_traceback():
     assert out.returncode != 0 and "Traceback" in out.stderr
 
 
+def test_validate_keeps_an_earlier_runs_files_without_overwrite(tmp_path):
+    (tmp_path / "sad-start.h5").write_text("an earlier run")
+    (tmp_path / "fig5_roll.png").write_text("an earlier figure")
+    out = csi("validate", "--duration", "1", "--out", tmp_path, "--quiet")
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        f"csi: error: --out {tmp_path}: holds fig5_roll.png and 1 more of its files already; --overwrite replaces them"
+    ]
+    assert (tmp_path / "sad-start.h5").read_text() == "an earlier run"
+    assert (tmp_path / "fig5_roll.png").read_text() == "an earlier figure"
+
+
 def test_validate_prints_the_study_table(tmp_path):
-    out = csi("validate", "--duration", "70", "--out", tmp_path, "--quiet")
+    (tmp_path / "fig5_roll.png").write_text("an earlier figure")  # replaced: --overwrite
+    out = csi("validate", "--duration", "70", "--out", tmp_path, "--quiet", "--overwrite")
     assert out.returncode == 0, out.stderr
     rows = {line[:42].strip(): line.split() for line in out.stdout.splitlines() if line.startswith("  ")}
     assert rows["antenna excursion per scan"][-1] == "1.00"  # 1.32 deg over the 28 + 2 displacements

@@ -193,6 +193,7 @@ def _model_commands(sub) -> None:
     )
     model_options(p)
     output_option(p, "--out", True, default="out/validate", help="folder for the result files (default: out/validate)")
+    p.add_argument("--overwrite", action="store_true", help="replace the result files and figures of an earlier run")
     duration_option(p, "shorter runs than the study's, s (for a quick look)")
 
 

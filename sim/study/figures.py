@@ -23,6 +23,14 @@ from csisynth.modelgen.contract.descriptors import BlockDescriptor  # noqa: E402
 from csisynth.runtime.results import Result  # noqa: E402
 from csisynth.study.validation import ARCSEC, DEG, rate_psd, tracking_samples  # noqa: E402
 
+# the files each case's figures are written to, in the order its function returns them
+FILES = {
+    "mls-scan": ("fig4_mls_antenna.png", "fig5_roll.png", "fig6_roll_jitter.png"),
+    "haloe-sunrise": ("fig7_haloe_elevation.png", "fig8_pitch_spectrum.png"),
+    "sad-start": ("fig10_sad_start.png",),
+    "sad-steady": ("fig11_sad_steady.png",),
+}
+
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
@@ -46,15 +54,16 @@ def mls_scan(result: Result, out: Path) -> list[Path]:
     t = result.time
     roll = result.signal("bus.attitude.roll")
     centres, pp = jitter.windowed_peak_to_peak_about_trend(t, roll, 2.0)
+    antenna, roll_file, jitter_file = FILES["mls-scan"]
     return [
         _time_plot(
-            out / "fig4_mls_antenna.png",
+            out / antenna,
             "Fig. 4: MLS antenna position",
             t,
             [(result.signal("mls.antenna.angle") * DEG, "antenna angle [deg]")],
         ),
         _time_plot(
-            out / "fig5_roll.png",
+            out / roll_file,
             "Fig. 5: roll response to the MLS scan (ACS off)",
             t,
             [
@@ -63,7 +72,7 @@ def mls_scan(result: Result, out: Path) -> list[Path]:
             ],
         ),
         _time_plot(
-            out / "fig6_roll_jitter.png",
+            out / jitter_file,
             "Fig. 6: 2-s roll jitter (peak to peak about each window's trend)",
             centres,
             [(pp * ARCSEC, "jitter [arcsec]")],
@@ -73,9 +82,10 @@ def mls_scan(result: Result, out: Path) -> list[Path]:
 
 def haloe_sunrise(result: Result, blocks: Sequence[BlockDescriptor], out: Path) -> list[Path]:
     t = result.time
+    elevation, spectrum = FILES["haloe-sunrise"]
     files = [
         _time_plot(
-            out / "fig7_haloe_elevation.png",
+            out / elevation,
             "Fig. 7: HALOE elevation, sunrise sequence",
             t,
             [(result.signal("haloe.elevation") * DEG, "elevation [deg]")],
@@ -92,24 +102,27 @@ def haloe_sunrise(result: Result, blocks: Sequence[BlockDescriptor], out: Path) 
     ax.set_ylabel("pitch rate PSD [(arcsec/s)^2/Hz]", fontsize=9)
     ax.grid(alpha=0.3)
     fig.suptitle("Fig. 8: pitch rate while HALOE tracks the sun", fontsize=10)
-    return files + [_save(fig, out / "fig8_pitch_spectrum.png")]
+    return files + [_save(fig, out / spectrum)]
 
 
-def _roll_rate_figure(name: str, title: str):
+def _roll_rate_figure(case: str, title: str):
     """The figure of an array-drive case: the roll rate over the run."""
 
     def figure(result: Result, out: Path) -> list[Path]:
         return [
             _time_plot(
-                out / name, title, result.time, [(result.signal("bus.rate.roll") * ARCSEC, "roll rate [arcsec/s]")]
+                out / FILES[case][0],
+                title,
+                result.time,
+                [(result.signal("bus.rate.roll") * ARCSEC, "roll rate [arcsec/s]")],
             )
         ]
 
     return figure
 
 
-sad_start = _roll_rate_figure("fig10_sad_start.png", "Fig. 10: roll rate as the solar-array drive starts")
-sad_steady = _roll_rate_figure("fig11_sad_steady.png", "Fig. 11: roll rate, the array drive the only disturbance")
+sad_start = _roll_rate_figure("sad-start", "Fig. 10: roll rate as the solar-array drive starts")
+sad_steady = _roll_rate_figure("sad-steady", "Fig. 11: roll rate, the array drive the only disturbance")
 
 
 FIGURES = {"mls-scan": mls_scan, "haloe-sunrise": haloe_sunrise, "sad-start": sad_start, "sad-steady": sad_steady}
