@@ -183,7 +183,7 @@ def test_report_replaces_its_page_with_overwrite_only(tmp_path):
     (folder / "report.html").write_text("an earlier page")
     (folder / "notes.txt").write_text("the user's")
     argv = ("report", result, "--generated", tmp_path / "nowhere", "--quiet")
-    with pytest.raises(OutputExists, match="run-report: holds a report.html already; --overwrite replaces it$"):
+    with pytest.raises(OutputExists, match="run-report: holds report.html already; --overwrite replaces it$"):
         run(*argv)
     assert (folder / "report.html").read_text() == "an earlier page"
     assert run(*argv, "--overwrite") == 0

@@ -12,11 +12,12 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 from csisynth.modelgen.contract.errors import OutputExists, OutputUnwritable
 
-__all__ = ["check_output"]
+__all__ = ["check_output", "refuse_earlier_files"]
 
 
 def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
@@ -73,3 +74,17 @@ def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
             with contextlib.suppress(OSError):  # something else wrote into it meanwhile: leave it
                 folder_made.rmdir()
     return path
+
+
+def refuse_earlier_files(folder: str | Path, names: Iterable[str], option: str = "--out") -> None:
+    """Raise `OutputExists` if ``folder`` holds any of the files ``names`` that a command writes into it.
+
+    For a command that writes into a folder given by ``option`` and replaces its files only with
+    ``--overwrite``: call it, unless ``--overwrite`` is given, before the first file is written. The
+    message names the option, the folder, the first file found and how many more there are."""
+    folder = Path(folder)
+    there = [name for name in names if (folder / name).exists()]
+    if there:
+        more = f" and {len(there) - 1} more of its files" if len(there) > 1 else ""
+        them = "them" if more else "it"
+        raise OutputExists(f"{option} {folder}: holds {there[0]}{more} already; --overwrite replaces {them}")

@@ -29,6 +29,7 @@ from csisynth.analysis.linear import los_basis  # noqa: E402
 from csisynth.modelgen.contract.errors import OutputExists  # noqa: E402
 from csisynth.modelgen.contract.labels import Label  # noqa: E402
 from csisynth.modelgen.contract.manifest import Manifest, ManifestError  # noqa: E402
+from csisynth.modelgen.contract.outputs import refuse_earlier_files  # noqa: E402
 from csisynth.runtime.results import Result, ResultFileError, read_result  # noqa: E402
 
 __all__ = ["display_scale", "find_manifest", "jitter_curve", "los_angles", "uniform", "welch_psd", "write_report"]
@@ -311,9 +312,9 @@ def write_report(
     result_path, out_dir, generated = Path(result_path), Path(out_dir), Path(generated)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputExists(f"--out {out_dir}: exists and is not a folder")
+    if not overwrite:
+        refuse_earlier_files(out_dir, ["report.html"])
     out = out_dir / "report.html"
-    if out.exists() and not overwrite:
-        raise OutputExists(f"--out {out_dir}: holds a report.html already; --overwrite replaces it")
     result = read_result(result_path)
     if result.time.size < 2:
         raise ResultFileError(f"{result_path}: {result.time.size} committed samples; a report needs at least 2")
