@@ -116,6 +116,20 @@ def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):
     assert [p.name for p in out.glob("*.png")] == ["bus.rate_0_-vs-gyro_x.png"]
 
 
+def test_compare_keeps_an_earlier_comparison_without_overwrite(result, tmp_path):
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "jitter.txt").write_text("an earlier table")
+    argv = ("compare", result, flight_csv(tmp_path / "flight.csv"), *MAP, "--out", out, "--quiet")
+    with pytest.raises(OutputExists, match="cmp: holds jitter.txt already; --overwrite replaces it$"):
+        run(*argv)
+    assert (out / "jitter.txt").read_text() == "an earlier table" and not list(out.glob("*.png"))
+    assert run(*argv, "--overwrite") == 0
+    assert (out / "jitter.txt").read_text().startswith("bus.rate[0] vs gyro_x")
+    with pytest.raises(OutputExists, match="cmp: holds jitter.txt and 1 more of its files already; --overwrite"):
+        run(*argv)  # the plot it wrote counts as well
+
+
 def test_compare_an_export_of_the_run_with_itself(result, tmp_path, capsys):
     exported = tmp_path / "sim.csv"
     run("export", result, "--signals", "bus.attitude", "--out", exported, "--quiet")

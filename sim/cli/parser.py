@@ -356,6 +356,7 @@ def _result_commands(sub) -> None:
         metavar="DIR",
         help="plots and jitter.txt (default: <result>-compare beside the result)",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace the plots and jitter.txt of an earlier compare")
 
     p = add_command(
         sub,

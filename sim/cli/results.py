@@ -10,7 +10,8 @@ from pathlib import Path
 
 from csisynth.cli.commands import say
 from csisynth.modelgen.contract.errors import UsageError
-from csisynth.report.compare import ComparisonError, compare, parse_pairs, read_telemetry, write_plots
+from csisynth.modelgen.contract.outputs import refuse_earlier_files
+from csisynth.report.compare import ComparisonError, compare, parse_pairs, plot_name, read_telemetry, write_plots
 from csisynth.report.export import export_csv
 from csisynth.report.page import write_report
 from csisynth.runtime.results import read_result
@@ -47,6 +48,8 @@ def cmd_compare(args) -> int:
     telemetry = read_telemetry(args.telemetry, list(dict.fromkeys(mapping.values())), args.time_column, scales)
     comparisons = compare(result, telemetry, mapping, args.window)
     out_dir = Path(args.out)
+    if not args.overwrite:
+        refuse_earlier_files(out_dir, ["jitter.txt", *(plot_name(c) for c in comparisons)])
     files = write_plots(comparisons, out_dir)
     text = "\n\n".join(c.table() for c in comparisons)
     (out_dir / "jitter.txt").write_text(text + "\n")

@@ -32,7 +32,16 @@ if TYPE_CHECKING:
 # csisynth.analysis.jitter (scipy) and the plotting modules are imported where used: `csi` loads this module
 # for ComparisonError, and those imports take seconds.
 
-__all__ = ["ComparisonError", "Comparison", "Telemetry", "compare", "parse_pairs", "read_telemetry", "write_plots"]
+__all__ = [
+    "ComparisonError",
+    "Comparison",
+    "Telemetry",
+    "compare",
+    "parse_pairs",
+    "plot_name",
+    "read_telemetry",
+    "write_plots",
+]
 
 _UNIT_SUFFIX = re.compile(r"\s+\[[^\[\]]*\]$")
 
@@ -184,8 +193,13 @@ def compare(result: Result, telemetry: Telemetry, mapping: dict[str, str], windo
     return out
 
 
+def plot_name(comparison: Comparison) -> str:
+    """The file name of a comparison's PNG in the output folder."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{comparison.signal}-vs-{comparison.column}").strip("_") + ".png"
+
+
 def write_plots(comparisons: list[Comparison], out_dir: Path | str) -> list[Path]:
-    """One PNG per comparison (time histories above, Welch spectra below) into ``out_dir``."""
+    """One PNG per comparison (time histories above, Welch spectra below) into ``out_dir``, named `plot_name`."""
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -207,7 +221,7 @@ def write_plots(comparisons: list[Comparison], out_dir: Path | str) -> list[Path
             ax.legend(fontsize=8)
         fig.suptitle(f"{c.signal} vs {c.column}", fontsize=10)
         fig.tight_layout()
-        path = out_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{c.signal}-vs-{c.column}").strip("_") + ".png")
+        path = out_dir / plot_name(c)
         fig.savefig(path, dpi=100)
         plt.close(fig)
         files.append(path)
