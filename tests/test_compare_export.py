@@ -1,4 +1,4 @@
-"""csi compare and csi export on a synthetic run, and the one-line errors of bad input to
+"""csi compare, csi export and csi jitter on a synthetic run, and the one-line errors of bad input to
 compare, export and report."""
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import pytest
 from test_report import ROLL_AMPLITUDE, ROLL_HZ, run, write_synthetic
 
 from csisynth.analysis.jitter import ARCSEC_PER_RAD, peak_to_peak
+from csisynth.modelgen.contract.errors import OutputExists, UsageError
 from csisynth.report.compare import ComparisonError
 from csisynth.runtime.results import ResultFileError, UnknownSignalError, read_result
 
@@ -68,6 +69,21 @@ def test_export_selected_components_to_stdout(result, capsys):
     assert len(lines) == 1 + read_result(result).time.size
 
 
+def test_export_replaces_a_file_with_overwrite_only_and_never_the_result(result, tmp_path):
+    out = write_csv(tmp_path / "rates.csv", ["mine"], [[1]])
+    with pytest.raises(OutputExists, match="--out .*rates.csv: exists; --overwrite replaces it"):
+        run("export", result, "--signals", "bus.rate", "--out", out, "--quiet")
+    assert out.read_text() == "mine\n1\n"
+    assert run("export", result, "--signals", "bus.rate", "--out", out, "--overwrite", "--quiet") == 0
+    assert out.read_text().startswith("time [s],bus.rate[0] [rad/s]")
+    alias = tmp_path / "alias.h5"
+    alias.symlink_to(result)
+    for target in (result, alias):
+        with pytest.raises(UsageError, match="is the result file being exported; write the CSV elsewhere"):
+            run("export", result, "--out", target, "--overwrite", "--quiet")
+    assert read_result(result).time.size > 2  # still the HDF5 result
+
+
 def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):
     telemetry = flight_csv(tmp_path / "flight.csv")
     out = tmp_path / "cmp"
@@ -88,16 +104,30 @@ def test_compare_scaled_telemetry_on_the_common_span(result, tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert text == (out / "jitter.txt").read_text()
-    assert text.startswith("bus.rate[0] vs gyro_x [rad/s] (values in arcsec/s)")
+    assert text.startswith("bus.rate[0] vs gyro_x [rad/s]\n")
     header, *rows = text.splitlines()[1:]
     assert header.split() == ["simulated", "flight"]
     table = {" ".join(line.split()[:-2]): [None if v == "-" else float(v) for v in line.split()[-2:]] for line in rows}
     assert table["window [s]"] == [2.0, 2.0]
-    sim_pp, flight_pp = table["peak-to-peak in window [arcsec]"]
+    sim_pp, flight_pp = table["peak-to-peak in window [arcsec/s]"]
     amplitude = ROLL_AMPLITUDE * 2 * np.pi * ROLL_HZ * ARCSEC_PER_RAD  # arcsec/s
     assert sim_pp == pytest.approx(2 * amplitude, rel=1e-3)  # a 2 s window spans a period
     assert flight_pp == pytest.approx(2 * sim_pp, rel=1e-3)
     assert [p.name for p in out.glob("*.png")] == ["bus.rate_0_-vs-gyro_x.png"]
+
+
+def test_compare_keeps_an_earlier_comparison_without_overwrite(result, tmp_path):
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "jitter.txt").write_text("an earlier table")
+    argv = ("compare", result, flight_csv(tmp_path / "flight.csv"), *MAP, "--out", out, "--quiet")
+    with pytest.raises(OutputExists, match="cmp: holds jitter.txt already; --overwrite replaces it$"):
+        run(*argv)
+    assert (out / "jitter.txt").read_text() == "an earlier table" and not list(out.glob("*.png"))
+    assert run(*argv, "--overwrite") == 0
+    assert (out / "jitter.txt").read_text().startswith("bus.rate[0] vs gyro_x")
+    with pytest.raises(OutputExists, match="cmp: holds jitter.txt and 1 more of its files already; --overwrite"):
+        run(*argv)  # the plot it wrote counts as well
 
 
 def test_compare_an_export_of_the_run_with_itself(result, tmp_path, capsys):
@@ -125,6 +155,23 @@ def test_compare_an_export_of_the_run_with_itself(result, tmp_path, capsys):
     assert float(pp[0]) == pytest.approx(
         peak_to_peak(r.time, r.signals["bus.attitude"][:, 0], 0.4) * ARCSEC_PER_RAD, rel=1e-3
     )
+
+
+def test_jitter_of_one_component_in_its_units_unit(result, capsys):
+    """csi jitter takes LABEL[INDEX] as csi export does; rows in arcsec/s for a rate, in the
+    signal's own unit ("1" for a direction cosine) otherwise, never arcsec for a non-angle."""
+    r = read_result(result)
+    expected = {
+        "bus.rate[0]": ("arcsec/s", ARCSEC_PER_RAD * peak_to_peak(r.time, r.signals["bus.rate"][:, 0], 2.0)),
+        "mls.los[1]": ("1", peak_to_peak(r.time, r.signals["mls.los"][:, 1], 2.0)),
+    }
+    for signal, (unit, pp) in expected.items():
+        assert run("jitter", result, "--signal", signal, "--window", "2") == 0
+        header, *rows = capsys.readouterr().out.splitlines()
+        assert header.split() == [signal]
+        assert rows[2].split()[:-1] == ["peak-to-peak", "in", "window", f"[{unit}]"]
+        assert float(rows[2].split()[-1]) == pytest.approx(pp, rel=1e-3)  # the table's 4 digits
+        assert all(line.split()[-2] in ("[s]", f"[{unit}]") for line in rows)
 
 
 def _bad_files(tmp: Path) -> None:
@@ -193,6 +240,19 @@ BAD = [
         ("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_x=deg"),
         ComparisonError,
         "--scale gyro_x=deg: 'deg' is not a number",
+    ),
+    *(
+        (
+            ("compare", "{run}", "flight.csv", *MAP, "--scale", f"gyro_x={factor}"),
+            ComparisonError,
+            f"--scale gyro_x={factor}: the factor must be finite and nonzero",
+        )
+        for factor in ("inf", "nan", "-inf", "0")
+    ),
+    (
+        ("compare", "{run}", "flight.csv", *MAP, "--scale", "time=0"),
+        ComparisonError,
+        "--scale time=0: the factor must be finite and nonzero",
     ),
     (
         ("compare", "{run}", "flight.csv", *MAP, "--scale", "gyro_y=2"),

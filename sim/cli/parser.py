@@ -193,6 +193,7 @@ def _model_commands(sub) -> None:
     )
     model_options(p)
     output_option(p, "--out", True, default="out/validate", help="folder for the result files (default: out/validate)")
+    p.add_argument("--overwrite", action="store_true", help="replace the result files and figures of an earlier run")
     duration_option(p, "shorter runs than the study's, s (for a quick look)")
 
 
@@ -318,6 +319,7 @@ def _result_commands(sub) -> None:
     p.add_argument(
         "--generated", default="generated", help="folder searched for the model's manifest (default: generated)"
     )
+    p.add_argument("--overwrite", action="store_true", help="replace a report.html in the output folder")
 
     p = add_command(
         sub,
@@ -354,6 +356,7 @@ def _result_commands(sub) -> None:
         metavar="DIR",
         help="plots and jitter.txt (default: <result>-compare beside the result)",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace the plots and jitter.txt of an earlier compare")
 
     p = add_command(
         sub,
@@ -374,6 +377,7 @@ def _result_commands(sub) -> None:
         metavar="FILE.csv",
         help="output file, '-' for stdout (default: <result>.csv beside it)",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file (never the result)")
 
 
 def _time_domain_commands(sub) -> None:

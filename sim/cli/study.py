@@ -6,6 +6,7 @@ from pathlib import Path
 
 from csisynth.api import models as api
 from csisynth.cli.commands import say
+from csisynth.modelgen.contract.outputs import refuse_earlier_files
 from csisynth.study import figures as study_figures
 from csisynth.study import validation
 
@@ -13,6 +14,9 @@ __all__ = ["cmd_validate"]
 
 
 def cmd_validate(args) -> int:
+    if not args.overwrite:  # the result files and figures of an earlier csi validate
+        names = [name for case in validation.CASES for name in (f"{case}.h5", *study_figures.FILES[case])]
+        refuse_earlier_files(args.out, names)
     plant = api.generate(args.model, args.generated, log=say(args))
     for case, reduce in validation.CASES.items():
         out = Path(args.out) / f"{case}.h5"

@@ -32,7 +32,16 @@ if TYPE_CHECKING:
 # csisynth.analysis.jitter (scipy) and the plotting modules are imported where used: `csi` loads this module
 # for ComparisonError, and those imports take seconds.
 
-__all__ = ["ComparisonError", "Comparison", "Telemetry", "compare", "parse_pairs", "read_telemetry", "write_plots"]
+__all__ = [
+    "ComparisonError",
+    "Comparison",
+    "Telemetry",
+    "compare",
+    "parse_pairs",
+    "plot_name",
+    "read_telemetry",
+    "write_plots",
+]
 
 _UNIT_SUFFIX = re.compile(r"\s+\[[^\[\]]*\]$")
 
@@ -66,10 +75,9 @@ class Comparison:
     flight_jitter: JitterReport
 
     def table(self) -> str:
-        """Jitter metrics, simulated and flight as columns (angles in arcsec, rates in arcsec/s)."""
+        """Jitter metrics, simulated and flight as columns, each row in its unit (`format_table`)."""
 
-        note = " (values in arcsec/s)" if self.unit == "rad/s" else ""
-        title = f"{self.signal} vs {self.column} [{self.unit}]{note}"
+        title = f"{self.signal} vs {self.column} [{self.unit}]"
         return title + "\n" + format_table({"simulated": self.sim_jitter, "flight": self.flight_jitter})
 
 
@@ -99,11 +107,15 @@ def _find(header: list[str], name: str, path: Path) -> int:
 def read_telemetry(
     path: Path | str, names: list[str], time_column: str = "time", scales: dict[str, float] | None = None
 ) -> Telemetry:
-    """Read the time column and the columns ``names`` of a CSV file, each times ``scales[name]``.
+    """Read the time column and the columns ``names`` of a CSV file, each times ``scales[name]``
+    (finite and nonzero; negative flips a sign).
 
     Lines are numbered as in a text editor (the header is line 1)."""
     path = Path(path)
     scales = scales or {}
+    for name, factor in scales.items():
+        if not math.isfinite(factor) or factor == 0:  # inf, nan: no finite value left; 0: a flat record
+            raise ComparisonError(f"--scale {name}={factor:g}: the factor must be finite and nonzero")
     if not path.is_file():
         raise ComparisonError(f"{path}: no such telemetry file")
     with path.open(newline="", encoding="utf-8-sig") as f:
@@ -174,15 +186,20 @@ def compare(result: Result, telemetry: Telemetry, mapping: dict[str, str], windo
                 sim,
                 tf[flight_in],
                 flight,
-                jitter_report(ts[sim_in], sim, window),
-                jitter_report(tf[flight_in], flight, window),
+                jitter_report(ts[sim_in], sim, window, unit=c.unit),
+                jitter_report(tf[flight_in], flight, window, unit=c.unit),
             )
         )
     return out
 
 
+def plot_name(comparison: Comparison) -> str:
+    """The file name of a comparison's PNG in the output folder."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{comparison.signal}-vs-{comparison.column}").strip("_") + ".png"
+
+
 def write_plots(comparisons: list[Comparison], out_dir: Path | str) -> list[Path]:
-    """One PNG per comparison (time histories above, Welch spectra below) into ``out_dir``."""
+    """One PNG per comparison (time histories above, Welch spectra below) into ``out_dir``, named `plot_name`."""
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -204,7 +221,7 @@ def write_plots(comparisons: list[Comparison], out_dir: Path | str) -> list[Path
             ax.legend(fontsize=8)
         fig.suptitle(f"{c.signal} vs {c.column}", fontsize=10)
         fig.tight_layout()
-        path = out_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", f"{c.signal}-vs-{c.column}").strip("_") + ".png")
+        path = out_dir / plot_name(c)
         fig.savefig(path, dpi=100)
         plt.close(fig)
         files.append(path)

@@ -29,6 +29,7 @@ from csisynth.analysis.linear import los_basis  # noqa: E402
 from csisynth.modelgen.contract.errors import OutputExists  # noqa: E402
 from csisynth.modelgen.contract.labels import Label  # noqa: E402
 from csisynth.modelgen.contract.manifest import Manifest, ManifestError  # noqa: E402
+from csisynth.modelgen.contract.outputs import refuse_earlier_files  # noqa: E402
 from csisynth.runtime.results import Result, ResultFileError, read_result  # noqa: E402
 
 __all__ = ["display_scale", "find_manifest", "jitter_curve", "los_angles", "uniform", "welch_psd", "write_report"]
@@ -302,14 +303,21 @@ def _validation(rows: list[tuple[str, float, float]]) -> str:
 # --------------------------------------------------------------------------- page
 
 
-def write_report(result_path: Path | str, out_dir: Path | str, generated: Path | str = "generated") -> Path:
-    """Write ``out_dir/report.html`` for the result file; returns its path."""
+def write_report(
+    result_path: Path | str, out_dir: Path | str, generated: Path | str = "generated", overwrite: bool = False
+) -> Path:
+    """Write ``out_dir/report.html`` for the result file; returns its path. An existing report.html
+    is replaced only with ``overwrite`` (else `OutputExists`, before any work); nothing else in
+    ``out_dir`` is touched."""
     result_path, out_dir, generated = Path(result_path), Path(out_dir), Path(generated)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputExists(f"--out {out_dir}: exists and is not a folder")
+    if not overwrite:
+        refuse_earlier_files(out_dir, ["report.html"])
+    out = out_dir / "report.html"
     result = read_result(result_path)
     if result.time.size < 2:
         raise ResultFileError(f"{result_path}: {result.time.size} committed samples; a report needs at least 2")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputExists(f"--out {out_dir}: exists and is not a folder")
     validation = validation_rows(result, result_path)
     title = f"{result.metadata.get('scenario', '')} — {result_path.name}"
     sections = "".join(
@@ -323,6 +331,5 @@ def write_report(result_path: Path | str, out_dir: Path | str, generated: Path |
         f"{_validation(validation)}{sections}</body></html>\n"
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    out = out_dir / "report.html"
     out.write_text(page, encoding="utf-8")
     return out
