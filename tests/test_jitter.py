@@ -274,3 +274,13 @@ def test_table_rows_name_the_signals_unit():
     assert all("arcsec" not in line for line in rows["m"])
     with pytest.raises(ValueError, match="one table shows one unit; these reports are in m, rad"):
         jitter.format_table({"a": jitter.report(t, y, 2.0), "b": jitter.report(t, y, 2.0, unit="m")})
+
+
+def test_table_columns_are_as_wide_as_their_labels():
+    """Labels longer than the 12-character cells ran into each other (hrdi.los_reference[0]hrdi.los_...)."""
+    t = 1e-2 * np.arange(1001)
+    r = jitter.report(t, 3e-6 * np.sin(2 * np.pi * 0.7 * t), 2.0)
+    labels = [f"hrdi.los_reference[{i}]" for i in range(3)]
+    lines = jitter.format_table(dict.fromkeys(labels, r)).splitlines()
+    assert lines[0].split() == labels
+    assert len({len(line) for line in lines}) == 1  # every row ends under its label

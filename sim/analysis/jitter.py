@@ -588,10 +588,12 @@ def format_table(reports: JitterReport | Mapping[str, JitterReport]) -> str:
     rows += [(name, f"{label} [{shown}]", scale) for name, label in _ROWS]
     width = max(len(label) for _, label, _ in rows) + 2
 
-    def cell(x: float | None, scale: float) -> str:
-        return f"{'-':>12}" if x is None else f"{x * scale:12.4g}"
+    col = max(12, *(len(label) + 2 for label in reports))  # a column as wide as its label, and a gap
 
-    lines = [" " * width + "".join(f"{label:>12}" for label in reports)]
+    def cell(x: float | None, scale: float) -> str:
+        return f"{'-':>{col}}" if x is None else f"{x * scale:{col}.4g}"
+
+    lines = [" " * width + "".join(f"{label:>{col}}" for label in reports)]
     lines += [
         f"{label:{width}}" + "".join(cell(getattr(r, name), scale) for r in reports.values())
         for name, label, scale in rows
