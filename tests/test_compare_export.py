@@ -69,6 +69,16 @@ def test_export_selected_components_to_stdout(result, capsys):
     assert len(lines) == 1 + read_result(result).time.size
 
 
+def test_export_to_a_pipe_whose_reader_leaves_ends_without_a_traceback(result):
+    """csi export --out - | head -1: a BrokenPipeError traceback before."""
+    cmd = [sys.executable, "-m", "csisynth.cli", "export", str(result), "--out", "-"]
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT) as proc:
+        assert proc.stdout.readline().startswith(b"time [s],")
+        proc.stdout.close()  # the reader leaves after one line, the rest unread
+        err = proc.stderr.read()
+    assert proc.returncode == 141 and err == b"", err
+
+
 def test_export_replaces_a_file_with_overwrite_only_and_never_the_result(result, tmp_path):
     out = write_csv(tmp_path / "rates.csv", ["mine"], [[1]])
     with pytest.raises(OutputExists, match="--out .*rates.csv: exists; --overwrite replaces it"):

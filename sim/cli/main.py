@@ -1,13 +1,14 @@
 """The ``csi`` command: parse (`csisynth.cli.parser`), run the command's function, report errors.
 
 Exit codes: 0 success, 1 run failure (solver, compiler: `RunFailure`), 2 user error (`UserError`,
-one line on stderr); ``--debug`` shows the traceback.
+one line on stderr), 130 interrupted, 141 stdout's reader gone; ``--debug`` shows the traceback.
 """
 
 from __future__ import annotations
 
 import gc
 import importlib
+import os
 import sys
 
 from csisynth.cli.parser import build_parser
@@ -48,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("csi: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout left (csi export --out - | head): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor at the exit's flush
+        return 141  # as the shell reports a command its pipe's reader left (128 + SIGPIPE)
 
 
 def _imported(module: str, function: str, freeze: bool):
