@@ -466,6 +466,27 @@ COMMAND_LINES = [
         "integrator.extra: CVODES refuses {{'max_steps': 10}}: Unknown option: max_steps",
     ),
     Case(
+        "scenarios of a model that is not there",
+        lambda ws, d: ["scenarios", "--model", str(d / "none.toml")],
+        "{d}/none.toml: cannot read the file (no such model description)",
+    ),
+    Case(
+        "tune with no iteration",
+        lambda ws, d: [
+            *("tune", "spin", *probe(ws), "--signal", "bus.rate[0]", "--window", "0.5", "--quiet"),
+            *("--tune", "damper.gain[0]=-10:10", "--max-iter", "0"),
+        ],
+        "--max-iter 0: expected at least 1 iteration",
+    ),
+    Case(
+        "fmu: --rk-steps of a model-exchange FMU",
+        lambda ws, d: [
+            *("fmu", str(ws / "probe.toml"), "--generated", str(ws / "generated"), "--kind", "me"),
+            *("--out", str(d / "x.fmu"), "--rk-steps", "4", "--quiet"),
+        ],
+        "--rk-steps 4: a model-exchange FMU has no steps (its importer integrates it)",
+    ),
+    Case(
         "--duration 0",
         lambda ws, d: ["simulate", "spin", *probe(ws), "--out", str(d / "r.h5"), "--quiet", "--duration", "0"],
         "--duration: duration 0.0 s is out of range",

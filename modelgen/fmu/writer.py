@@ -184,7 +184,7 @@ def write_fmu(
     if kind not in KINDS:
         raise UsageError(f"--kind {kind!r}: expected one of {', '.join(KINDS)}")
     if rk_steps < 1:
-        raise UsageError(f"rk_steps {rk_steps}: expected at least 1")
+        raise UsageError(f"--rk-steps {rk_steps}: expected at least 1")
     out = Path(out)
     if out.suffix != ".fmu":
         raise UsageError(f"--out {out}: an FMU file name ends in .fmu")

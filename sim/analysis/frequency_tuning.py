@@ -942,6 +942,8 @@ def tune(
     labels = tuple(b[0] for b in bounds)
     if not labels:
         raise PlantError("nothing to tune: give at least one parameter with its bounds")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise PlantError(f"--max-iter {max_iter}: expected at least 1 iteration")
     if robust not in ("worst", "mean"):
         raise PlantError(f"robust must be 'worst' or 'mean', got {robust!r}")
     lower, upper = (np.array([float(b[k]) for b in bounds]) for k in (1, 2))

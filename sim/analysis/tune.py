@@ -90,6 +90,8 @@ def tune(
     parameters; ``progress(objective)`` is called after every run."""
     if not bounds:
         raise PlantError("give at least one parameter to tune")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise UsageError(f"--max-iter {max_iter}: expected at least 1 iteration")
     p = plant.parameters.nominal() if p is None else np.asarray(p, float)
     cols = [plant.parameters.scalar_index(b.label) for b in bounds]
     twice = next((b.label for i, b in enumerate(bounds) if cols[i] in cols[:i]), None)

@@ -97,6 +97,8 @@ def export_fmu(
     description = description_path(model)
     directory = _generated_system(description, generated)
     plant = Plant(directory)
+    if kind == "me" and rk_steps is not None:
+        raise UsageError(f"--rk-steps {rk_steps}: a model-exchange FMU has no steps (its importer integrates it)")
     for o in parse_overrides(overrides):
         if o.section == "integrator" and o.name == "method" and o.value != "rk4":
             raise UsageError(

@@ -215,6 +215,8 @@ def _integrator(table, where: str) -> IntegratorSettings:
 def scenarios_file(model: Path) -> Path:
     """``<model>.scenarios.toml`` beside a model description."""
     path = model.with_name(model.stem + ".scenarios.toml")
+    if not model.is_file():
+        raise ScenarioError(f"{model}: cannot read the file (no such model description)")
     if not path.is_file():
         raise ScenarioError(f"{model}: no scenarios file beside it (expected {path.name})")
     return path
