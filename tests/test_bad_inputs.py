@@ -466,11 +466,6 @@ COMMAND_LINES = [
         "integrator.extra: CVODES refuses {{'max_steps': 10}}: Unknown option: max_steps",
     ),
     Case(
-        "scenarios of a model that is not there",
-        lambda ws, d: ["scenarios", "--model", str(d / "none.toml")],
-        "{d}/none.toml: cannot read the file (no such model description)",
-    ),
-    Case(
         "tune with no iteration",
         lambda ws, d: [
             *("tune", "spin", *probe(ws), "--signal", "bus.rate[0]", "--window", "0.5", "--quiet"),

@@ -277,7 +277,7 @@ BAD = [
     ),
     (("generate", "nothere.toml"), "nothere.toml: cannot read the file"),
     (("modes", "nothere.toml"), "nothere.toml: cannot read the file"),
-    (("scenarios", "--model", "nothere.toml"), "no scenarios file"),
+    (("scenarios", "--model", "nothere.toml"), "nothere.toml: cannot read the file (no such model description)"),
     (("modes", "modelgen/data/uars/solar_array.op2"), "--attachment: a NASTRAN file needs the grid id"),
     (("modes", "modelgen/data/uars/solar_array.op2", "--attachment", "999"), "solar_array"),
 ]
