@@ -161,6 +161,20 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     assert "continuous" in at.stdout and "damping" in at.stdout
 
 
+def test_linearize_by_default_and_bode_of_an_output_alias():
+    """The default command linearises every output, the [[output]] aliases included (their rows were
+    missing from the linear outputs graph of a model with linear surrogates); an alias is the row it names."""
+    out = csi("linearize", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert "207 outputs" in out.stdout  # UARS: 198 output components and its 9 aliases
+    tables = [
+        csi("bode", "--input", "mls_disturbance.torque[0]", "--output", output, "--n", "5", "--quiet")
+        for output in ("bus.rate.roll", "bus.rate[0]")
+    ]
+    assert all(t.returncode == 0 for t in tables), [t.stderr for t in tables]
+    assert tables[0].stdout == tables[1].stdout and len(tables[0].stdout.splitlines()) == 5
+
+
 def test_report_interaction_table_and_linear_sensitivity(tmp_path):
     run = csi("simulate", "mls-scan", "--duration", "3", "--out", tmp_path / "r.h5", "--quiet")
     assert run.returncode == 0, run.stderr

@@ -78,7 +78,7 @@ class LinearSurrogate:
     blocks : dict of str to str
         The blocks under a surrogate, and what it is in words.
     xdot, y : ca.SX
-        The state derivative and the outputs.
+        The state derivative and the outputs (all the System's, its aliases last).
     z_next : ca.SX
         The discrete update.
     """
@@ -250,13 +250,15 @@ def synthesise(craft: Spacecraft) -> System:
         o._replace(expr=linear_outputs[o.label.removesuffix(".output")]) if o.label.endswith(".output") else o
         for o in block_outputs
     ]
+    alias_rows = _alias_rows(craft, outputs)
+    y_linear = ca.vertcat(*[wire_linear(o.expr) for o in mech.outputs + linear_block_outputs])
     linear = LinearSurrogate(
         surrogates,
         wire_linear(ca.vertcat(mech.xdot, *continuous)) if surrogates else xdot,
-        ca.vertcat(*[wire_linear(o.expr) for o in mech.outputs + linear_block_outputs]),
+        # the aliases too, as the outputs graph repeats them: linear_outputs has its rows
+        ca.vertcat(y_linear, y_linear[list(alias_rows)]) if alias_rows else y_linear,
     )
     aliases = _aliases(craft, outputs)
-    alias_rows = _alias_rows(craft, outputs)
     outputs += aliases
     mass_matrix = wire(mech.mass_matrix)
     plant = PlantPart(
