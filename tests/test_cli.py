@@ -122,6 +122,18 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     out = csi("jitter", tmp_path / "r.h5", "--signal", "bus.attitude", "--window", "2")
     assert out.returncode == 0, out.stderr
     assert "arcsec" in out.stdout
+    one = csi("jitter", tmp_path / "r.h5", "--signal", "bus.attitude[1]", "--window", "2")  # one component
+    assert one.returncode == 0, one.stderr
+    head, *rows = one.stdout.splitlines()
+    assert head.split() == ["bus.attitude[1]"]
+    # the metrics' rows are the vector's second column
+    assert [r.split() for r in rows] == [r.split()[:-3] + r.split()[-2:-1] for r in out.stdout.splitlines()[1:]]
+    overlay = csi(
+        *("bode", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--n", "20", "--quiet"),
+        *("--result", tmp_path / "r.h5", "--signal", "bus.attitude[0]", "--plot", tmp_path / "overlay.png"),
+    )
+    assert overlay.returncode == 0, overlay.stderr
+    assert (tmp_path / "overlay.png").stat().st_size > 1000
     bode = csi(
         "bode",
         "--input",

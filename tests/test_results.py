@@ -156,6 +156,21 @@ def test_append_rejects_bad_shapes_and_labels(tmp_path):
         assert writer.rows == 0
 
 
+def test_a_component_is_one_column(tmp_path):
+    """``label[index]`` is a component of a vector (as a Trajectory reads it); a scalar's only one is [0]."""
+    path = tmp_path / "run.h5"
+    t, values = chunk(0, 3)
+    with ResultWriter(path, SIGNALS, METADATA) as writer:
+        writer.append(t, values)
+    result = read_result(path)
+    np.testing.assert_array_equal(result.signal("bus.rate[2]"), values["bus.rate"][:, 2])
+    np.testing.assert_array_equal(result.signal("mls.antenna.angle[0]"), values["mls.antenna.angle"])
+    with pytest.raises(UnknownSignalError, match=r"'bus.rate\[3\]': index out of range .* 0..2"):
+        result.signal("bus.rate[3]")
+    with pytest.raises(UnknownSignalError, match="did you mean bus.rate"):
+        result.signal("bus.rates[0]")
+
+
 def test_unknown_label_lists_close_matches(tmp_path):
     path = tmp_path / "run.h5"
     with ResultWriter(path, SIGNALS, METADATA) as writer:

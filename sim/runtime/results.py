@@ -47,7 +47,7 @@ from h5py import h5s
 
 import csisynth
 from csisynth.modelgen.contract.errors import OutputExists, UserError
-from csisynth.modelgen.contract.labels import Label
+from csisynth.modelgen.contract.labels import Label, LabelError
 
 __all__ = [
     "FORMAT",
@@ -103,17 +103,26 @@ class Result:
     labels: dict[str, list[str]] = field(default_factory=dict)  # scalar labels of states and vectors
 
     def signal(self, label: str) -> np.ndarray:
-        """Return the samples of ``label``; unknown labels name close matches."""
-        try:
+        """The samples of ``label``: (n,) for a scalar signal or one component ``name[index]`` of a vector
+        (as `csisynth.runtime.run.Trajectory.signal`), (n, size) for a vector; unknown labels name close
+        matches."""
+        if label in self.signals:
             return self.signals[label]
-        except KeyError:
-            matches = difflib.get_close_matches(label, self.signals, n=3)
-            hint = (
-                f"did you mean {', '.join(matches)}?"
-                if matches
-                else (f"available: {', '.join(self.signals) or 'none'}")
-            )
-            raise UnknownSignalError(f"unknown signal {label!r}; {hint}") from None
+        try:
+            ref = Label.parse(label)
+        except LabelError:
+            ref = None
+        if ref is not None and ref.index is not None and ref.name in self.signals:
+            data = self.signals[ref.name]
+            width = 1 if data.ndim == 1 else data.shape[1]
+            if ref.index >= width:
+                raise UnknownSignalError(
+                    f"{label!r}: index out of range (signal {ref.name!r} has {width} components, 0..{width - 1})"
+                )
+            return data if data.ndim == 1 else data[:, ref.index]
+        matches = difflib.get_close_matches(label, self.signals, n=3)
+        hint = f"did you mean {', '.join(matches)}?" if matches else (f"available: {', '.join(self.signals) or 'none'}")
+        raise UnknownSignalError(f"unknown signal {label!r}; {hint}")
 
 
 class ResultWriter:
