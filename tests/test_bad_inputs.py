@@ -565,6 +565,35 @@ OUTPUTS = [
         regular_file(),
     ),
     Case(
+        "bode --plot of a format matplotlib does not write",
+        lambda ws, d: ["bode", *probe(ws), "--input", "bus.torque[0]", "--output", "bus.rate[0]", "--plot", "b.txt"],
+        "--plot b.txt: the file name must end in .png, .pdf or .svg",
+    ),
+    Case(
+        "bode --csv onto a result file",
+        lambda ws, d: ["bode", *probe(ws), "--input", "bus.torque[0]", "--output", "bus.rate[0]", "--csv", "r.h5"],
+        "--csv r.h5: the file name must end in .csv",
+        regular_file("r.h5"),
+    ),
+    Case(
+        "bode --csv onto an existing table",
+        lambda ws, d: ["bode", *probe(ws), "--input", "bus.torque[0]", "--output", "bus.rate[0]", "--csv", "b.csv"],
+        "--csv b.csv: the file exists; --overwrite replaces it",
+        regular_file("b.csv"),
+    ),
+    Case(
+        "margins --plot onto an existing plot",
+        lambda ws, d: ["margins", *probe(ws), "--quiet", "--plot", "m.png"],
+        "--plot m.png: the file exists; --overwrite replaces it",
+        regular_file("m.png"),
+    ),
+    Case(
+        "jitter --matrix --plot onto an existing plot",
+        lambda ws, d: ["jitter", "--matrix", *probe(ws), "--quiet", "--plot", "j.svg"],
+        "--plot j.svg: the file exists; --overwrite replaces it",
+        regular_file("j.svg"),
+    ),
+    Case(
         "margins --plot on a virtual file system",
         lambda ws, d: ["margins", *probe(ws), "--plot", "/proc/csisynth/m.png"],
         "--plot /proc/csisynth/m.png: cannot be written",
@@ -675,6 +704,20 @@ def test_bad_input(case: Case, workspace, tmp_path, monkeypatch, capsys):
     assert case.needle.format(d=d) in lines[0], err
     left = {p for p in snapshot(workspace, d) - before if not any(p.is_relative_to(d / x) for x in case.leaves)}
     assert not left, f"left behind: {sorted(map(str, left))}"
+
+
+def test_plots_and_tables_go_into_new_folders(workspace, tmp_path, capsys):
+    """A --plot or --csv in a folder that does not exist yet creates it (the check found it can be made);
+    --overwrite replaces the file."""
+    bode = ["bode", *probe(workspace), "--input", "bus.torque[0]", "--output", "bus.rate[0]", "--n", "5", "--quiet"]
+    out = tmp_path / "new" / "deeper"
+    assert main([*bode, "--csv", str(out / "b.csv"), "--plot", str(out / "b.png")]) == 0
+    assert main(["margins", *probe(workspace), "--quiet", "--plot", str(tmp_path / "m" / "m.pdf")]) == 0
+    assert (out / "b.png").stat().st_size > 1000 and (tmp_path / "m" / "m.pdf").stat().st_size > 1000
+    (out / "b.csv").write_text("old")
+    assert main([*bode, "--csv", str(out / "b.csv"), "--overwrite"]) == 0
+    assert len((out / "b.csv").read_text().splitlines()) == 6  # the header and the 5 frequencies
+    capsys.readouterr()
 
 
 def test_a_partial_result_is_analysed_with_a_warning(workspace, tmp_path, caplog, capsys):

@@ -5,6 +5,9 @@ cannot be written is one line naming the option and the path (exit 2), not a tra
 run. The check is by trial: the missing folders are created, a scratch file is created and removed in
 the target folder, and every folder the check created is removed again, so nothing is left behind
 (a read-only or virtual file system, or a permission, refuses the trial as it would the real write).
+The command then creates the missing folders (`make_parent`) when it writes. A file of a given kind
+(a plot, a CSV table) must end in one of its suffixes, and an existing file is refused unless the
+command was asked to replace it (``--overwrite``).
 """
 
 from __future__ import annotations
@@ -14,12 +17,14 @@ import os
 import tempfile
 from pathlib import Path
 
-from csisynth.modelgen.contract.errors import OutputExists, OutputUnwritable
+from csisynth.modelgen.contract.errors import OutputExists, OutputUnwritable, UsageError
 
-__all__ = ["check_output"]
+__all__ = ["check_output", "make_parent"]
 
 
-def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
+def check_output(
+    path: str | Path, option: str, folder: bool = False, suffixes: tuple[str, ...] = (), overwrite: bool = True
+) -> Path:
     """Raise unless ``path`` can be written as a file (``folder`` False) or a folder.
 
     Parameters
@@ -30,6 +35,11 @@ def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
         The command-line option (or argument) that names it, for the message (``"--out"``).
     folder : bool
         True: ``path`` is a folder the command writes into; False: a file it writes.
+    suffixes : tuple of str
+        A file's name must end in one of these (lower case, with the dot: ``(".png", ".pdf")``);
+        empty: any name.
+    overwrite : bool
+        False: an existing file is refused (the command's ``--overwrite`` replaces it).
 
     Returns
     -------
@@ -39,7 +49,10 @@ def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
     Raises
     ------
     OutputExists
-        One line naming ``option`` and ``path``: a folder where a file is meant or the other way round.
+        One line naming ``option`` and ``path``: a folder where a file is meant or the other way round,
+        or an existing file without ``overwrite``.
+    UsageError
+        One line naming ``option`` and ``path``: a file name without one of ``suffixes``.
     OutputUnwritable
         One line naming ``option`` and ``path``: a path under a regular file, or a location that cannot
         be created or written.
@@ -50,6 +63,11 @@ def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
         raise OutputExists(f"{where}: exists and is a folder, not a file")
     if path.exists() and not path.is_dir() and folder:
         raise OutputExists(f"{where}: exists and is not a folder")
+    if suffixes and not folder and path.suffix.lower() not in suffixes:
+        listed = ", ".join(suffixes[:-1]) + " or " + suffixes[-1] if len(suffixes) > 1 else suffixes[0]
+        raise UsageError(f"{where}: the file name must end in {listed}")
+    if path.is_file() and not folder and not overwrite:
+        raise OutputExists(f"{where}: the file exists; --overwrite replaces it")
     target = path if folder else path.parent
     existing = target.absolute()
     while not existing.exists() and existing != existing.parent:
@@ -72,4 +90,22 @@ def check_output(path: str | Path, option: str, folder: bool = False) -> Path:
         for folder_made in reversed(created):
             with contextlib.suppress(OSError):  # something else wrote into it meanwhile: leave it
                 folder_made.rmdir()
+    return path
+
+
+def make_parent(path: str | Path) -> Path:
+    """Create the missing folders above the file ``path`` (which `check_output` found can be made).
+
+    Parameters
+    ----------
+    path : str or Path
+        An output file.
+
+    Returns
+    -------
+    Path
+        ``path`` as a Path.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     return path

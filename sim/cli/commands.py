@@ -15,6 +15,7 @@ from csisynth.modelgen.contract.errors import UsageError
 
 __all__ = [
     "METRIC_HELP",
+    "PLOT_SUFFIXES",
     "add_command",
     "band_option",
     "duration_option",
@@ -30,6 +31,8 @@ __all__ = [
 
 # the choices are csisynth.analysis.jitter.METRIC_CHOICES, checked by the API (not imported here)
 METRIC_HELP = "error index: the RMS of ape, mpe, rpe, stability or pde, or a peak: peak_to_peak, ape_max, rpe_peak"
+# the figure formats of a plot option (matplotlib writes each by its file name's suffix)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 SET_HELP = (
     "override: <parameter>=V, initial.<state>=V, inputs.<input>=V, duration=S or integrator.<setting>=V (repeatable)"
 )
@@ -50,12 +53,19 @@ def add_command(subparsers, name: str, target: str, help: str, example: str, des
     return p
 
 
-def output_option(p, flag: str, folder: bool, derive=None, **kwargs) -> None:
+def output_option(
+    p, flag: str, folder: bool, derive=None, suffixes: tuple[str, ...] = (), exclusive: bool = False, **kwargs
+) -> None:
     """An option naming an output file (``folder`` False) or folder. `csisynth.cli.main` sets it, when not
     given, to ``derive(args)`` (a default that depends on other arguments, if any) and checks every one
-    (`csisynth.modelgen.contract.outputs.check_output`) before the command starts."""
+    (`csisynth.modelgen.contract.outputs.check_output`) before the command starts: a file's name ends in
+    one of ``suffixes`` (if any), and with ``exclusive`` an existing file is refused unless the command's
+    ``--overwrite`` (added here if the command has none yet) is given."""
     p.add_argument(flag, **kwargs)
-    p.set_defaults(outputs=(*(p.get_default("outputs") or ()), (flag, folder, derive)))
+    if exclusive and p.get_default("overwrite") is None:
+        p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    entry = (flag, folder, derive, suffixes, exclusive)
+    p.set_defaults(outputs=(*(p.get_default("outputs") or ()), entry))
 
 
 def model_options(p, generated: bool = True) -> None:

@@ -11,6 +11,7 @@ from csisynth.api import linear as linear_api
 from csisynth.api import metrics, models
 from csisynth.cli.commands import say
 from csisynth.modelgen.contract.errors import UsageError
+from csisynth.modelgen.contract.outputs import make_parent
 
 __all__ = ["cmd_bode", "cmd_jitter", "cmd_linearize", "cmd_sensitivity"]
 
@@ -46,7 +47,7 @@ def cmd_bode(args) -> int:
         say(args)(note)  # beside the table (stdout holds the numbers only)
     if args.csv:
         np.savetxt(
-            args.csv,
+            make_parent(args.csv),
             np.column_stack([fr.omega, fr.magnitude, fr.phase]),
             delimiter=",",
             header="omega [rad/s],magnitude [output/input],phase [rad]",

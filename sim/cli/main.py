@@ -72,14 +72,15 @@ def _imported(module: str, function: str, freeze: bool):
 
 def _check_outputs(args) -> None:
     """Fill in the derived defaults of the command's output options and check every output location
-    (one line naming the option and the path) before the command does any work; '-' is stdout."""
-    for flag, folder, derive in getattr(args, "outputs", ()):
+    (one line naming the option and the path: `csisynth.cli.commands.output_option`) before the command
+    does any work; '-' is stdout."""
+    for flag, folder, derive, suffixes, exclusive in getattr(args, "outputs", ()):
         dest = flag.lstrip("-").replace("-", "_")
         if getattr(args, dest) is None and derive is not None:
             setattr(args, dest, derive(args))
         value = getattr(args, dest)
         if value is not None and value != "-":
-            check_output(value, flag, folder)
+            check_output(value, flag, folder, suffixes, overwrite=not exclusive or args.overwrite)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from csisynth.cli.commands import (
+    PLOT_SUFFIXES,
     add_command,
     band_option,
     duration_option,
@@ -233,7 +234,13 @@ def _linear_commands(sub) -> None:
         "one at a time and all together",
     )
     output_option(
-        p, "--plot", False, metavar="FILE.png", help="Nyquist (or Nichols) chart and |S|, |T| against frequency"
+        p,
+        "--plot",
+        False,
+        suffixes=PLOT_SUFFIXES,
+        exclusive=True,
+        metavar="FILE.png",
+        help="Nyquist (or Nichols) chart and |S|, |T| against frequency (.png, .pdf or .svg)",
     )
     p.add_argument("--chart", choices=("nyquist", "nichols"), default="nyquist", help="with --plot (default nyquist)")
     band_option(p)
@@ -252,8 +259,24 @@ def _linear_commands(sub) -> None:
     p.add_argument("--fmax", type=float, default=20.0, help="highest frequency, Hz (default 20)")
     p.add_argument("--n", type=int, default=2000, help="log-spaced points (default 2000)")
     p.add_argument("--delay", type=float, default=0.0, help="transport delay, s (exact e^(-jωτ))")
-    output_option(p, "--plot", False, metavar="FILE.png", help="Bode plot (Hz, dB)")
-    output_option(p, "--csv", False, metavar="FILE", help="omega [rad/s], magnitude, phase [rad]")
+    output_option(
+        p,
+        "--plot",
+        False,
+        suffixes=PLOT_SUFFIXES,
+        exclusive=True,
+        metavar="FILE.png",
+        help="Bode plot (Hz, dB; .png, .pdf or .svg)",
+    )
+    output_option(
+        p,
+        "--csv",
+        False,
+        suffixes=(".csv",),
+        exclusive=True,
+        metavar="FILE.csv",
+        help="omega [rad/s], magnitude, phase [rad]",
+    )
     p.add_argument("--result", metavar="R.h5", help="overlay the Welch PSD of a simulated signal")
     p.add_argument("--signal", help="the simulated signal for --result")
 
@@ -270,7 +293,15 @@ def _linear_commands(sub) -> None:
     p.add_argument("--matrix", action="store_true", help="source x line-of-sight table from the linear model")
     p.add_argument("--source", action="append", help="with --matrix: a disturbance input (default: drives, wheels)")
     p.add_argument("--instrument", action="append", help="with --matrix: an instrument (default all)")
-    output_option(p, "--plot", False, metavar="FILE.png", help="with --matrix: heat map")
+    output_option(
+        p,
+        "--plot",
+        False,
+        suffixes=PLOT_SUFFIXES,
+        exclusive=True,
+        metavar="FILE.png",
+        help="with --matrix: heat map (.png, .pdf or .svg)",
+    )
     operating_point_options(p)
 
     p = add_command(

@@ -11,6 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from csisynth.analysis.margins import Margins
+from csisynth.modelgen.contract.outputs import make_parent
 from csisynth.runtime.plant import PlantError
 
 
@@ -64,7 +65,7 @@ def plot_margins(result: Margins, path, chart: str = "nyquist") -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(make_parent(path), dpi=110)
 
 
 def plot_tuning(before: Margins, after: Margins, jitter: dict, path, unit: str = "rad") -> None:

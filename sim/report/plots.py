@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 from scipy import signal  # noqa: E402
 
 from csisynth.analysis.linear import InteractionTable  # noqa: E402
+from csisynth.modelgen.contract.outputs import make_parent  # noqa: E402
 from csisynth.runtime.plant import PlantError  # noqa: E402
 from csisynth.runtime.results import Result  # noqa: E402
 
@@ -77,7 +78,7 @@ def plot_bode(omega, h, path, label: str, overlay=None) -> None:
     ax_m.grid(True, which="both", alpha=0.3)
     ax_p.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(make_parent(path), dpi=120)
     plt.close(fig)
 
 
@@ -94,5 +95,5 @@ def plot_interaction(table: InteractionTable, path: Path) -> None:
     fig.colorbar(im, ax=ax, label="log10 APE rms [arcsec] (unit white noise)")
     ax.set_title("source -> line of sight (flexible modes)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(make_parent(path), dpi=120)
     plt.close(fig)
