@@ -414,6 +414,31 @@ COMMAND_LINES = [
         ],
         "parameter pan.axis0.stiffness",
     ),
+    *(
+        Case(
+            f"bode {' '.join(extra)}",
+            lambda ws, d, extra=extra: [
+                "bode",
+                *probe(ws),
+                "--quiet",
+                "--input",
+                "bus.torque[0]",
+                "--output",
+                "bus.rate[0]",
+                *extra,
+            ],
+            needle,
+        )
+        for extra, needle in (
+            (("--fmax", "inf"), "--fmin 0.01 --fmax inf: need 0 < --fmin < --fmax, finite (Hz)"),
+            (("--fmin", "nan"), "--fmin nan --fmax 20: need 0 < --fmin < --fmax"),
+            (("--n", "100000000"), "--n 100000000: need 2 <= --n <= 100000"),
+            (("--n", "1"), "--n 1: need 2 <= --n"),
+            (("--delay", "nan"), "--delay nan: a transport delay is finite and >= 0 s"),
+            (("--delay", "inf"), "--delay inf: a transport delay is finite"),
+            (("--delay", "-1"), "--delay -1: a transport delay is finite and >= 0 s (a negative one is not causal)"),
+        )
+    ),
     Case(
         "montecarlo: sampled negative masses are failed runs with that reason",
         lambda ws, d: [

@@ -49,6 +49,12 @@ def test_help_shows_an_example_for_each_command():
         assert "example:" in out.stdout and f"csi {command}" in out.stdout
 
 
+def test_bode_help_states_the_bound_on_n():
+    from csisynth.api.linear import MAX_FREQUENCIES  # noqa: PLC0415  (the parser states it, not imports it)
+
+    assert f"2 to {MAX_FREQUENCIES} " in " ".join(csi("bode", "--help").stdout.split())
+
+
 def test_generate_is_a_no_op_when_up_to_date():
     first = csi("generate")
     assert first.returncode == 0, first.stderr

@@ -167,6 +167,11 @@ class FrequencyResponse:
         return np.angle(self.response)
 
 
+# the most frequencies of a response: UARS's bode at 1e5 took 12 s and 445 MB (measured, /usr/bin/time), the
+# memory growing with n (the modal sum holds n x the modes)
+MAX_FREQUENCIES = 100_000
+
+
 def frequency_response(
     plant: Plant,
     input: str,
@@ -193,11 +198,11 @@ def frequency_response(
     fmin, fmax : float
         Band, Hz (0 < fmin < fmax).
     n : int
-        Log-spaced frequencies over the band (n >= 2).
+        Log-spaced frequencies over the band, 2 <= n <= `MAX_FREQUENCIES`.
     omega : array_like, optional
         Angular frequencies, rad/s, instead of the band.
     delay : float
-        A transport delay, s (an exact factor exp(-jω delay)).
+        A transport delay, s (an exact factor exp(-jω delay)), finite and >= 0.
     overrides, result, time
         The operating point (`operating_point`); default nominal.
 
@@ -206,10 +211,15 @@ def frequency_response(
     FrequencyResponse
     """
     if omega is None:
-        if not (0 < fmin < fmax) or n < 2:
-            raise UsageError("need 0 < --fmin < --fmax and --n >= 2")
+        if not (0 < fmin < fmax < math.inf):
+            raise UsageError(f"--fmin {fmin:g} --fmax {fmax:g}: need 0 < --fmin < --fmax, finite (Hz)")
+        if not 2 <= n <= MAX_FREQUENCIES:
+            raise UsageError(f"--n {n}: need 2 <= --n <= {MAX_FREQUENCIES}")
         omega = 2 * np.pi * np.logspace(np.log10(fmin), np.log10(fmax), n)
     omega = np.asarray(omega, float)
+    if not (0 <= delay < math.inf):
+        why = "a negative one is not causal" if delay < 0 else "a number of seconds"
+        raise UsageError(f"--delay {delay:g}: a transport delay is finite and >= 0 s ({why})")
     op = operating_point(plant, overrides, result, time, "bode")
     sys = linear.linearize(plant, op, [input], [output])
     return FrequencyResponse(input, output, omega, linear.bode(sys, input, output, omega, delay=delay))

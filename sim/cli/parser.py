@@ -257,8 +257,8 @@ def _linear_commands(sub) -> None:
     p.add_argument("--output", required=True, help="output label, or <instrument>.los_angle[i]")
     p.add_argument("--fmin", type=float, default=0.01, help="lowest frequency, Hz (default 0.01)")
     p.add_argument("--fmax", type=float, default=20.0, help="highest frequency, Hz (default 20)")
-    p.add_argument("--n", type=int, default=2000, help="log-spaced points (default 2000)")
-    p.add_argument("--delay", type=float, default=0.0, help="transport delay, s (exact e^(-jωτ))")
+    p.add_argument("--n", type=int, default=2000, help="log-spaced points, 2 to 100000 (default 2000)")
+    p.add_argument("--delay", type=float, default=0.0, help="transport delay, s, >= 0 (exact e^(-jωτ); default 0)")
     output_option(
         p,
         "--plot",
