@@ -439,6 +439,24 @@ COMMAND_LINES = [
             (("--delay", "-1"), "--delay -1: a transport delay is finite and >= 0 s (a negative one is not causal)"),
         )
     ),
+    *(
+        Case(
+            f"bode {' '.join(a for a in extra if '/' not in a)}",
+            lambda ws, d, extra=extra: [
+                *("bode", *probe(ws), "--quiet", "--input", "bus.torque[0]", "--output", "bus.rate[0]"),
+                *(a.format(ws=ws, d=d) for a in extra),
+            ],
+            needle,
+        )
+        for extra, needle in (
+            (("--result", "{ws}/good.h5", "--signal", "bus.rate[0]"), "--result and --signal draw the signal's PSD"),
+            (("--signal", "bus.rate[0]"), "--signal needs --result R.h5"),
+            (
+                ("--result", "{ws}/good.h5", "--signal", "bus.rate", "--plot", "{d}/b.png"),
+                "--signal 'bus.rate' is a vector; give one component, e.g. bus.rate[0]",
+            ),
+        )
+    ),
     Case(
         "montecarlo: sampled negative masses are failed runs with that reason",
         lambda ws, d: [

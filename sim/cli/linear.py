@@ -38,7 +38,17 @@ def cmd_linearize(args) -> int:
 
 def cmd_bode(args) -> int:
     if args.result and not args.signal:
-        raise UsageError("--result needs --signal (the simulated signal whose PSD to overlay)")
+        raise UsageError("--result needs --signal (the simulated signal whose PSD to overlay on --plot)")
+    if args.signal and not args.result:
+        raise UsageError("--signal needs --result R.h5 (the simulation holding it)")
+    if args.result and not args.plot:
+        raise UsageError("--result and --signal draw the signal's PSD on the Bode plot: give --plot FILE.png too")
+    overlay = None
+    if args.result:  # read before the work: a missing file or signal is refused first
+        res = models.read_result(args.result)
+        overlay = (res.time, np.asarray(res.signal(args.signal), float), args.signal)
+        if overlay[1].ndim != 1:
+            raise UsageError(f"--signal {args.signal!r} is a vector; give one component, e.g. {args.signal}[0]")
     plant = _plant(args)
     fr = linear_api.frequency_response(
         plant, args.input, args.output, fmin=args.fmin, fmax=args.fmax, n=args.n, delay=args.delay, **_point(args)
@@ -54,10 +64,6 @@ def cmd_bode(args) -> int:
             comments="",
         )
     if args.plot:
-        overlay = None
-        if args.result:
-            res = models.read_result(args.result)
-            overlay = (res.time, np.asarray(res.signal(args.signal), float), args.signal)
         from csisynth.report.plots import plot_bode  # noqa: PLC0415  (matplotlib, scipy.signal: --plot only)
 
         plot_bode(fr.omega, fr.response, args.plot, f"{args.input} -> {args.output}", overlay)
