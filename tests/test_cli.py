@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -53,6 +54,21 @@ def test_bode_help_states_the_bound_on_n():
     from csisynth.api.linear import MAX_FREQUENCIES  # noqa: PLC0415  (the parser states it, not imports it)
 
     assert f"2 to {MAX_FREQUENCIES} " in " ".join(csi("bode", "--help").stdout.split())
+
+
+def test_the_examples_of_the_linear_commands_run(tmp_path):
+    """Every example in the --help of a linear command runs as printed, in a folder of its own with the
+    repository's generated code (the result file jitter's example reads made first, 3 s of mls-scan)."""
+    (tmp_path / "generated").symlink_to(ROOT / "generated")
+    run = csi("simulate", "mls-scan", "--duration", "3", "--out", "out/mls-scan.h5", "--quiet", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    for command in ("linearize", "margins", "bode", "jitter", "sensitivity"):
+        epilog = csi(command, "--help").stdout.split("example:\n", 1)[1]
+        examples = [shlex.split(e, comments=True) for e in epilog.replace(";", "\n").splitlines() if e.strip()]
+        assert examples and all(e[:2] == ["csi", command] for e in examples), epilog
+        for example in examples:
+            out = csi(*example[1:], cwd=tmp_path)
+            assert out.returncode == 0, f"{shlex.join(example)}: {out.stderr}"
 
 
 def test_generate_is_a_no_op_when_up_to_date():

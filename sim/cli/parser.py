@@ -310,7 +310,7 @@ def _linear_commands(sub) -> None:
         "linear:cmd_sensitivity",
         "rank parameters by their effect on an instrument's jitter: RMS under "
         "white noise on the linear model (AD), or a scenario's time-domain metric (forward sensitivities)",
-        "csi sensitivity --input haloe_gimbal.axis0.motor_rate --output haloe.los_angle[0] --metric rpe\n"
+        "csi sensitivity --input hrdi_gimbal.axis0.motor_rate --output hrdi.los_angle[0] --metric rpe\n"
         "  csi sensitivity --scenario mls-scan --duration 60 --signal bus.attitude[0] --metric peak_to_peak "
         "--parameter im.damping[0] --parameter im.frequency[0]",
     )
