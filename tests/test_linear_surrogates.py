@@ -25,7 +25,8 @@ GAIN = -LOOP_RATE * GEAR / STEP_ANGLE  # pulses/s per rad of the sensed angle
 
 def _fine_track_craft() -> Spacecraft:
     """A mirror on a one-axis dynamic drive of a bus 5e6 times its inertia (the base nearly fixed), its
-    angle read by a quantiser, a gain and a rate-commanded stepper driving the motor."""
+    angle read by a quantiser, a gain and a rate-commanded stepper driving the motor; the angle named
+    ``mirror.elevation`` too ([[output]])."""
     bus = RigidBody("bus", 1.0e6, (0.0, 0.0, 0.0), ((1e8, 0, 0), (0, 1e8, 0), (0, 0, 1e8)), {"mount": (0.0, 1.0, 0.0)})
     mirror = RigidBody("mirror", 10.0, (0.0, 0.0, 0.0), ((J, 0, 0), (0, 5.0, 0), (0, 0, J)))
     drive = Drive("dynamic", gear_ratio=GEAR, stiffness=STIFFNESS, damping=DAMPING)
@@ -42,7 +43,8 @@ def _fine_track_craft() -> Spacecraft:
             {"step_angle": STEP_ANGLE, "step_time": STEP_TIME},
         ),
     )
-    return Spacecraft("fine_track", bus, rigid_bodies=(mirror,), joints=(joint,), blocks=blocks)
+    aliases = (("mirror.elevation", "elev.angle[0]"),)
+    return Spacecraft("fine_track", bus, rigid_bodies=(mirror,), joints=(joint,), blocks=blocks, aliases=aliases)
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +84,18 @@ def test_the_fine_track_loop_through_the_surrogates_is_the_hand_built_sampled_lo
     loop = margins.margins(plant, op, ["track.output"]).loops[0]
     assert loop.phase_margin_frequency == pytest.approx(LOOP_RATE, rel=0.05)
     assert loop.phase_margin == pytest.approx(90 - math.degrees(loop.phase_margin_frequency * H / 2), abs=2.0)
+
+
+def test_an_output_alias_is_the_row_it_names(fine_track):
+    """The linear outputs graph has the outputs graph's rows, the aliases last (they were missing): the
+    default linearisation has every output, and an alias's rows are those of the output it names."""
+    plant = fine_track
+    assert plant.linear_output_graph.size1_out(0) == plant.outputs.size
+    op = linear.OperatingPoint.nominal(plant)
+    assert linear.linearize(plant, op).noutputs == plant.outputs.size
+    alias, named = (linear.linearize(plant, op, None, [label]) for label in ("mirror.elevation", "elev.angle[0]"))
+    np.testing.assert_array_equal(alias.C, named.C)
+    np.testing.assert_array_equal(alias.D, named.D)
 
 
 def test_the_time_domain_keeps_the_exact_laws(fine_track):
