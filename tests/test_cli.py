@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -47,6 +48,27 @@ def test_help_shows_an_example_for_each_command():
         out = csi(command, "--help")
         assert out.returncode == 0
         assert "example:" in out.stdout and f"csi {command}" in out.stdout
+
+
+def test_bode_help_states_the_bound_on_n():
+    from csisynth.api.linear import MAX_FREQUENCIES  # noqa: PLC0415  (the parser states it, not imports it)
+
+    assert f"2 to {MAX_FREQUENCIES} " in " ".join(csi("bode", "--help").stdout.split())
+
+
+def test_the_examples_of_the_linear_commands_run(tmp_path):
+    """Every example in the --help of a linear command runs as printed, in a folder of its own with the
+    repository's generated code (the result file jitter's example reads made first, 3 s of mls-scan)."""
+    (tmp_path / "generated").symlink_to(ROOT / "generated")
+    run = csi("simulate", "mls-scan", "--duration", "3", "--out", "out/mls-scan.h5", "--quiet", cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    for command in ("linearize", "margins", "bode", "jitter", "sensitivity"):
+        epilog = csi(command, "--help").stdout.split("example:\n", 1)[1]
+        examples = [shlex.split(e, comments=True) for e in epilog.replace(";", "\n").splitlines() if e.strip()]
+        assert examples and all(e[:2] == ["csi", command] for e in examples), epilog
+        for example in examples:
+            out = csi(*example[1:], cwd=tmp_path)
+            assert out.returncode == 0, f"{shlex.join(example)}: {out.stderr}"
 
 
 def test_generate_is_a_no_op_when_up_to_date():
@@ -122,6 +144,18 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     out = csi("jitter", tmp_path / "r.h5", "--signal", "bus.attitude", "--window", "2")
     assert out.returncode == 0, out.stderr
     assert "arcsec" in out.stdout
+    one = csi("jitter", tmp_path / "r.h5", "--signal", "bus.attitude[1]", "--window", "2")  # one component
+    assert one.returncode == 0, one.stderr
+    head, *rows = one.stdout.splitlines()
+    assert head.split() == ["bus.attitude[1]"]
+    # the metrics' rows are the vector's second column
+    assert [r.split() for r in rows] == [r.split()[:-3] + r.split()[-2:-1] for r in out.stdout.splitlines()[1:]]
+    overlay = csi(
+        *("bode", "--input", "bus.torque[0]", "--output", "bus.attitude[0]", "--n", "20", "--quiet"),
+        *("--result", tmp_path / "r.h5", "--signal", "bus.attitude[0]", "--plot", tmp_path / "overlay.png"),
+    )
+    assert overlay.returncode == 0, overlay.stderr
+    assert (tmp_path / "overlay.png").stat().st_size > 1000
     bode = csi(
         "bode",
         "--input",
@@ -159,6 +193,20 @@ def test_jitter_of_a_result_and_bode_of_the_model(tmp_path):
     )
     assert at.returncode == 0, at.stderr
     assert "continuous" in at.stdout and "damping" in at.stdout
+
+
+def test_linearize_by_default_and_bode_of_an_output_alias():
+    """The default command linearises every output, the [[output]] aliases included (their rows were
+    missing from the linear outputs graph of a model with linear surrogates); an alias is the row it names."""
+    out = csi("linearize", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert "207 outputs" in out.stdout  # UARS: 198 output components and its 9 aliases
+    tables = [
+        csi("bode", "--input", "mls_disturbance.torque[0]", "--output", output, "--n", "5", "--quiet")
+        for output in ("bus.rate.roll", "bus.rate[0]")
+    ]
+    assert all(t.returncode == 0 for t in tables), [t.stderr for t in tables]
+    assert tables[0].stdout == tables[1].stdout and len(tables[0].stdout.splitlines()) == 5
 
 
 def test_report_interaction_table_and_linear_sensitivity(tmp_path):
