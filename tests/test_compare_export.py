@@ -81,7 +81,7 @@ def test_export_to_a_pipe_whose_reader_leaves_ends_without_a_traceback(result):
 
 def test_export_replaces_a_file_with_overwrite_only_and_never_the_result(result, tmp_path):
     out = write_csv(tmp_path / "rates.csv", ["mine"], [[1]])
-    with pytest.raises(OutputExists, match="--out .*rates.csv: exists; --overwrite replaces it"):
+    with pytest.raises(OutputExists, match="--out .*rates.csv: the file exists; --overwrite replaces it"):
         run("export", result, "--signals", "bus.rate", "--out", out, "--quiet")
     assert out.read_text() == "mine\n1\n"
     assert run("export", result, "--signals", "bus.rate", "--out", out, "--overwrite", "--quiet") == 0

@@ -400,15 +400,16 @@ def _result_commands(sub) -> None:
     )
     p.add_argument("result", help="result file (HDF5) of 'csi simulate'")
     p.add_argument("--signals", nargs="+", metavar="LABEL", help="signals (LABEL or LABEL[INDEX]; default: all)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file (never the result)")
     output_option(
         p,
         "--out",
         False,
         lambda a: _beside(a.result, ".csv"),
+        exclusive=True,
         metavar="FILE.csv",
         help="output file, '-' for stdout (default: <result>.csv beside it)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output file (never the result)")
 
 
 def _time_domain_commands(sub) -> None:

@@ -75,7 +75,7 @@ def export_csv(result: Result, out: Path | str, refs: list[str] | None = None, o
     An existing ``out`` is replaced only with ``overwrite`` (else `OutputExists`, before any work).
     Returns the column names."""
     if str(out) != "-" and Path(out).exists() and not overwrite:
-        raise OutputExists(f"--out {out}: exists; --overwrite replaces it")
+        raise OutputExists(f"--out {out}: the file exists; --overwrite replaces it")  # as check_output says
     cols = components(result, refs)
     header = ["time [s]"] + [column_name(c) for c in cols]
     table = np.column_stack([result.time] + [c.values for c in cols])
