@@ -37,27 +37,19 @@ class Component:
 
 
 def resolve(result: Result, ref: str) -> list[Component]:
-    """The scalar components named by ``ref``: ``label`` (all of them) or ``label[index]``."""
+    """The scalar components named by ``ref``: ``label`` (all of them) or ``label[index]``
+    (`csisynth.runtime.results.Result.signal` checks the index)."""
     try:
         parsed = Label.parse(ref.strip())
     except LabelError as exc:
         raise UnknownSignalError(str(exc)) from None
     label = parsed.name
-    data = result.signal(label)
-    unit = result.units[label]
+    data, unit = result.signal(label), result.units[label]
+    if parsed.index is not None:
+        return [Component(label, None if data.ndim == 1 else parsed.index, unit, result.signal(str(parsed)))]
     if data.ndim == 1:
-        if parsed.index not in (None, 0):
-            raise UnknownSignalError(f"{ref!r}: signal {label!r} is a scalar; drop the index")
         return [Component(label, None, unit, data)]
-    width = data.shape[1]
-    if parsed.index is None:
-        return [Component(label, i, unit, data[:, i]) for i in range(width)]
-    i = parsed.index
-    if i >= width:
-        raise UnknownSignalError(
-            f"{ref!r}: index out of range (signal {label!r} has {width} components, 0..{width - 1})"
-        )
-    return [Component(label, i, unit, data[:, i])]
+    return [Component(label, i, unit, data[:, i]) for i in range(data.shape[1])]
 
 
 def components(result: Result, refs: list[str] | None = None) -> list[Component]:

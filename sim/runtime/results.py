@@ -116,6 +116,8 @@ class Result:
             data = self.signals[ref.name]
             width = 1 if data.ndim == 1 else data.shape[1]
             if ref.index >= width:
+                if data.ndim == 1:
+                    raise UnknownSignalError(f"{label!r}: signal {ref.name!r} is a scalar; drop the index")
                 raise UnknownSignalError(
                     f"{label!r}: index out of range (signal {ref.name!r} has {width} components, 0..{width - 1})"
                 )
