@@ -18,6 +18,7 @@ import hashlib
 import json
 import logging
 import math
+import numbers
 import os
 import re
 import tempfile
@@ -393,10 +394,15 @@ class SettingsError(UserError):
     """An integrator setting of the wrong type or out of its range: the message names it."""
 
 
+def _is_number(value) -> bool:
+    """A real number (NumPy's too), not a truth value."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def _count(name: str, value, least: int, most: float = math.inf) -> int:
     """``value`` as an int if it is a whole number in [least, most] (a float of a whole value too:
     TOML and JSON may write 4.0), else `SettingsError`."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value % 1:
+    if not _is_number(value) or not math.isfinite(value) or value % 1:
         raise SettingsError(f"integrator.{name}: expected a whole number, got {value!r}")
     if not least <= value <= most:
         top = f" and at most {most:.0f}" if math.isfinite(most) else ""
@@ -407,7 +413,7 @@ def _count(name: str, value, least: int, most: float = math.inf) -> int:
 def _real(name: str, value, what: str, ok) -> float:
     """``value`` as a float if it is a finite number for which ``ok`` holds, else `SettingsError`
     saying it must be ``what``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+    if not _is_number(value) or not math.isfinite(value) or not ok(value):
         raise SettingsError(f"integrator.{name}: expected {what}, got {value!r}")
     return float(value)
 
@@ -458,8 +464,9 @@ class IntegratorSettings:
         }
         for name, value in counts.items():
             object.__setattr__(self, name, value)
-        if not isinstance(self.etd_error_control, bool):
+        if not isinstance(self.etd_error_control, (bool, np.bool_)):
             raise SettingsError(f"integrator.etd_error_control: expected true or false, got {self.etd_error_control!r}")
+        object.__setattr__(self, "etd_error_control", bool(self.etd_error_control))
         if not isinstance(self.extra, dict) or not all(isinstance(k, str) for k in self.extra):
             raise SettingsError(f"integrator.extra: expected a table of CVODES options, got {self.extra!r}")
 
