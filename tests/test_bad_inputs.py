@@ -482,6 +482,35 @@ COMMAND_LINES = [
         "--rk-steps 4: a model-exchange FMU has no steps (its importer integrates it)",
     ),
     Case(
+        "sensitivity --top 0",
+        lambda ws, d: [
+            *("sensitivity", *probe(ws), "--input", "bus.torque[0]", "--output", "bus.attitude[0]"),
+            *("--top", "0", "--quiet"),
+        ],
+        "--top 0: expected at least 1",
+    ),
+    Case(
+        "sensitivity of a stability index without --ts",
+        lambda ws, d: [
+            *("sensitivity", *probe(ws), "--input", "bus.torque[0]", "--output", "bus.attitude[0]"),
+            *("--metric", "stability", "--quiet"),
+        ],
+        "stability needs ts (the stability time Ts, s; --ts of the commands)",
+    ),
+    Case(
+        "sensitivity --scenario with --input",
+        lambda ws, d: [
+            *("sensitivity", *probe(ws), "--scenario", "spin", "--signal", "bus.rate[0]", "--parameter", "bus.mass"),
+            *("--input", "bus.torque[0]", "--quiet"),
+        ],
+        "--input: the time-domain sensitivity (--scenario) takes --signal and --set instead",
+    ),
+    Case(
+        "jitter --matrix of a result",
+        lambda ws, d: ["jitter", str(ws / "good.h5"), "--matrix", *probe(ws), "--quiet"],
+        "good.h5: --matrix is the model's linear table, of no result or signal",
+    ),
+    Case(
         "--duration 0",
         lambda ws, d: ["simulate", "spin", *probe(ws), "--out", str(d / "r.h5"), "--quiet", "--duration", "0"],
         "--duration: duration 0.0 s is out of range",

@@ -115,7 +115,10 @@ class Weight:
         for name in ("window", "ts"):
             value = getattr(self, name)
             if name in _NEEDS[self.metric]:
-                if value is None or not (math.isfinite(value) and value > 0):
+                if value is None:
+                    what = "the averaging window" if name == "window" else "the stability time Ts"
+                    raise ValueError(f"{self.metric} needs {name} ({what}, s; --{name} of the commands)")
+                if not (math.isfinite(value) and value > 0):
                     raise ValueError(f"{self.metric} needs {name} > 0 s, got {value!r}")
             elif value is not None:
                 raise ValueError(f"{self.metric} takes no {name}")

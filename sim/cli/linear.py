@@ -26,6 +26,7 @@ def _plant(args):
 
 
 def cmd_linearize(args) -> int:
+    _top(args)
     plant = _plant(args)
     sys = linear_api.linearize(plant, args.input, args.output, sampled=args.sampled, **_point(args))
     kind = f"sampled, dt = {sys.dt:g} s" if args.sampled else "continuous"
@@ -74,6 +75,8 @@ def cmd_bode(args) -> int:
 
 
 def cmd_jitter(args) -> int:
+    if args.matrix and (args.result or args.signal):
+        raise UsageError(f"{args.result or '--signal'}: --matrix is the model's linear table, of no result or signal")
     if args.matrix:
         plant = _plant(args)
         table = linear_api.interaction_table(plant, args.source, args.instrument, args.window, **_point(args))
@@ -93,8 +96,18 @@ def cmd_jitter(args) -> int:
     return 0
 
 
+def _top(args) -> None:
+    if args.top < 1:
+        raise UsageError(f"--top {args.top}: expected at least 1")
+
+
 def cmd_sensitivity(args) -> int:
+    _top(args)
     if args.scenario:
+        given = [flag for flag, value in (("--input", args.input), ("--output", args.output)) if value]
+        given += ["--at-result"] if args.at_result else []
+        if given:
+            raise UsageError(f"{given[0]}: the time-domain sensitivity (--scenario) takes --signal and --set instead")
         s = metrics.sensitivity(
             _plant(args),
             scenario=args.scenario,
