@@ -511,6 +511,11 @@ COMMAND_LINES = [
         "good.h5: --matrix is the model's linear table, of no result or signal",
     ),
     Case(
+        "simulate --out of another kind",
+        lambda ws, d: ["simulate", "spin", *probe(ws), "--out", str(d / "r.txt"), "--quiet"],
+        "--out {d}/r.txt: the file name must end in .h5 or .hdf5",
+    ),
+    Case(
         "--duration 0",
         lambda ws, d: ["simulate", "spin", *probe(ws), "--out", str(d / "r.h5"), "--quiet", "--duration", "0"],
         "--duration: duration 0.0 s is out of range",

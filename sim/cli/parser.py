@@ -180,7 +180,14 @@ def _model_commands(sub) -> None:
     p.add_argument("name", help="scenario name (see 'csi scenarios')")
     model_options(p)
     duration_option(p)
-    output_option(p, "--out", False, lambda a: f"out/{a.name}.h5", help="result file (default: out/<scenario>.h5)")
+    output_option(
+        p,
+        "--out",
+        False,
+        lambda a: f"out/{a.name}.h5",
+        suffixes=(".h5", ".hdf5"),
+        help="result file, HDF5 (default: out/<scenario>.h5)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
     set_option(p)
     output_option(p, "--plots", True, metavar="DIR", help="also write the standard plots (PNG) into DIR")
