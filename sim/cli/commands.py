@@ -24,6 +24,7 @@ __all__ = [
     "operating_point_options",
     "output_option",
     "parse_band",
+    "plot_option",
     "say",
     "set_option",
     "window_options",
@@ -66,6 +67,20 @@ def output_option(
         p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     entry = (flag, folder, derive, suffixes, exclusive)
     p.set_defaults(outputs=(*(p.get_default("outputs") or ()), entry))
+
+
+def plot_option(p, what: str) -> None:
+    """--plot FILE: a figure of ``what`` (the help's words), one of `PLOT_SUFFIXES`, an existing one kept
+    unless --overwrite (`output_option`)."""
+    output_option(
+        p,
+        "--plot",
+        False,
+        suffixes=PLOT_SUFFIXES,
+        exclusive=True,
+        metavar="FILE.png",
+        help=f"{what} (.png, .pdf or .svg)",
+    )
 
 
 def model_options(p, generated: bool = True) -> None:

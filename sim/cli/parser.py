@@ -11,7 +11,6 @@ import os
 from pathlib import Path
 
 from csisynth.cli.commands import (
-    PLOT_SUFFIXES,
     add_command,
     band_option,
     duration_option,
@@ -19,6 +18,7 @@ from csisynth.cli.commands import (
     model_options,
     operating_point_options,
     output_option,
+    plot_option,
     set_option,
     window_options,
 )
@@ -241,15 +241,7 @@ def _linear_commands(sub) -> None:
         help="break at every sensor in a closed loop (with --loop: those and every sensor), "
         "one at a time and all together",
     )
-    output_option(
-        p,
-        "--plot",
-        False,
-        suffixes=PLOT_SUFFIXES,
-        exclusive=True,
-        metavar="FILE.png",
-        help="Nyquist (or Nichols) chart and |S|, |T| against frequency (.png, .pdf or .svg)",
-    )
+    plot_option(p, "Nyquist (or Nichols) chart and |S|, |T| against frequency")
     p.add_argument("--chart", choices=("nyquist", "nichols"), default="nyquist", help="with --plot (default nyquist)")
     band_option(p)
 
@@ -267,15 +259,7 @@ def _linear_commands(sub) -> None:
     p.add_argument("--fmax", type=float, default=20.0, help="highest frequency, Hz (default 20)")
     p.add_argument("--n", type=int, default=2000, help="log-spaced points, 2 to 100000 (default 2000)")
     p.add_argument("--delay", type=float, default=0.0, help="transport delay, s, >= 0 (exact e^(-jωτ); default 0)")
-    output_option(
-        p,
-        "--plot",
-        False,
-        suffixes=PLOT_SUFFIXES,
-        exclusive=True,
-        metavar="FILE.png",
-        help="Bode plot (Hz, dB; .png, .pdf or .svg)",
-    )
+    plot_option(p, "Bode plot, Hz and dB")
     output_option(
         p,
         "--csv",
@@ -301,15 +285,7 @@ def _linear_commands(sub) -> None:
     p.add_argument("--matrix", action="store_true", help="source x line-of-sight table from the linear model")
     p.add_argument("--source", action="append", help="with --matrix: a disturbance input (default: drives, wheels)")
     p.add_argument("--instrument", action="append", help="with --matrix: an instrument (default all)")
-    output_option(
-        p,
-        "--plot",
-        False,
-        suffixes=PLOT_SUFFIXES,
-        exclusive=True,
-        metavar="FILE.png",
-        help="with --matrix: heat map (.png, .pdf or .svg)",
-    )
+    plot_option(p, "with --matrix: heat map")
     operating_point_options(p)
 
     p = add_command(
