@@ -58,6 +58,7 @@ from scipy import linalg
 
 from csisynth.analysis import environment as env
 from csisynth.analysis import jitter, linear, margins, sensitivity
+from csisynth.analysis.tune import check_max_iter
 from csisynth.modelgen.contract import physical
 from csisynth.runtime.plant import Plant, PlantError
 
@@ -942,8 +943,7 @@ def tune(
     labels = tuple(b[0] for b in bounds)
     if not labels:
         raise PlantError("nothing to tune: give at least one parameter with its bounds")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise PlantError(f"--max-iter {max_iter}: expected at least 1 iteration")
+    check_max_iter(max_iter)
     if robust not in ("worst", "mean"):
         raise PlantError(f"robust must be 'worst' or 'mean', got {robust!r}")
     lower, upper = (np.array([float(b[k]) for b in bounds]) for k in (1, 2))

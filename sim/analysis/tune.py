@@ -44,6 +44,12 @@ def parse_bound(text: str) -> Bound:
     return bound
 
 
+def check_max_iter(max_iter) -> None:
+    """Raise `UsageError` unless ``max_iter`` (the optimiser's iterations, both tuners') is a whole number >= 1."""
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise UsageError(f"--max-iter {max_iter}: expected at least 1 iteration")
+
+
 @dataclass(frozen=True)
 class TuneResult:
     labels: list[str]
@@ -90,8 +96,7 @@ def tune(
     parameters; ``progress(objective)`` is called after every run."""
     if not bounds:
         raise PlantError("give at least one parameter to tune")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise UsageError(f"--max-iter {max_iter}: expected at least 1 iteration")
+    check_max_iter(max_iter)
     p = plant.parameters.nominal() if p is None else np.asarray(p, float)
     cols = [plant.parameters.scalar_index(b.label) for b in bounds]
     twice = next((b.label for i, b in enumerate(bounds) if cols[i] in cols[:i]), None)
